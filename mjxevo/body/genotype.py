@@ -1,0 +1,318 @@
+"""Direct-encoded body genotype: a tree of core / brick / active-hinge modules.
+
+Host-side only (plain Python + NumPy): genotypes are edited by the EA as trees and
+turned into MJCF / template parameters before anything reaches JAX.
+
+Conventions (SPEC 1):
+- Every module has a local frame whose +x is its attachment axis (pointing away from
+  its parent).  A child's frame is ``parent_frame @ FACE_ROTATION[face] @ Rx(90 * rotation)``.
+- Every module occupies one cell of an integer 3-D grid; the core sits at (0, 0, 0) and a
+  child attached at face ``f`` sits one cell further along that face's world direction.
+  Two modules may never share a cell.
+- Hinges carry ``controller``: an index into the body's parameter sets.
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+from dataclasses import dataclass, field
+from typing import Iterator
+
+import numpy as np
+
+CORE, BRICK, HINGE = "core", "brick", "hinge"
+MODULE_TYPES = (CORE, BRICK, HINGE)
+
+# Face directions in the module's local frame.
+FACE_DIRECTIONS: dict[str, np.ndarray] = {
+    "front": np.array([1, 0, 0]),
+    "back": np.array([-1, 0, 0]),
+    "left": np.array([0, 1, 0]),
+    "right": np.array([0, -1, 0]),
+    "up": np.array([0, 0, 1]),
+    "down": np.array([0, 0, -1]),
+}
+CHILD_FACES: dict[str, tuple[str, ...]] = {
+    CORE: ("front", "right", "back", "left", "up", "down"),
+    BRICK: ("front", "left", "right", "up", "down"),
+    HINGE: ("front",),
+}
+CORE_FACES = CHILD_FACES[CORE]
+
+
+def _rz(quarter_turns: int) -> np.ndarray:
+    c, s = [(1, 0), (0, 1), (-1, 0), (0, -1)][quarter_turns % 4]
+    return np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])
+
+
+def _ry(quarter_turns: int) -> np.ndarray:
+    c, s = [(1, 0), (0, 1), (-1, 0), (0, -1)][quarter_turns % 4]
+    return np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]])
+
+
+def rx(quarter_turns: int) -> np.ndarray:
+    c, s = [(1, 0), (0, 1), (-1, 0), (0, -1)][quarter_turns % 4]
+    return np.array([[1, 0, 0], [0, c, -s], [0, s, c]])
+
+
+# Rotation that takes a module's +x onto the face direction (exact integer matrices).
+FACE_ROTATION: dict[str, np.ndarray] = {
+    "front": _rz(0),
+    "back": _rz(2),
+    "left": _rz(1),
+    "right": _rz(3),
+    "up": _ry(3),
+    "down": _ry(1),
+}
+for _face, _rot in FACE_ROTATION.items():
+    assert (_rot @ np.array([1, 0, 0]) == FACE_DIRECTIONS[_face]).all()
+
+
+@dataclass
+class Module:
+    type: str
+    rotation: int = 0  # quarter turns about the attachment axis, 0..3
+    controller: int = -1  # parameter-set index (hinges only)
+    children: dict[str, "Module"] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if self.type not in MODULE_TYPES:
+            raise ValueError(f"module type {self.type!r}: allowed {', '.join(MODULE_TYPES)}")
+        if not 0 <= self.rotation <= 3:
+            raise ValueError(f"module rotation {self.rotation}: allowed 0..3")
+        for face in self.children:
+            if face not in CHILD_FACES[self.type]:
+                raise ValueError(f"{self.type} has no child face {face!r}: allowed {', '.join(CHILD_FACES[self.type])}")
+
+    def to_dict(self) -> dict:
+        d: dict = {"type": self.type}
+        if self.type != CORE:
+            d["rotation"] = self.rotation
+        if self.type == HINGE:
+            d["controller"] = self.controller
+        if self.children:
+            # Face order is fixed by CHILD_FACES so that JSON is canonical.
+            d["children"] = {f: self.children[f].to_dict() for f in CHILD_FACES[self.type] if f in self.children}
+        return d
+
+    @staticmethod
+    def from_dict(d: dict) -> "Module":
+        return Module(
+            type=d["type"],
+            rotation=int(d.get("rotation", 0)),
+            controller=int(d.get("controller", -1)),
+            children={f: Module.from_dict(c) for f, c in d.get("children", {}).items()},
+        )
+
+
+@dataclass(frozen=True)
+class PlacedModule:
+    """A module with its place in the body: grid cell and integer world rotation."""
+
+    module: Module
+    path: tuple[str, ...]  # faces from the core down to this module
+    cell: tuple[int, int, int]
+    rotation_matrix: np.ndarray  # local -> body frame, exact integers
+    parent_index: int  # index into Body.placed(), -1 for the core
+    depth: int
+
+
+@dataclass
+class Body:
+    """A body genotype: the module tree plus the contents of its controller parameter sets.
+
+    ``controller_genes`` [n_controllers, 5] is only read by the `evosearch` learner and
+    written by Lamarckian inheritance; Bayesian optimisation learns from scratch.
+    """
+
+    core: Module
+    n_controllers: int = 1
+    controller_genes: np.ndarray | None = None
+
+    # ---- traversal -----------------------------------------------------------------
+    def placed(self) -> list[PlacedModule]:
+        """Modules in depth-first order (core first, children in CHILD_FACES order)."""
+        out: list[PlacedModule] = []
+
+        def visit(m: Module, path, cell, rot, parent, depth):
+            out.append(PlacedModule(m, path, tuple(int(c) for c in cell), rot, parent, depth))
+            me = len(out) - 1
+            for face in CHILD_FACES[m.type]:
+                child = m.children.get(face)
+                if child is None:
+                    continue
+                crot = rot @ FACE_ROTATION[face] @ rx(child.rotation)
+                ccell = np.asarray(cell) + rot @ FACE_DIRECTIONS[face]
+                visit(child, path + (face,), ccell, crot, me, depth + 1)
+
+        visit(self.core, (), (0, 0, 0), np.eye(3, dtype=int), -1, 0)
+        return out
+
+    def modules(self) -> Iterator[Module]:
+        for p in self.placed():
+            yield p.module
+
+    @property
+    def n_modules(self) -> int:
+        return len(self.placed())
+
+    @property
+    def n_hinges(self) -> int:
+        return sum(m.type == HINGE for m in self.modules())
+
+    def hinges(self) -> list[PlacedModule]:
+        return [p for p in self.placed() if p.module.type == HINGE]
+
+    def cells(self) -> list[tuple[int, int, int]]:
+        return [p.cell for p in self.placed()]
+
+    def is_valid(self, max_modules: int | None = None) -> bool:
+        cells = self.cells()
+        if len(set(cells)) != len(cells):
+            return False
+        if self.core.type != CORE or any(m.type == CORE for m in list(self.modules())[1:]):
+            return False
+        for m in self.modules():
+            if m.type == HINGE and not 0 <= m.controller < self.n_controllers:
+                return False
+        return max_modules is None or len(cells) <= max_modules
+
+    def module_at(self, path: tuple[str, ...]) -> Module:
+        m = self.core
+        for face in path:
+            m = m.children[face]
+        return m
+
+    def free_slots(self) -> list[tuple[tuple[str, ...], str]]:
+        """(path of parent, face) pairs where a new module could go without overlap."""
+        placed = self.placed()
+        occupied = {p.cell for p in placed}
+        slots = []
+        for p in placed:
+            for face in CHILD_FACES[p.module.type]:
+                if face in p.module.children:
+                    continue
+                cell = tuple(int(c) for c in np.asarray(p.cell) + p.rotation_matrix @ FACE_DIRECTIONS[face])
+                if cell not in occupied:
+                    slots.append((p.path, face))
+        return slots
+
+    # ---- controller layout ------------------------------------------------------------
+    def used_controller_sets(self) -> list[int]:
+        """Distinct parameter-set indices the hinges use, sorted: the learner's k."""
+        return sorted({m.controller for m in self.modules() if m.type == HINGE})
+
+    def learn_dimension(self, genes_per_set: int = 5) -> int:
+        return genes_per_set * max(1, len(self.used_controller_sets()))
+
+    def hinge_set_slots(self) -> np.ndarray:
+        """For each hinge (DFS order) the position of its set among used_controller_sets()."""
+        used = self.used_controller_sets()
+        return np.array([used.index(p.module.controller) for p in self.hinges()], dtype=np.int32)
+
+    def neighbour_matrix(self, max_distance: int = 2) -> np.ndarray:
+        """[h, h] bool: other hinges within grid Manhattan distance ``max_distance``."""
+        cells = np.array([p.cell for p in self.hinges()], dtype=int).reshape(-1, 3)
+        dist = np.abs(cells[:, None, :] - cells[None, :, :]).sum(-1)
+        return (dist <= max_distance) & ~np.eye(len(cells), dtype=bool)
+
+    # ---- serialisation ----------------------------------------------------------------
+    def to_dict(self) -> dict:
+        d = {"n_controllers": self.n_controllers, "core": self.core.to_dict()}
+        if self.controller_genes is not None:
+            d["controller_genes"] = np.asarray(self.controller_genes, dtype=float).round(12).tolist()
+        return d
+
+    def to_json(self) -> str:
+        return json.dumps(self.to_dict(), sort_keys=True, separators=(",", ":"))
+
+    @staticmethod
+    def from_dict(d: dict) -> "Body":
+        genes = d.get("controller_genes")
+        body = Body(
+            core=Module.from_dict(d["core"]),
+            n_controllers=int(d.get("n_controllers", 1)),
+            controller_genes=None if genes is None else np.asarray(genes, dtype=float),
+        )
+        if body.core.type != CORE:
+            raise ValueError("a body's root must be a core module")
+        return body
+
+    @staticmethod
+    def from_json(text: str) -> "Body":
+        return Body.from_dict(json.loads(text))
+
+    def copy(self) -> "Body":
+        return copy.deepcopy(self)
+
+    def structure_key(self) -> str:
+        """Canonical string of the morphology alone (no controller indices or genes)."""
+
+        def strip(m: Module) -> dict:
+            return {"t": m.type, "r": m.rotation, "c": {f: strip(c) for f, c in sorted(m.children.items())}}
+
+        return json.dumps(strip(self.core), sort_keys=True, separators=(",", ":"))
+
+
+# ---- random generation -----------------------------------------------------------------
+
+
+def random_module(rng: np.random.Generator, n_controllers: int, brick_probability: float = 0.5) -> Module:
+    kind = BRICK if rng.random() < brick_probability else HINGE
+    return Module(
+        type=kind,
+        rotation=int(rng.integers(4)),
+        controller=int(rng.integers(n_controllers)) if kind == HINGE else -1,
+    )
+
+
+def add_random_module(body: Body, rng: np.random.Generator, brick_probability: float = 0.5) -> bool:
+    """Attach one random module at a uniformly chosen free slot (in place). False if none is free."""
+    slots = body.free_slots()
+    if not slots:
+        return False
+    path, face = slots[int(rng.integers(len(slots)))]
+    body.module_at(path).children[face] = random_module(rng, body.n_controllers, brick_probability)
+    return True
+
+
+def random_genes(rng: np.random.Generator, n_controllers: int, genes_per_set: int = 5) -> np.ndarray:
+    return rng.random((n_controllers, genes_per_set))
+
+
+def random_body(
+    rng: np.random.Generator,
+    n_modules: int,
+    n_controllers: int = 1,
+    brick_probability: float = 0.5,
+    genes_per_set: int = 5,
+) -> Body:
+    """A body of ``n_modules`` modules (core included), grown one free slot at a time."""
+    if n_modules < 1:
+        raise ValueError(f"n_modules {n_modules}: must be >= 1")
+    body = Body(Module(CORE), n_controllers, random_genes(rng, n_controllers, genes_per_set))
+    while body.n_modules < n_modules:
+        if not add_random_module(body, rng, brick_probability):
+            break
+    return body
+
+
+__all__ = [
+    "BRICK",
+    "CHILD_FACES",
+    "CORE",
+    "CORE_FACES",
+    "FACE_DIRECTIONS",
+    "FACE_ROTATION",
+    "HINGE",
+    "Body",
+    "Module",
+    "PlacedModule",
+    "add_random_module",
+    "random_body",
+    "random_genes",
+    "random_module",
+    "rx",
+]
+

@@ -1,0 +1,196 @@
+"""Every number of the study as a named, overridable configuration value.
+
+Defaults follow ../shared/SPEC.md (paper first, then the authors' code).  The
+dataclasses are frozen and hashable so that they can be passed as static
+arguments to jitted functions and stored verbatim in a run's database.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import dataclass, field
+from typing import Any
+
+CONFIG_VERSION = 1
+
+
+@dataclass(frozen=True)
+class ModuleGeometry:
+    """Revolve2 v1 module geometry (SPEC 1). Lengths are full edge lengths in m."""
+
+    core_size: float = 0.089
+    core_mass: float = 0.250
+    brick_size: float = 0.0603
+    brick_mass: float = 0.030
+    # Active hinge: a frame fixed to the parent, a moving link carrying two servo boxes.
+    hinge_frame_size: tuple[float, float, float] = (0.018, 0.053, 0.0165891)
+    hinge_frame_mass: float = 0.011
+    hinge_frame_offset: float = 0.009  # frame centre past the slot
+    hinge_joint_offset: float = 0.034525  # joint past the slot
+    servo1_size: tuple[float, float, float] = (0.0583, 0.0512, 0.020)
+    servo1_mass: float = 0.058
+    servo1_offset: float = 0.018  # past the joint, in the moving link's frame
+    servo2_size: tuple[float, float, float] = (0.002, 0.053, 0.053)
+    servo2_mass: float = 0.020
+    servo2_offset: float = 0.04815
+    hinge_next_slot_offset: float = 0.04915  # next slot past the joint
+    # Joint and actuation.
+    joint_range: float = 1.047197551
+    torque_limit: float = 0.948013269
+    max_speed: float = 6.338968228  # recorded; MuJoCo has no velocity limit to map it to
+    armature: float = 0.02
+    kp: float = 5.0
+    kv: float = 0.05
+    # Touch sensor box in front of every hinge.
+    touch_half_size: float = 0.035
+    touch_offset: float = 0.08  # along the moving link's x axis, from the joint
+
+    @property
+    def core_face_distance(self) -> float:
+        return self.core_size / 2
+
+    @property
+    def brick_face_distance(self) -> float:
+        return self.brick_size / 2
+
+
+@dataclass(frozen=True)
+class BodyConfig:
+    geometry: ModuleGeometry = field(default_factory=ModuleGeometry)
+    max_modules: int = 30  # SPEC 1: three times the largest initial body
+    initial_modules_min: int = 5
+    initial_modules_max: int = 10
+    brick_probability: float = 0.5
+    self_collision: bool = False  # see docs/design.md: off by default (cost in MJX)
+
+
+@dataclass(frozen=True)
+class TerrainConfig:
+    name: str = "flat"  # flat | hills
+    hill_height: float = 0.35
+    hill_period: float = 2.0
+    hill_base: float = 0.8
+    first_ridge: float = 1.1
+    hill_profile: str = "triangle"  # triangle | sine
+    length: float = 40.0  # along x (walking direction), centred on the spawn
+    width: float = 40.0  # along y
+    grid_step: float = 0.1  # heightfield resolution along x (m)
+
+    def __post_init__(self) -> None:
+        if self.name not in TERRAINS:
+            raise ValueError(f"terrain name {self.name!r}: allowed {', '.join(TERRAINS)}")
+        if self.hill_profile not in ("triangle", "sine"):
+            raise ValueError(f"hill_profile {self.hill_profile!r}: allowed triangle, sine")
+
+
+TERRAINS = ("flat", "hills")
+
+
+@dataclass(frozen=True)
+class PhysicsConfig:
+    name: str
+    timestep: float
+    integrator: str  # Euler | RK4 | implicitfast
+    solver: str = "Newton"
+    iterations: int = 100
+    ls_iterations: int = 50
+    tolerance: float = 1e-8
+    cone: str = "pyramidal"
+
+    def substeps(self, control_dt: float) -> int:
+        n = control_dt / self.timestep
+        if abs(n - round(n)) > 1e-6:
+            raise ValueError(f"timestep {self.timestep} does not divide the control period {control_dt}")
+        return int(round(n))
+
+
+PHYSICS_PRESETS: dict[str, PhysicsConfig] = {
+    # SPEC 6: the authors' settings.
+    "reference": PhysicsConfig("reference", timestep=0.001, integrator="RK4", iterations=100, ls_iterations=50),
+    # Ours: 5 ms implicit-fast Euler, few solver iterations; chosen by bench/bench_fidelity.py.
+    "fast": PhysicsConfig("fast", timestep=0.005, integrator="implicitfast", iterations=4, ls_iterations=8),
+}
+DEFAULT_PHYSICS = "fast"
+
+
+@dataclass(frozen=True)
+class ControlConfig:
+    n_controllers: int = 1  # C in {1, 4, 8}
+    genes_per_set: int = 5
+    frequency_scale: float = 4.0  # F
+    control_dt: float = 0.05  # 20 Hz
+    duration: float = 30.0
+    neighbour_distance: int = 2  # grid Manhattan distance
+
+    @property
+    def control_steps(self) -> int:
+        return int(round(self.duration / self.control_dt))
+
+
+@dataclass(frozen=True)
+class LearnConfig:
+    learner: str = "bo"  # bo | random | evosearch
+    budget: int = 30
+    kappa: float = 3.0
+    length_scale: float = 0.2
+    lamarckian: bool = False
+    n_random: int = 10_000
+    n_perturb: int = 10_000
+
+
+@dataclass(frozen=True)
+class EvolveConfig:
+    population: int = 50
+    offspring: int = 10
+    parent_tournament: int = 4
+    survivor_tournament: int = 4
+    p_add: float = 0.2
+    p_remove: float = 0.2
+    p_switch: float = 0.2
+    switch_redraw_probability: float = 0.8
+    generations: int | None = None  # None: the paper's 9995 for B = 1, else 495
+
+
+@dataclass(frozen=True)
+class FitnessConfig:
+    fall_z: float = -1.0  # core below this -> fitness 0
+    spawn_clearance: float = 0.1
+
+
+def physics_preset(name: str) -> PhysicsConfig:
+    if name not in PHYSICS_PRESETS:
+        raise ValueError(f"--physics {name!r}: allowed {', '.join(PHYSICS_PRESETS)}")
+    return PHYSICS_PRESETS[name]
+
+
+def to_dict(cfg: Any) -> Any:
+    return dataclasses.asdict(cfg)
+
+
+def to_json(cfg: Any) -> str:
+    return json.dumps(to_dict(cfg), sort_keys=True)
+
+
+def from_dict(cls: type, data: dict) -> Any:
+    """Rebuild a (nested) config dataclass from a dict, rejecting unknown keys."""
+    kwargs = {}
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    for key, value in data.items():
+        if key not in fields:
+            raise ValueError(f"unknown config key {key!r} for {cls.__name__}: allowed {', '.join(fields)}")
+        ftype = fields[key].type
+        sub = _DATACLASSES.get(ftype if isinstance(ftype, str) else getattr(ftype, "__name__", ""))
+        if sub is not None and isinstance(value, dict):
+            value = from_dict(sub, value)
+        elif isinstance(value, list):
+            value = tuple(value)
+        kwargs[key] = value
+    return cls(**kwargs)
+
+
+_DATACLASSES = {
+    c.__name__: c
+    for c in (ModuleGeometry, BodyConfig, TerrainConfig, PhysicsConfig, ControlConfig, LearnConfig, EvolveConfig, FitnessConfig)
+}
+
