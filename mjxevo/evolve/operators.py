@@ -321,7 +321,7 @@ class Offspring:
     body: Body
     parents: tuple[int, int]  # indices into the population list
     mutation: str  # one of MUTATIONS
-    bound_hit: bool  # max_modules bound bit in crossover or mutation
+    bound_hit: bool  # the max_modules bound was hit in crossover or mutation
 
 
 def make_offspring(
