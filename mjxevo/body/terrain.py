@@ -1,0 +1,65 @@
+"""Terrains of SPEC section 2: an infinite-looking flat plane, or straight hills.
+
+Hills are ridges across the walking direction (+x), one every ``hill_period`` metres,
+the first ``first_ridge`` metres ahead of the spawn (and mirrored behind it, so a robot
+walking backwards meets the same terrain).  They are a MuJoCo heightfield of two rows
+(the profile only varies along x); with the default 0.1 m grid the triangular ridges'
+corners land exactly on grid points, so the piecewise-linear heightfield *is* the
+profile, not an approximation of it.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from mjxevo.config import TerrainConfig
+
+
+def ridge_centres(cfg: TerrainConfig) -> np.ndarray:
+    half = cfg.length / 2
+    n = int(np.ceil((half - cfg.first_ridge) / cfg.hill_period)) + 1
+    ahead = cfg.first_ridge + cfg.hill_period * np.arange(n)
+    ahead = ahead[ahead < half]
+    return np.concatenate([-ahead[::-1], ahead])
+
+
+def height_at(cfg: TerrainConfig, x: np.ndarray) -> np.ndarray:
+    """Terrain height (m) at positions x along the walking direction."""
+    x = np.asarray(x, dtype=float)
+    if cfg.name == "flat" or cfg.hill_height == 0:
+        return np.zeros_like(x)
+    d = np.min(np.abs(x[..., None] - ridge_centres(cfg)), axis=-1)
+    u = np.clip(1.0 - d / (cfg.hill_base / 2), 0.0, 1.0)
+    if cfg.hill_profile == "sine":
+        u = 0.5 - 0.5 * np.cos(np.pi * u)
+    return cfg.hill_height * u
+
+
+def heightfield_columns(cfg: TerrainConfig) -> np.ndarray:
+    n = int(round(cfg.length / cfg.grid_step)) + 1
+    return np.linspace(-cfg.length / 2, cfg.length / 2, n)
+
+
+def max_height_between(cfg: TerrainConfig, x0: float, x1: float) -> float:
+    xs = np.concatenate([[x0, x1], heightfield_columns(cfg)])
+    xs = xs[(xs >= x0) & (xs <= x1)]
+    return float(height_at(cfg, xs).max())
+
+
+def terrain_xml(cfg: TerrainConfig) -> tuple[str, str]:
+    """(asset xml, worldbody xml) of the terrain. Terrain geoms collide with robots only."""
+    contact = 'contype="0" conaffinity="1"'
+    if cfg.name == "flat" or cfg.hill_height == 0:
+        return "", (
+            f'<geom name="terrain" type="plane" size="{cfg.length / 2} {cfg.width / 2} 0.1" '
+            f'{contact} rgba="0.6 0.7 0.6 1"/>'
+        )
+    xs = heightfield_columns(cfg)
+    row = height_at(cfg, xs) / cfg.hill_height
+    data = " ".join(f"{v:.9g}" for v in np.concatenate([row, row]))
+    asset = (
+        f'<hfield name="hills" nrow="2" ncol="{len(xs)}" '
+        f'size="{cfg.length / 2} {cfg.width / 2} {cfg.hill_height} 0.1" elevation="{data}"/>'
+    )
+    world = f'<geom name="terrain" type="hfield" hfield="hills" {contact} rgba="0.6 0.7 0.6 1"/>'
+    return asset, world

@@ -1,0 +1,148 @@
+"""MuJoCo C backend: each body compiled to its own MjModel and simulated natively.
+
+On machines without an accelerator MJX is 10-50x slower per step than MuJoCo C for
+robots this small (MJX-NOTES), so the CPU path does not pad or batch: every body gets
+the MjModel of its own MJCF and evaluations are spread over worker processes.  The
+controller is the same `mjxevo.control.control_step` the MJX path traces, run with NumPy.
+
+This module deliberately imports no JAX: worker processes start fast and stay small.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import multiprocessing as mp
+import os
+from dataclasses import dataclass
+
+import mujoco
+import numpy as np
+
+from mjxevo.config import ControlConfig, FitnessConfig
+from mjxevo.control import control_step, decode_genes
+
+
+@dataclass(frozen=True)
+class CpuJob:
+    xml: str
+    genes: np.ndarray  # [h, 5] per-hinge genes
+    neighbours: np.ndarray  # [h, h] bool
+
+
+@dataclass(frozen=True)
+class RolloutResult:
+    fitness: float
+    nonfinite: bool
+    fell: bool
+    trajectory: np.ndarray | None = None  # [control_steps + 1, 3] core positions
+
+
+_MODEL_CACHE: dict[str, mujoco.MjModel] = {}
+
+
+def compiled_model(xml: str) -> mujoco.MjModel:
+    key = hashlib.sha1(xml.encode()).hexdigest()
+    model = _MODEL_CACHE.get(key)
+    if model is None:
+        if len(_MODEL_CACHE) > 256:  # bounded: a long run must not grow memory
+            _MODEL_CACHE.clear()
+        model = _MODEL_CACHE[key] = mujoco.MjModel.from_xml_string(xml)
+    return model
+
+
+def score(start_x: float, end: np.ndarray, nonfinite: bool, fitness_cfg: FitnessConfig) -> tuple[float, bool]:
+    """SPEC 6: x displacement of the core; 0 when it fell below fall_z or blew up."""
+    fell = bool(np.isfinite(end).all() and end[2] < fitness_cfg.fall_z)
+    if nonfinite or fell:
+        return 0.0, fell
+    return float(end[0] - start_x), fell
+
+
+def rollout(
+    job: CpuJob,
+    control: ControlConfig,
+    fitness_cfg: FitnessConfig,
+    joint_range: float,
+    record: bool = False,
+    model: mujoco.MjModel | None = None,
+) -> RolloutResult:
+    m = model if model is not None else compiled_model(job.xml)
+    d = mujoco.MjData(m)
+    n_hinges = len(job.genes)
+    substeps = int(round(control.control_dt / m.opt.timestep))
+    params = decode_genes(np.asarray(job.genes, dtype=float))
+    neighbours = np.asarray(job.neighbours, dtype=bool).reshape(n_hinges, n_hinges)
+    phase = np.zeros(n_hinges)
+    start_x = float(d.qpos[0])
+    traj = [d.qpos[:3].copy()] if record else None
+    nonfinite = False
+    for _ in range(control.control_steps):
+        touch = d.sensordata[:n_hinges]
+        target, phase = control_step(phase, touch, params, neighbours, control, joint_range, np)
+        d.ctrl[0::2] = target
+        mujoco.mj_step(m, d, substeps)
+        # MuJoCo C silently resets the state when accelerations blow up: treat as non-finite.
+        if d.warning[mujoco.mjtWarning.mjWARN_BADQACC].number or not np.isfinite(d.qpos).all():
+            nonfinite = True
+            break
+        if record:
+            traj.append(d.qpos[:3].copy())
+    fitness, fell = score(start_x, d.qpos[:3].copy(), nonfinite, fitness_cfg)
+    return RolloutResult(fitness, nonfinite, fell, np.array(traj) if record else None)
+
+
+# ---- parallel evaluation -------------------------------------------------------------------
+
+_WORKER_SETTINGS: tuple | None = None
+
+
+def _init_worker(settings: tuple) -> None:
+    global _WORKER_SETTINGS
+    _WORKER_SETTINGS = settings
+
+
+def _run_job(job: CpuJob) -> tuple[float, bool]:
+    control, fitness_cfg, joint_range = _WORKER_SETTINGS
+    r = rollout(job, control, fitness_cfg, joint_range)
+    return r.fitness, r.nonfinite
+
+
+class CpuPool:
+    """Evaluates CpuJobs over worker processes (``spawn``: safe next to a JAX parent)."""
+
+    def __init__(self, control: ControlConfig, fitness_cfg: FitnessConfig, joint_range: float, workers: int | None = None):
+        self.settings = (control, fitness_cfg, joint_range)
+        self.workers = workers or max(1, len(os.sched_getaffinity(0)))
+        self._pool = None
+
+    def _ensure(self):
+        if self._pool is None and self.workers > 1:
+            ctx = mp.get_context("spawn")
+            self._pool = ctx.Pool(self.workers, initializer=_init_worker, initargs=(self.settings,))
+        return self._pool
+
+    def map(self, jobs: list[CpuJob]) -> tuple[np.ndarray, np.ndarray]:
+        if not jobs:
+            return np.zeros(0), np.zeros(0, dtype=bool)
+        pool = self._ensure()
+        if pool is None:
+            _init_worker(self.settings)
+            out = [_run_job(j) for j in jobs]
+        else:
+            chunk = max(1, len(jobs) // (4 * self.workers))
+            out = pool.map(_run_job, jobs, chunksize=chunk)
+        fitness = np.array([o[0] for o in out], dtype=float)
+        nonfinite = np.array([o[1] for o in out], dtype=bool)
+        return fitness, nonfinite
+
+    def close(self) -> None:
+        if self._pool is not None:
+            self._pool.terminate()
+            self._pool.join()
+            self._pool = None
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()

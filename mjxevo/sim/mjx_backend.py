@@ -1,0 +1,210 @@
+"""MJX backend: many different bodies, one compiled, vmapped 30-s rollout.
+
+Every body of a batch is written into the same `Template` (mjxevo.sim.template), compiled
+by MuJoCo on the host (so masses, inertias and all derived constants are exact), moved to
+MJX and stacked with NumPy along a batch axis.  The rollout is jitted once per
+(template, batch size); it takes the stacked model as an *argument*, so a new generation
+of bodies is new data, not a new compilation.  `compile_count()` counts traces.
+"""
+
+from __future__ import annotations
+
+import functools
+from dataclasses import dataclass
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+from mujoco import mjx
+
+from mjxevo.body.genotype import Body
+from mjxevo.body.layout import layout
+from mjxevo.body.mjcf import build_xml, spawn_height
+from mjxevo.config import BodyConfig, ControlConfig, FitnessConfig, PhysicsConfig, TerrainConfig
+from mjxevo.control import control_step, decode_genes
+from mjxevo.sim import template as tmpl
+
+PARKED_MARGIN = -1e3  # a geom with this margin can never be in contact (MJX-NOTES)
+
+_COMPILES = {"count": 0}
+
+
+def compile_count() -> int:
+    """How many times a rollout has been traced (= compiled) in this process."""
+    return _COMPILES["count"]
+
+
+@dataclass(frozen=True)
+class Batch:
+    """A stacked batch of bodies in one template, ready for `rollout`."""
+
+    model: mjx.Model  # every dynamic leaf has a leading batch axis
+    set_slot: jax.Array  # [B, H] parameter-set slot of each template hinge
+    hinge_active: jax.Array  # [B, H] bool
+    neighbours: jax.Array  # [B, H, H] bool
+    n_bodies: int  # real bodies; the rest of the batch repeats body 0
+
+
+def _unify_static(m: mujoco.MjModel) -> None:
+    """Clear flags MuJoCo derives from values, which MJX would treat as structure."""
+    m.body_sameframe[:] = 0
+    m.geom_sameframe[:] = 0
+    m.site_sameframe[:] = 0
+    m.body_simple[:] = 0
+    m.dof_simplenum[:] = 0
+
+
+class MjxSimulator:
+    def __init__(
+        self,
+        body_cfg: BodyConfig,
+        terrain: TerrainConfig,
+        physics: PhysicsConfig,
+        control: ControlConfig,
+        fitness: FitnessConfig,
+        batch_size: int,
+        max_sets: int = 8,
+        geom_headroom: int = 1,
+    ):
+        self.body_cfg, self.terrain, self.physics = body_cfg, terrain, physics
+        self.control, self.fitness = control, fitness
+        self.batch_size = batch_size
+        self.max_sets = max_sets
+        self.geom_headroom = geom_headroom
+        self.template: tmpl.Template | None = None
+        self.template_growths = 0
+        self._data0 = None
+
+    # ---- host side: templates and stacking --------------------------------------------
+    def fit(self, bodies: list[Body]) -> bool:
+        """Make the template host every body; True when it had to grow (a new compile)."""
+        lays = [layout(b, self.body_cfg.geometry) for b in bodies]
+        missing = [l for l in lays if self.template is None or tmpl.embed(self.template, l) is None]
+        if not missing:
+            return False
+        self.template = tmpl.union(self.template, missing, 0)
+        if self.geom_headroom:
+            self.template = tmpl.Template(self.template.parents, tuple(g + self.geom_headroom for g in self.template.geom_slots))
+        self.template_growths += 1
+        self._data0 = None
+        return True
+
+    def body_model(self, body: Body) -> tuple[mujoco.MjModel, np.ndarray, np.ndarray, np.ndarray]:
+        """The body written into the template: (MjModel, set_slot[H], active[H], neighbours[H,H])."""
+        lay = layout(body, self.body_cfg.geometry)
+        mapping = tmpl.embed(self.template, lay)
+        if mapping is None:
+            raise ValueError("body does not fit the current template; call fit() first")
+        nodes = tmpl.template_nodes(self.template, lay, mapping)
+        xml = build_xml(nodes, spawn_height(lay, self.terrain, self.fitness.spawn_clearance), self.body_cfg, self.terrain, self.physics)
+        m = mujoco.MjModel.from_xml_string(xml)
+        _unify_static(m)
+        n_h = self.template.n_hinges
+        slots = tmpl.hinge_slots(self.template, mapping)
+        set_slot = np.zeros(n_h, np.int32)
+        active = np.zeros(n_h, bool)
+        set_slot[slots] = body.hinge_set_slots()
+        active[slots] = True
+        neighbours = np.zeros((n_h, n_h), bool)
+        own = body.neighbour_matrix(self.control.neighbour_distance)
+        neighbours[np.ix_(slots, slots)] = own
+        return m, set_slot, active, neighbours
+
+    def parked_geoms(self, body: Body) -> np.ndarray:
+        m, *_ = self.body_model(body)
+        return m.geom_rgba[:, 3] == 0
+
+    def stack(self, bodies: list[Body]) -> Batch:
+        if not bodies or len(bodies) > self.batch_size:
+            raise ValueError(f"batch of {len(bodies)} bodies: allowed 1..{self.batch_size}")
+        self.fit(bodies)
+        built = [self.body_model(b) for b in bodies]
+        models = []
+        for m, *_ in built:
+            mx = mjx.put_model(m)
+            margin = np.where(m.geom_rgba[:, 3] == 0, PARKED_MARGIN, m.geom_margin)  # parked geoms are transparent
+            models.append(mx.replace(geom_margin=jnp.asarray(margin, dtype=mx.geom_margin.dtype)))
+        # The heightfield sub-grid bound is static in MJX: every member takes the batch maximum.
+        rb = np.max([np.asarray(mx._impl.geom_rbound_hfield) for mx in models], axis=0)
+        models = [mx.replace(_impl=mx._impl.replace(geom_rbound_hfield=rb)) for mx in models]
+        pad = [0] * (self.batch_size - len(models))
+        order = list(range(len(models))) + pad
+        structure = jax.tree.structure(models[0])
+        for i, mx in enumerate(models[1:], 1):
+            if jax.tree.structure(mx) != structure:
+                raise RuntimeError(f"body {i} has a different MJX structure than body 0 in the same template")
+        leaves = [jax.tree.leaves(mx) for mx in models]
+        stacked = [jnp.asarray(np.stack([np.asarray(leaves[i][k]) for i in order])) for k in range(len(leaves[0]))]
+        model = jax.tree.unflatten(structure, stacked)
+        if self._data0 is None:
+            self._data0 = mjx.make_data(models[0])
+        return Batch(
+            model=model,
+            set_slot=jnp.asarray(np.stack([built[i][1] for i in order])),
+            hinge_active=jnp.asarray(np.stack([built[i][2] for i in order])),
+            neighbours=jnp.asarray(np.stack([built[i][3] for i in order])),
+            n_bodies=len(bodies),
+        )
+
+    # ---- device side ------------------------------------------------------------------
+    def rollout(self, batch: Batch, learned: jax.Array, record: bool = False):
+        """learned [batch_size, 5 * max_sets] -> (fitness [B], nonfinite [B][, trajectory])."""
+        return _rollout_batch(
+            batch.model, self._data0, batch.set_slot, batch.hinge_active, batch.neighbours, jnp.asarray(learned),
+            control=self.control, fitness=self.fitness, joint_range=self.body_cfg.geometry.joint_range,
+            genes_per_set=self.control.genes_per_set, substeps=self.physics.substeps(self.control.control_dt), record=record,
+        )
+
+    def evaluate(self, bodies: list[Body], learned: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Convenience: any number of (body, learned vector) pairs, in batches of batch_size."""
+        fit, bad = [], []
+        for s in range(0, len(bodies), self.batch_size):
+            chunk = bodies[s : s + self.batch_size]
+            batch = self.stack(chunk)
+            x = np.zeros((self.batch_size, learned.shape[1]), np.float32)
+            x[: len(chunk)] = learned[s : s + len(chunk)]
+            f, nf = self.rollout(batch, x)
+            fit.append(np.asarray(f)[: len(chunk)])
+            bad.append(np.asarray(nf)[: len(chunk)])
+        return np.concatenate(fit), np.concatenate(bad)
+
+
+def rollout_one(model, data0, set_slot, hinge_active, neighbours, learned, *, control, fitness, joint_range, genes_per_set, substeps, record):
+    """One body, one controller: the 30-s closed-loop rollout. Pure and traceable."""
+    sets = learned.reshape(-1, genes_per_set)
+    genes = sets[set_slot] * hinge_active[:, None]
+    params = decode_genes(genes, jnp)
+    n_h = set_slot.shape[0]
+    data = data0.replace(qpos=model.qpos0)
+    mask = hinge_active.astype(data.qpos.dtype)
+
+    def physics_step(_, d):
+        return mjx.step(model, d)
+
+    def control_tick(carry, _):
+        d, phase = carry
+        touch = d.sensordata[:n_h]
+        target, phase = control_step(phase, touch, params, neighbours, control, joint_range, jnp)
+        d = d.replace(ctrl=d.ctrl.at[0::2].set(target * mask))
+        d = jax.lax.fori_loop(0, substeps, physics_step, d)
+        return (d, phase), (d.qpos[:3] if record else None)
+
+    (data, _), traj = jax.lax.scan(control_tick, (data, jnp.zeros(n_h, data.qpos.dtype)), None, length=control.control_steps)
+    end = data.qpos[:3]
+    nonfinite = ~jnp.all(jnp.isfinite(data.qpos))
+    fell = end[2] < fitness.fall_z
+    score = jnp.where(nonfinite | fell, 0.0, end[0] - model.qpos0[0])
+    score = jnp.where(jnp.isfinite(score), score, 0.0)
+    return (score, nonfinite, traj) if record else (score, nonfinite)
+
+
+
+@functools.partial(jax.jit, static_argnames=("control", "fitness", "joint_range", "genes_per_set", "substeps", "record"))
+def _rollout_batch(model, data0, set_slot, hinge_active, neighbours, learned, *, control, fitness, joint_range, genes_per_set, substeps, record):
+    _COMPILES["count"] += 1  # runs at trace time only
+    fn = functools.partial(
+        rollout_one, control=control, fitness=fitness, joint_range=joint_range, genes_per_set=genes_per_set,
+        substeps=substeps, record=record,
+    )
+    return jax.vmap(fn, in_axes=(0, None, 0, 0, 0, 0))(model, data0, set_slot, hinge_active, neighbours, learned)

@@ -1,0 +1,198 @@
+"""Templates: one kinematic tree that hosts many different bodies, so MJX compiles once.
+
+MJX treats the tree (`body_parentid`, joints, `geom_bodyid`, ...) as static, while
+positions, orientations, sizes and masses are ordinary batched arrays.  A body's
+static structure is only the *unordered* tree of its rigid clusters (core + bricks,
+or a hinge's moving link + bricks) with a number of geoms per cluster: attachment
+faces, rotations and child order all live in `body_pos` / `body_quat` / `geom_*`.
+
+A `Template` is such a tree with a geom budget per node.  A body fits when its cluster
+tree embeds into the template (root onto root, children injectively onto children,
+geom counts within budget); unused template nodes and geom slots are *parked*: tiny,
+massless-ish, with contacts switched off and zero actuator gains.  Templates grow
+with the population: when a body does not fit, the template becomes the union of the
+old one and the bodies that did not fit, plus headroom (see docs/design.md).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from mjxevo.body.layout import BodyLayout
+from mjxevo.body.mjcf import NodeSpec, nodes_from_layout, parked_geom
+
+
+@dataclass(frozen=True)
+class Template:
+    parents: tuple[int, ...]  # preorder: parents[i] < i, parents[0] = -1
+    geom_slots: tuple[int, ...]
+
+    @property
+    def n_nodes(self) -> int:
+        return len(self.parents)
+
+    @property
+    def n_hinges(self) -> int:
+        return self.n_nodes - 1
+
+    @property
+    def n_geoms(self) -> int:
+        return sum(self.geom_slots)
+
+    def children(self, i: int) -> list[int]:
+        return [j for j, p in enumerate(self.parents) if p == i]
+
+    def key(self) -> tuple:
+        return (self.parents, self.geom_slots)
+
+
+# ---- a mutable tree used while building and matching templates ----------------------------
+
+
+@dataclass(eq=False)
+class _Node:
+    geoms: int
+    children: list["_Node"]
+    index: int = -1  # template node or body cluster index it stands for
+
+    def size(self) -> int:
+        return 1 + sum(c.size() for c in self.children)
+
+
+def _from_parents(parents, geoms) -> _Node:
+    nodes = [_Node(g, [], i) for i, g in enumerate(geoms)]
+    for i, p in enumerate(parents):
+        if p >= 0:
+            nodes[p].children.append(nodes[i])
+    return nodes[0]
+
+
+def _from_template(t: Template) -> _Node:
+    return _from_parents(t.parents, t.geom_slots)
+
+
+def _from_layout(lay: BodyLayout) -> _Node:
+    return _from_parents([c.parent for c in lay.clusters], [len(c.geoms) for c in lay.clusters])
+
+
+def _to_template(root: _Node) -> Template:
+    parents, slots = [], []
+
+    def visit(n: _Node, parent: int):
+        me = len(parents)
+        parents.append(parent)
+        slots.append(n.geoms)
+        # Larger subtrees first: a canonical order, so equal trees give equal templates.
+        for c in sorted(n.children, key=lambda c: (-c.size(), -c.geoms)):
+            visit(c, me)
+
+    visit(root, -1)
+    return Template(tuple(parents), tuple(slots))
+
+
+class _Matcher:
+    """Does template subtree t host body subtree b?  Memoised bipartite matching."""
+
+    def __init__(self) -> None:
+        self.memo: dict[tuple[int, int], dict | None] = {}
+
+    def match(self, t: _Node, b: _Node) -> dict | None:
+        """{template child: body child} embedding b's children into t's, or None."""
+        key = (id(t), id(b))
+        if key not in self.memo:
+            self.memo[key] = self._match(t, b)
+        return self.memo[key]
+
+    def _match(self, t: _Node, b: _Node) -> dict | None:
+        if b.geoms > t.geoms or len(b.children) > len(t.children) or b.size() > t.size():
+            return None
+        ok = [[self.match(tc, bc) is not None for tc in t.children] for bc in b.children]
+        owner: dict[int, int] = {}  # template child position -> body child position
+
+        def augment(k: int, seen: set) -> bool:
+            for j, can in enumerate(ok[k]):
+                if can and j not in seen:
+                    seen.add(j)
+                    if j not in owner or augment(owner[j], seen):
+                        owner[j] = k
+                        return True
+            return False
+
+        if not all(augment(k, set()) for k in range(len(b.children))):
+            return None
+        return {t.children[j]: b.children[k] for j, k in owner.items()}
+
+
+def _merge(into: _Node, other: _Node, matcher: _Matcher) -> None:
+    """Grow ``into`` in place until it hosts ``other`` (greedy union of unordered trees)."""
+    into.geoms = max(into.geoms, other.geoms)
+    free = list(into.children)
+    for child in sorted(other.children, key=lambda c: -c.size()):
+        hosts = [t for t in free if matcher.match(t, child) is not None]
+        if hosts:
+            free.remove(min(hosts, key=lambda t: t.size()))
+        elif free:
+            # Grow the most similar free subtree rather than adding a new branch.
+            best = max(free, key=lambda t: (min(t.size(), child.size()), -abs(t.geoms - child.geoms)))
+            free.remove(best)
+            _merge(best, child, _Matcher())  # shapes change: a fresh memo
+        else:
+            into.children.append(_copy(child))
+
+
+def _copy(n: _Node) -> _Node:
+    return _Node(n.geoms, [_copy(c) for c in n.children])
+
+
+def union(template: Template | None, layouts: list[BodyLayout], geom_headroom: int = 0) -> Template:
+    """The smallest-we-can-greedily-find template hosting ``template`` and every layout."""
+    root = _from_template(template) if template is not None else _Node(0, [])
+    for lay in sorted(layouts, key=lambda l: -len(l.clusters)):
+        _merge(root, _from_layout(lay), _Matcher())
+    if geom_headroom:
+        stack = [root]
+        while stack:
+            n = stack.pop()
+            n.geoms += geom_headroom
+            stack.extend(n.children)
+    return _to_template(root)
+
+
+def embed(template: Template, lay: BodyLayout) -> list[int] | None:
+    """Map each cluster of the body to a template node, or None when it does not fit."""
+    t_root, b_root = _from_template(template), _from_layout(lay)
+    matcher = _Matcher()
+    if matcher.match(t_root, b_root) is None:
+        return None
+    mapping = [-1] * len(lay.clusters)
+
+    def assign(t: _Node, b: _Node):
+        mapping[b.index] = t.index
+        for tc, bc in matcher.match(t, b).items():
+            assign(tc, bc)
+
+    assign(t_root, b_root)
+    return mapping
+
+
+def template_nodes(template: Template, lay: BodyLayout, mapping: list[int]) -> list[NodeSpec]:
+    """NodeSpecs of the template with the body's clusters in place and the rest parked."""
+    own = nodes_from_layout(lay)
+    hosted = {t: own[c] for c, t in enumerate(mapping)}
+    out = []
+    for t, parent in enumerate(template.parents):
+        slots = template.geom_slots[t]
+        if t in hosted:
+            n = hosted[t]
+            geoms = list(n.geoms) + [parked_geom() for _ in range(slots - len(n.geoms))]
+            out.append(NodeSpec(parent, n.pos, n.quat, geoms, True, n.touch_pos))
+        else:
+            out.append(NodeSpec(parent, np.zeros(3), np.array([1.0, 0, 0, 0]), [parked_geom() for _ in range(slots)], False))
+    return out
+
+
+def hinge_slots(template: Template, mapping: list[int]) -> np.ndarray:
+    """[n_body_hinges]: template hinge slot (node - 1) of each body hinge (DFS order)."""
+    return np.array([mapping[c] - 1 for c in range(1, len(mapping))], dtype=np.int32)
