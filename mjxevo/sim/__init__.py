@@ -60,7 +60,7 @@ class MujocoBackend:
     def compiles(self) -> int:
         return 0
 
-    def prepare(self, bodies: list[Body]):
+    def prepare(self, bodies: list[Body], context: list[Body] = ()):
         s = self.s
         return [(b, body_to_mjcf(b, s.body, s.terrain, s.physics, s.fitness.spawn_clearance), b.neighbour_matrix(s.control.neighbour_distance)) for b in bodies]
 
@@ -74,15 +74,20 @@ class MujocoBackend:
 
 
 class MjxBackend:
+    """MJX for every body that fits the template; once the template budget is spent, the
+    rare body that does not fit is simulated by MuJoCo C on the host (counted)."""
+
     name = "mjx"
 
-    def __init__(self, settings: SimSettings, batch_size: int, max_sets: int = 8):
+    def __init__(self, settings: SimSettings, batch_size: int, max_templates: int = 8, workers: int | None = None):
         from mjxevo.sim.mjx_backend import MjxSimulator
 
         s = settings
         self.s = settings
         self.batch_size = batch_size
-        self.sim = MjxSimulator(s.body, s.terrain, s.physics, s.control, s.fitness, batch_size, max_sets)
+        self.sim = MjxSimulator(s.body, s.terrain, s.physics, s.control, s.fitness, batch_size, max_templates=max_templates)
+        self.fallback = MujocoBackend(settings, batch_size, workers)
+        self.fallback_bodies = 0
 
     @property
     def compiles(self) -> int:
@@ -90,22 +95,36 @@ class MjxBackend:
 
         return compile_count()
 
-    def prepare(self, bodies: list[Body]):
-        return self.sim.stack(bodies)
+    def prepare(self, bodies: list[Body], context: list[Body] = ()):
+        missing = set(self.sim.fit(bodies, list(context)))
+        self.fallback_bodies += len(missing)
+        on_mjx = [i for i in range(len(bodies)) if i not in missing]
+        batch = self.sim.stack([bodies[i] for i in on_mjx]) if on_mjx else None
+        on_cpu = sorted(missing)
+        cpu = self.fallback.prepare([bodies[i] for i in on_cpu]) if on_cpu else None
+        return (batch, on_mjx, cpu, on_cpu)
 
     def evaluate(self, handle, learned: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        n = handle.n_bodies
-        x = np.zeros((self.batch_size, learned.shape[1]), np.float32)
-        x[:n] = learned[:n]
-        f, bad = self.sim.rollout(handle, x)
-        return np.asarray(f, dtype=float)[:n], np.asarray(bad)[:n]
+        batch, on_mjx, cpu, on_cpu = handle
+        fitness = np.zeros(len(on_mjx) + len(on_cpu))
+        bad = np.zeros(len(fitness), bool)
+        if batch is not None:
+            x = np.zeros((self.batch_size, learned.shape[1]), np.float32)
+            x[: len(on_mjx)] = learned[on_mjx]
+            f, nf = self.sim.rollout(batch, x)
+            fitness[on_mjx] = np.asarray(f, dtype=float)[: len(on_mjx)]
+            bad[on_mjx] = np.asarray(nf)[: len(on_mjx)]
+        if cpu is not None:
+            f, nf = self.fallback.evaluate(cpu, learned[on_cpu])
+            fitness[on_cpu], bad[on_cpu] = f, nf
+        return fitness, bad
 
     def close(self) -> None:
-        pass
+        self.fallback.close()
 
 
 def make_backend(name: str, settings: SimSettings, batch_size: int, workers: int | None = None):
     resolved = resolve_backend(name)
     if resolved == "mjx":
-        return MjxBackend(settings, batch_size)
+        return MjxBackend(settings, batch_size, workers=workers)
     return MujocoBackend(settings, batch_size, workers)

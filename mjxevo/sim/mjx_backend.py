@@ -18,7 +18,7 @@ import mujoco
 import numpy as np
 from mujoco import mjx
 
-from mjxevo.body.genotype import Body
+from mjxevo.body.genotype import Body, add_random_module
 from mjxevo.body.layout import layout
 from mjxevo.body.mjcf import build_xml, spawn_height
 from mjxevo.config import BodyConfig, ControlConfig, FitnessConfig, PhysicsConfig, TerrainConfig
@@ -66,29 +66,54 @@ class MjxSimulator:
         batch_size: int,
         max_sets: int = 8,
         geom_headroom: int = 1,
+        geom_headroom_factor: float = 1.25,
+        lookahead_adds: int = 2,
+        max_templates: int = 8,
     ):
         self.body_cfg, self.terrain, self.physics = body_cfg, terrain, physics
         self.control, self.fitness = control, fitness
         self.batch_size = batch_size
         self.max_sets = max_sets
         self.geom_headroom = geom_headroom
+        self.geom_headroom_factor = geom_headroom_factor
+        self.lookahead_adds = lookahead_adds
+        self.max_templates = max_templates
+        self._tight: tmpl.Template | None = None
         self.template: tmpl.Template | None = None
         self.template_growths = 0
         self._data0 = None
 
     # ---- host side: templates and stacking --------------------------------------------
-    def fit(self, bodies: list[Body]) -> bool:
-        """Make the template host every body; True when it had to grow (a new compile)."""
-        lays = [layout(b, self.body_cfg.geometry) for b in bodies]
-        missing = [l for l in lays if self.template is None or tmpl.embed(self.template, l) is None]
-        if not missing:
-            return False
-        self.template = tmpl.union(self.template, missing, 0)
-        if self.geom_headroom:
-            self.template = tmpl.Template(self.template.parents, tuple(g + self.geom_headroom for g in self.template.geom_slots))
+    def fits(self, body: Body) -> bool:
+        return self.template is not None and tmpl.embed(self.template, layout(body, self.body_cfg.geometry)) is not None
+
+    def fit(self, bodies: list[Body], context: list[Body] = ()) -> list[int]:
+        """Grow the template (within the compile budget) to host ``bodies``.
+
+        ``context`` (the current populations) is folded into a growth together with a
+        look-ahead of each context body after ``lookahead_adds`` random add-mutations,
+        so that one growth covers the next generations too.  Returns the indices of the
+        bodies that still do not fit (only once ``max_templates`` is spent).
+        """
+        missing = [i for i, b in enumerate(bodies) if not self.fits(b)]
+        if not missing or self.template_growths >= self.max_templates:
+            return missing
+        geometry = self.body_cfg.geometry
+        rng = np.random.default_rng(self.template_growths)  # deterministic look-ahead
+        lays = [layout(bodies[i], geometry) for i in missing] + [layout(b, geometry) for b in context]
+        for b in context:
+            grown = b.copy()
+            for _ in range(self.lookahead_adds):
+                if grown.n_modules < self.body_cfg.max_modules:
+                    add_random_module(grown, rng, self.body_cfg.brick_probability)
+            lays.append(layout(grown, geometry))
+        self._tight = tmpl.union(self._tight, lays)
+        # Geom headroom from the tight union (not compounded over growths).
+        slots = tuple(int(np.ceil(g * self.geom_headroom_factor)) + self.geom_headroom for g in self._tight.geom_slots)
+        self.template = tmpl.Template(self._tight.parents, slots)
         self.template_growths += 1
         self._data0 = None
-        return True
+        return [i for i, b in enumerate(bodies) if not self.fits(b)]
 
     def body_model(self, body: Body) -> tuple[mujoco.MjModel, np.ndarray, np.ndarray, np.ndarray]:
         """The body written into the template: (MjModel, set_slot[H], active[H], neighbours[H,H])."""
@@ -115,10 +140,11 @@ class MjxSimulator:
         m, *_ = self.body_model(body)
         return m.geom_rgba[:, 3] == 0
 
-    def stack(self, bodies: list[Body]) -> Batch:
+    def stack(self, bodies: list[Body], context: list[Body] = ()) -> Batch:
         if not bodies or len(bodies) > self.batch_size:
             raise ValueError(f"batch of {len(bodies)} bodies: allowed 1..{self.batch_size}")
-        self.fit(bodies)
+        if self.fit(bodies, context):
+            raise ValueError("some bodies do not fit the template and the template budget is spent")
         built = [self.body_model(b) for b in bodies]
         models = []
         for m, *_ in built:

@@ -1,0 +1,121 @@
+"""Lifetime learning of many bodies at once on a simulator backend.
+
+Glue between `mjxevo.learn` (pure batched BO state) and `mjxevo.sim` (backends): the
+bodies of a generation (of every run batched in this process) are cut into chunks of
+the backend's fixed batch size, padded so shapes never change (no recompiles), and every
+BO step evaluates one candidate per body in a single batched rollout.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from mjxevo.body.genotype import Body
+from mjxevo.config import LearnConfig
+from mjxevo.learn import bo
+from mjxevo.learn.acquisition import MaximiserConfig
+
+LEARNERS = ("bo", "evosearch")
+MAX_SETS = 8
+GENES_PER_SET = 5
+D_MAX = MAX_SETS * GENES_PER_SET
+
+
+@dataclass(frozen=True)
+class BodyOutcome:
+    fitness: float
+    params: np.ndarray  # best learned vector, [learn_dim]
+    samples_x: np.ndarray  # [n, learn_dim]
+    samples_y: np.ndarray  # [n]
+    nonfinite: int
+
+
+def body_key(seed: int, generation: int, index: int) -> np.ndarray:
+    """A body's learning key depends only on its run, generation and place in it."""
+    k = jax.random.PRNGKey(seed)
+    return np.asarray(jax.random.fold_in(jax.random.fold_in(k, generation), index))
+
+
+def bo_config(cfg: LearnConfig) -> bo.BOConfig:
+    return bo.BOConfig(
+        budget=cfg.budget,
+        kappa=cfg.kappa,
+        length_scale=cfg.length_scale,
+        maximiser=MaximiserConfig(n_random=cfg.n_random, n_perturb=cfg.n_perturb),
+    )
+
+
+def learn_bodies(backend, bodies: list[Body], keys: np.ndarray, cfg: LearnConfig, context: list[Body] = ()) -> list[BodyOutcome]:
+    """Learn a controller for every body; chunks of ``backend.batch_size`` bodies."""
+    out: list[BodyOutcome] = []
+    n = backend.batch_size
+    for start in range(0, len(bodies), n):
+        out.extend(_learn_chunk(backend, bodies[start : start + n], keys[start : start + n], cfg, context))
+    return out
+
+
+def _learn_chunk(backend, bodies, keys, cfg: LearnConfig, context) -> list[BodyOutcome]:
+    n_real, size = len(bodies), backend.batch_size
+    handle = backend.prepare(bodies, context)
+    dims = np.array([b.learn_dimension(GENES_PER_SET) for b in bodies] + [0] * (size - n_real))
+    dims[n_real:] = dims[0]
+    dim_mask = np.arange(D_MAX)[None, :] < dims[:, None]
+    nonfinite = np.zeros(size, int)
+
+    def objective(x: np.ndarray) -> np.ndarray:
+        f, bad = backend.evaluate(handle, np.asarray(x, np.float32)[:n_real])
+        nonfinite[:n_real] += bad
+        full = np.zeros(size)
+        full[:n_real] = f
+        return full
+
+    if cfg.learner == "evosearch":
+        genes = np.zeros((size, D_MAX), np.float32)
+        for i, b in enumerate(bodies):
+            genes[i, : dims[i]] = _inherited(b)[: dims[i]]
+        f = objective(genes)
+        xs, ys, best_x, best_y = genes[:, None, :], f[:, None], genes, f
+    else:
+        config = bo_config(cfg)
+        all_keys = np.concatenate([keys, np.repeat(keys[:1], size - n_real, axis=0)])
+        state = bo.init_from_keys(jnp.asarray(all_keys), jnp.asarray(dim_mask), config)
+        if cfg.lamarckian and config.budget > 1:
+            # The inherited (written-back) controller is the body's first sample.
+            first = np.zeros((size, D_MAX), np.float32)
+            for i, b in enumerate(bodies):
+                first[i, : dims[i]] = _inherited(b)[: dims[i]]
+            first[n_real:] = first[0]
+            design = state.initial_design.at[:, 0].set(jnp.asarray(first, state.initial_design.dtype))
+            state = dataclasses.replace(state, initial_design=design)
+        for _ in range(config.budget):
+            x = bo.propose_jit(state, config)
+            state = bo.tell_jit(state, x, jnp.asarray(objective(np.asarray(x)), state.y.dtype))
+        xs, ys = np.asarray(state.X, float), np.asarray(state.y, float)
+        best_x, best_y = np.asarray(state.best_x, float), np.asarray(state.best_y, float)
+    outcomes = []
+    for i in range(n_real):
+        d = int(dims[i])
+        fit = float(best_y[i]) if np.isfinite(best_y[i]) else 0.0
+        outcomes.append(BodyOutcome(fit, best_x[i, :d].copy(), xs[i, :, :d].copy(), ys[i].copy(), int(nonfinite[i])))
+    return outcomes
+
+
+def _inherited(body: Body) -> np.ndarray:
+    """The body's own genes for the sets it uses, flattened in used-set order."""
+    genes = np.asarray(body.controller_genes, float)
+    return genes[body.used_controller_sets() or [0]].reshape(-1)
+
+
+def write_back(body: Body, params: np.ndarray) -> Body:
+    """Lamarckian inheritance: store learned parameters into the body's genes."""
+    out = body.copy()
+    genes = np.array(out.controller_genes, float)
+    used = body.used_controller_sets() or [0]
+    genes[used] = np.asarray(params, float).reshape(len(used), GENES_PER_SET)
+    out.controller_genes = genes
+    return out
