@@ -81,14 +81,22 @@ def rollout(
         target, phase = control_step(phase, touch, params, neighbours, control, joint_range, np)
         d.ctrl[0::2] = target
         mujoco.mj_step(m, d, substeps)
-        # MuJoCo C silently resets the state when accelerations blow up: treat as non-finite.
-        if d.warning[mujoco.mjtWarning.mjWARN_BADQACC].number or not np.isfinite(d.qpos).all():
+        # MuJoCo C silently resets the state when accelerations blow up (and zeroes a
+        # non-finite control): both count as non-finite, as NaN does in MJX.
+        if _blew_up(d):
             nonfinite = True
             break
         if record:
             traj.append(d.qpos[:3].copy())
     fitness, fell = score(start_x, d.qpos[:3].copy(), nonfinite, fitness_cfg)
     return RolloutResult(fitness, nonfinite, fell, np.array(traj) if record else None)
+
+
+def _blew_up(d: mujoco.MjData) -> bool:
+    w = d.warning
+    return bool(w[mujoco.mjtWarning.mjWARN_BADQACC].number or w[mujoco.mjtWarning.mjWARN_BADCTRL].number
+                or w[mujoco.mjtWarning.mjWARN_BADQPOS].number or w[mujoco.mjtWarning.mjWARN_BADQVEL].number
+                or not np.isfinite(d.qpos).all())
 
 
 # ---- parallel evaluation -------------------------------------------------------------------

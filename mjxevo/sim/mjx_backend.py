@@ -82,6 +82,9 @@ class MjxSimulator:
         self.template: tmpl.Template | None = None
         self.template_growths = 0
         self._data0 = None
+        g = body_cfg.geometry
+        # Half-diagonal of the largest module box (the core, or a servo if larger).
+        self.hfield_rbound = float(max(np.linalg.norm(np.array(v) / 2) for v in ((g.core_size,) * 3, (g.brick_size,) * 3, g.servo1_size, g.servo2_size, g.hinge_frame_size)))
 
     # ---- host side: templates and stacking --------------------------------------------
     def fits(self, body: Body) -> bool:
@@ -151,8 +154,11 @@ class MjxSimulator:
             mx = mjx.put_model(m)
             margin = np.where(m.geom_rgba[:, 3] == 0, PARKED_MARGIN, m.geom_margin)  # parked geoms are transparent
             models.append(mx.replace(geom_margin=jnp.asarray(margin, dtype=mx.geom_margin.dtype)))
-        # The heightfield sub-grid bound is static in MJX: every member takes the batch maximum.
+        # The heightfield sub-grid bound is static in MJX and changes which prisms a geom is
+        # tested against: every robot geom of every template gets the same bound (that of
+        # the largest module), so a body's contacts do not depend on what it is batched with.
         rb = np.max([np.asarray(mx._impl.geom_rbound_hfield) for mx in models], axis=0)
+        rb[1:] = self.hfield_rbound
         models = [mx.replace(_impl=mx._impl.replace(geom_rbound_hfield=rb)) for mx in models]
         pad = [0] * (self.batch_size - len(models))
         order = list(range(len(models))) + pad
