@@ -1,0 +1,143 @@
+"""The main job on CPU: short runs per budget, kill -9 and resume == uninterrupted, bad input."""
+
+import os
+import signal
+import sqlite3
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from mjxevo.run import main
+from mjxevo.store import RunDatabase
+
+SMALL = ["--population", "6", "--offspring", "4", "--duration", "1", "--backend", "mujoco", "--workers", "2", "--quiet"]
+
+
+def _generations(db_path: Path) -> int:
+    if not db_path.exists():
+        return 0
+    try:
+        with sqlite3.connect(db_path, timeout=1) as conn:
+            return conn.execute("SELECT COUNT(*) FROM generations").fetchone()[0]
+    except sqlite3.Error:
+        return 0
+
+
+@pytest.mark.parametrize("budget", [1, 3])
+def test_short_run_per_budget(tmp_path, budget):
+    assert main(["--env", "hills", "--budget", str(budget), "--generations", "2", "--out", str(tmp_path), *SMALL]) == 0
+    with RunDatabase(tmp_path / "c1-s0" / "run.sqlite") as db:
+        stats = db.generation_stats()
+        assert [s["generation"] for s in stats] == [0, 1, 2]
+        assert stats[-1]["bodies"] == 6 + 2 * 4
+        assert stats[-1]["evaluations"] == budget * (6 + 2 * 4)
+        pop = db.load_population(2)
+        assert len(pop) == 6
+        assert all(r["n_evaluations"] == budget for r in pop)
+        # "fitness of the best body per generation" in one SQL query
+        best = db.conn.execute(
+            "SELECT p.generation, MAX(i.fitness) FROM population p JOIN individuals i ON i.id = p.individual_id GROUP BY p.generation"
+        ).fetchall()
+        assert [round(b, 9) for _, b in best] == [round(s["best_fitness"], 9) for s in stats]
+
+
+def test_several_seeds_and_controller_counts_in_one_process(tmp_path):
+    assert main(["--env", "flat", "--budget", "3", "--seeds", "0-1", "--controllers", "1,4", "--generations", "1", "--out", str(tmp_path), *SMALL]) == 0
+    names = sorted(p.name for p in tmp_path.iterdir())
+    assert names == ["c1-s0", "c1-s1", "c4-s0", "c4-s1"]
+    fits = []
+    for n in names:
+        with RunDatabase(tmp_path / n / "run.sqlite") as db:
+            fits.append(tuple(s["mean_fitness"] for s in db.generation_stats()))
+    assert len(set(fits)) == 4  # independent runs, not copies
+
+
+def test_kill9_and_resume_equals_uninterrupted(tmp_path):
+    args = ["--env", "flat", "--budget", "3", "--generations", "6", *SMALL]
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    killed = tmp_path / "killed"
+    proc = subprocess.Popen([sys.executable, "-m", "mjxevo.run", *args, "--out", str(killed)], env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    db_path = killed / "c1-s0" / "run.sqlite"
+    deadline = time.time() + 240
+    while _generations(db_path) < 3 and proc.poll() is None and time.time() < deadline:
+        time.sleep(0.05)
+    assert proc.poll() is None, "the run finished before it could be killed"
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    done_before = _generations(db_path)
+    assert 3 <= done_before < 7
+    assert main([*args, "--out", str(killed), "--resume"]) == 0
+    whole = tmp_path / "whole"
+    assert main([*args, "--out", str(whole)]) == 0
+    with RunDatabase(db_path) as a, RunDatabase(whole / "c1-s0" / "run.sqlite") as b:
+        da, db_ = a.dump_deterministic(), b.dump_deterministic()
+        assert da.keys() == db_.keys()
+        for table in da:
+            assert da[table] == db_[table], table
+        assert len(da["generations"]) == 7
+
+
+@pytest.mark.parametrize(
+    "argv, message",
+    [
+        (["--env", "moon"], "--env 'moon': allowed flat, hills"),
+        (["--budget", "0"], "--budget 0"),
+        (["--controllers", "9"], "--controllers 9: allowed 1..8"),
+        (["--seeds", "a-b"], "--seeds"),
+        (["--offspring", "3"], "--offspring 3"),
+        (["--backend", "cuda"], "--backend 'cuda': allowed auto, mjx, mujoco"),
+        (["--physics", "turbo"], "--physics 'turbo': allowed"),
+        (["--learner", "sgd"], "--learner 'sgd': allowed"),
+        (["--seed", "1", "--seeds", "0-2"], "--seed and --seeds"),
+    ],
+)
+def test_bad_flags_exit_2_with_one_line(capsys, tmp_path, argv, message):
+    assert main([*argv, "--out", str(tmp_path / "x")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and message in err[0]
+    assert not (tmp_path / "x").exists()
+
+
+def test_existing_output_needs_resume_and_same_config(tmp_path, capsys):
+    base = ["--env", "flat", "--budget", "1", "--generations", "1", "--out", str(tmp_path), *SMALL]
+    assert main(base) == 0
+    before = (tmp_path / "c1-s0" / "run.sqlite").read_bytes()
+    assert main(base) == 2
+    assert "--resume" in capsys.readouterr().err
+    changed = [a if a != "hills" else a for a in base]
+    changed[1] = "hills"
+    assert main([*changed, "--resume"]) == 2
+    assert "different config" in capsys.readouterr().err
+    assert (tmp_path / "c1-s0" / "run.sqlite").read_bytes() == before
+
+
+def test_corrupt_database_and_missing_checkpoint(tmp_path, capsys):
+    base = ["--env", "flat", "--budget", "1", "--generations", "1", "--out", str(tmp_path), *SMALL]
+    assert main(base) == 0
+    ckpt = tmp_path / "c1-s0" / "checkpoint"
+    for p in sorted(ckpt.iterdir()):
+        import shutil
+
+        shutil.rmtree(p)
+    assert main([*base, "--resume"]) == 2
+    assert "checkpoint" in capsys.readouterr().err
+    (tmp_path / "c1-s0" / "run.sqlite").write_bytes(b"not a database at all" * 100)
+    assert main([*base, "--resume"]) == 2
+    assert "run database" in capsys.readouterr().err
+
+
+def test_config_file_and_unknown_keys(tmp_path, capsys):
+    cfg = tmp_path / "c.toml"
+    cfg.write_text('env = "hills"\nbudget = 1\ngenerations = 1\n[terrain]\nhill_height = 0.1225\n')
+    assert main(["--config", str(cfg), "--out", str(tmp_path / "o"), *SMALL]) == 0
+    import json
+
+    with RunDatabase(tmp_path / "o" / "c1-s0" / "run.sqlite") as db:
+        stored = json.loads(db.get_meta("config"))
+    assert stored["terrain"]["hill_height"] == 0.1225 and stored["terrain"]["name"] == "hills"
+    cfg.write_text('[terrain]\nheight = 3\n')
+    assert main(["--config", str(cfg), "--out", str(tmp_path / "p"), *SMALL]) == 2
+    assert "unknown config key 'height'" in capsys.readouterr().err

@@ -1,0 +1,74 @@
+"""Template embedding, union and the growth policy over simulated evolution (no physics)."""
+
+import numpy as np
+
+from mjxevo.body import random_body
+from mjxevo.body.layout import layout
+from mjxevo.config import BodyConfig, ControlConfig, EvolveConfig, FitnessConfig, PHYSICS_PRESETS, TerrainConfig
+from mjxevo.evolve import initial_population, make_offspring, select_survivors
+from mjxevo.sim import template as tm
+from mjxevo.sim.mjx_backend import MjxSimulator
+
+BODY = BodyConfig()
+GEOM = BODY.geometry
+
+
+def _check_embedding(t: tm.Template, lay, mapping):
+    assert mapping is not None and len(set(mapping)) == len(mapping) and mapping[0] == 0
+    for ci, c in enumerate(lay.clusters):
+        assert len(c.geoms) <= t.geom_slots[mapping[ci]]
+        if c.parent >= 0:
+            assert t.parents[mapping[ci]] == mapping[c.parent]
+
+
+def test_union_hosts_every_body_and_embeddings_respect_the_tree():
+    rng = np.random.default_rng(0)
+    lays = [layout(random_body(rng, int(rng.integers(1, 20)), 4), GEOM) for _ in range(80)]
+    t = tm.union(None, lays)
+    assert all(p < i for i, p in enumerate(t.parents))
+    for lay in lays:
+        _check_embedding(t, lay, tm.embed(t, lay))
+    # Far smaller than a universal tree for these sizes, larger than any single body.
+    assert max(len(l.clusters) for l in lays) <= t.n_nodes < 60
+
+
+def test_embed_rejects_bodies_that_do_not_fit():
+    rng = np.random.default_rng(1)
+    small = layout(random_body(rng, 3, 1), GEOM)
+    t = tm.union(None, [small])
+    bigger = next(l for l in (layout(random_body(rng, 15, 1), GEOM) for _ in range(50)) if len(l.clusters) > t.n_nodes)
+    assert tm.embed(t, bigger) is None
+    # Equal unordered trees give identical templates whatever their child order.
+    assert tm.union(None, [small]) == tm.union(None, [small, small])
+
+
+def _simulate(generations, fitness_of, runs=1, seed=0):
+    sim = MjxSimulator(BODY, TerrainConfig("flat"), PHYSICS_PRESETS["fast"], ControlConfig(), FitnessConfig(), batch_size=10 * runs)
+    ec = EvolveConfig()
+    rng = np.random.default_rng(seed)
+    pops = [initial_population(rng, 50, BODY, 4) for _ in range(runs)]
+    fits = [np.array([fitness_of(b, rng) for b in p]) for p in pops]
+    fallback = len(sim.fit([b for p in pops for b in p]))
+    for _ in range(generations):
+        kids = [make_offspring(rng, pops[r], fits[r], BODY, ec) for r in range(runs)]
+        fallback += len(sim.fit([o.body for k in kids for o in k], context=[b for p in pops for b in p]))
+        for r in range(runs):
+            pool = pops[r] + [o.body for o in kids[r]]
+            f = np.concatenate([fits[r], [fitness_of(o.body, rng) for o in kids[r]]])
+            idx = select_survivors(rng, f, 50, 4)
+            pops[r], fits[r] = [pool[i] for i in idx], f[idx]
+    return sim, fallback
+
+
+def test_neutral_evolution_stays_within_the_compile_bound():
+    sim, fallback = _simulate(495, lambda b, rng: rng.random())
+    assert sim.template_growths <= 10
+    assert fallback == 0
+
+
+def test_size_pressure_is_bounded_by_the_template_budget():
+    sim, fallback = _simulate(150, lambda b, rng: b.n_hinges + rng.random())
+    assert sim.template_growths <= sim.max_templates
+    # Under pressure the template budget binds; the few bodies outside it are counted
+    # (and simulated by MuJoCo C on the host), never silently dropped: measured 14 of 1550.
+    assert 0 < fallback <= 0.03 * (50 + 150 * 10)
