@@ -7,9 +7,10 @@ The authors maximised UCB with 10,000 uniform random points + 10 L-BFGS-B restar
    matmul distance form (bounded memory: batch x chunk x N_max floats), keeping the top
    ``n_refine_starts``;
 2. refinement: ``refine_steps`` of projected, normalised gradient ascent (jax.grad of UCB,
-   exact distances) from each of those starts, step size decaying geometrically from
-   ``refine_lr`` to ``refine_lr * refine_lr_decay``; each start keeps the best point seen on
-   its path, so refinement can never make a start worse (stands in for L-BFGS-B restarts);
+   exact distances) from each of those starts with an adaptive per-start step (starts at
+   ``refine_lr``, x1.5 on success, x0.5 on rejection, floor ``refine_lr * refine_lr_decay``);
+   only improving steps are taken, so refinement never makes a start worse (stands in for
+   the L-BFGS-B restarts);
 3. perturbation: ``n_perturb`` points ``clip(x_best + perturb_std * N(0, I), 0, 1)`` around
    the best refined point (centred matmul distances, accurate for nearby points);
 4. the refined starts and the top perturbations are re-scored with exact distances and the
@@ -38,10 +39,11 @@ class MaximiserConfig:
     n_random: int = 10_000
     n_perturb: int = 10_000
     perturb_std: float = 0.001
-    n_refine_starts: int = 10
-    refine_steps: int = 30
+    n_refine_starts: int = 10  # gradient ascent from the best screened points ...
+    n_random_starts: int = 10  # ... and from fresh uniform points (diversity, like L-BFGS-B restarts)
+    refine_steps: int = 50
     refine_lr: float = 0.05
-    refine_lr_decay: float = 0.01  # final step = refine_lr * refine_lr_decay
+    refine_lr_decay: float = 1e-3  # smallest step = refine_lr * refine_lr_decay
     n_perturb_keep: int = 4  # top perturbations re-scored exactly
     candidate_chunk: int = 2_000  # memory bound for screening / perturbation scoring
 
@@ -83,38 +85,43 @@ def _score_chunks(post, sample_chunk, n_total, chunk, keep, kappa, centre, key, 
 
 
 def _refine(post, starts, kappa, cfg: MaximiserConfig):
-    """Projected normalised gradient ascent; each start keeps its best point on the path."""
+    """Projected, normalised gradient ascent with a per-start adaptive step (stands in for
+    L-BFGS-B): a step is taken only if it raises UCB (then the step grows x1.5), otherwise
+    it is rejected and the step halves.  Gradient components pushing out of the box at an
+    active bound are dropped before normalising, so steps slide along the faces.  Monotone
+    by construction: a start never ends worse than it began."""
     mask = post.dim_mask.astype(starts.dtype)
 
     def ucb_single(x):
         return ucb(post, x[None, :], kappa, exact=True)[0]
 
     value_and_grad = jax.vmap(jax.value_and_grad(ucb_single))
-    steps = cfg.refine_steps
-    if steps <= 0:
-        return starts, jax.vmap(ucb_single)(starts)
-    decay = cfg.refine_lr_decay ** (1.0 / max(steps - 1, 1))
 
-    def body(carry, t):
-        x, best_x, best_v = carry
-        v, g = value_and_grad(x)
-        improved = v > best_v
-        best_x = jnp.where(improved[:, None], x, best_x)
-        best_v = jnp.where(improved, v, best_v)
+    def clean(g, x):
         g = jnp.where(jnp.isfinite(g), g, 0.0) * mask
-        norm = jnp.linalg.norm(g, axis=-1, keepdims=True)
-        lr = cfg.refine_lr * decay**t
-        x = jnp.clip(x + lr * g / (norm + 1e-12), 0.0, 1.0) * mask
-        return (x, best_x, best_v), None
+        outward = ((x <= 0.0) & (g < 0.0)) | ((x >= 1.0) & (g > 0.0))
+        return jnp.where(outward, 0.0, g)
 
-    init_v = jnp.full((starts.shape[0],), -jnp.inf, starts.dtype)
-    (x, best_x, best_v), _ = jax.lax.scan(
-        body, (starts, starts, init_v), jnp.arange(steps, dtype=starts.dtype)
-    )
-    # The point after the final step has not been scored yet.
-    v = jax.vmap(ucb_single)(x)
-    improved = v > best_v
-    return jnp.where(improved[:, None], x, best_x), jnp.where(improved, v, best_v)
+    v0, g0 = value_and_grad(starts)
+    v0 = jnp.where(jnp.isfinite(v0), v0, -jnp.inf)
+    lr0 = jnp.full((starts.shape[0],), cfg.refine_lr, starts.dtype)
+    min_lr = cfg.refine_lr * cfg.refine_lr_decay
+
+    def body(carry, _):
+        x, v, g, lr = carry
+        g = clean(g, x)
+        direction = g / (jnp.linalg.norm(g, axis=-1, keepdims=True) + 1e-30)
+        x_new = jnp.clip(x + lr[:, None] * direction, 0.0, 1.0) * mask
+        v_new, g_new = value_and_grad(x_new)
+        accept = jnp.isfinite(v_new) & (v_new > v)
+        x = jnp.where(accept[:, None], x_new, x)
+        v = jnp.where(accept, v_new, v)
+        g = jnp.where(accept[:, None], g_new, g)
+        lr = jnp.maximum(jnp.where(accept, lr * 1.5, lr * 0.5), min_lr)
+        return (x, v, g, lr), None
+
+    (x, v, _, _), _ = jax.lax.scan(body, (starts, v0, g0, lr0), None, length=cfg.refine_steps)
+    return x, v
 
 
 def maximise_ucb(key: jax.Array, post: gp_lib.GPPosterior, kappa: float = 3.0,
@@ -123,7 +130,7 @@ def maximise_ucb(key: jax.Array, post: gp_lib.GPPosterior, kappa: float = 3.0,
     dim = post.X.shape[-1]
     dtype = post.X.dtype
     mask = post.dim_mask.astype(dtype)
-    random_key, perturb_key = jax.random.split(key)
+    random_key, start_key, perturb_key = jax.random.split(key, 3)
 
     def uniform_chunk(k, n):
         return jax.random.uniform(k, (n, dim), dtype) * mask
@@ -132,6 +139,9 @@ def maximise_ucb(key: jax.Array, post: gp_lib.GPPosterior, kappa: float = 3.0,
     starts, _ = _score_chunks(post, uniform_chunk, max(cfg.n_random, n_starts),
                               cfg.candidate_chunk, n_starts, kappa,
                               jnp.full((dim,), 0.5, dtype), random_key, dim)
+    if cfg.n_random_starts > 0:
+        fresh = uniform_chunk(start_key, cfg.n_random_starts)
+        starts = jnp.concatenate([starts, fresh])
     refined_x, refined_v = _refine(post, starts, kappa, cfg)
     centre = refined_x[jnp.argmax(refined_v)]
 
