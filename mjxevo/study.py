@@ -1,0 +1,342 @@
+"""python -m mjxevo.study STUDY.toml --out DIR: run every run of a study.
+
+    python -m mjxevo.study experiments/paper.toml --out study/ --dry-run
+    python -m mjxevo.study experiments/smoke.toml --out study-smoke/
+    python -m mjxevo.study experiments/paper.toml --out /shared/study --ray-address auto
+
+Study file format (TOML)
+------------------------
+Top level: any key or table that ``python -m mjxevo.run --config`` reads (``population``,
+``offspring``, ``generations``, ``duration``, ``hill_height``, ``backend``, ``physics``,
+``learner``, ``[body]``, ``[terrain]``, ``[learn]``, ``[evolve]``, ``[control]``,
+``[fitness]`` ...), shared by every experiment, plus the study keys
+
+    name = "paper"                 # optional, for reports
+    description = "..."            # optional
+    envs = ["flat", "hills"]       # terrains      (default ["flat"])
+    budgets = [1, 30, 50]          # learning budgets (default [30])
+    controllers = [1, 4, 8]        # controller counts (default [1])
+    seeds = "0-4"                  # repetitions: "0-4", "0,2,5" or [0, 1] (default "0")
+
+and an optional array of ``[[experiment]]`` tables.  Each one takes the same keys (its
+tables are merged key by key over the top-level ones) and one more, ``label``: a prefix of
+its group folders.  Without ``[[experiment]]`` the top level is the only experiment.
+Every experiment expands into one *group* per (env, budget): the runs of a group (its
+controllers x seeds) share every batched rollout in one ``mjxevo.run.run_group``.
+
+Output: ``DIR/<label><env>-b<budget>/c<C>-s<seed>/run.sqlite`` (and ``checkpoint/``) and
+``DIR/<group>/group.toml``: the group's settings as a ``--config`` file, so that
+``python -m mjxevo.run --config DIR/<group>/group.toml --out DIR/<group> --resume`` continues
+a group by hand.  ``DIR/study.toml`` is a copy of the study file.
+
+Running again skips finished runs (a database with every generation) and resumes
+interrupted ones.  ``--ray-address`` runs one Ray task per group (``num_gpus=1`` when the
+cluster has GPUs, else ``--cpus-per-group`` CPUs); DIR must then be on a file system that
+every Ray node sees.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import shutil
+import sqlite3
+import sys
+import time
+import tomllib
+from dataclasses import dataclass
+from pathlib import Path
+
+from mjxevo import run as R
+
+EXIT_USAGE = 2
+
+STUDY_KEYS = {"name", "description", "envs", "budgets", "experiment"}
+EXPERIMENT_KEYS = {"envs", "budgets", "label"}
+# Keys run.py reads from a --config file that the study sets per group itself.
+_PER_GROUP = {"env", "budget", "seed"}
+
+
+class _Text:
+    """What ``run.load_config_file`` needs of a path: read_text() and a name for messages."""
+
+    def __init__(self, text: str, name: str):
+        self.text, self.name = text, name
+
+    def read_text(self) -> str:
+        return self.text
+
+    def __str__(self) -> str:
+        return self.name
+
+    __fspath__ = __str__
+
+
+# ---- a tiny TOML writer (the config dicts are scalars, lists and nested tables) --------------
+
+
+def _toml_value(v) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, (int, float)):
+        return repr(v)
+    if isinstance(v, str):
+        return json.dumps(v)
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    raise TypeError(f"cannot write {type(v).__name__} {v!r} as TOML")
+
+
+def to_toml(data: dict, prefix: str = "") -> str:
+    lines, tables = [], []
+    for k, v in data.items():
+        if isinstance(v, dict):
+            tables.append((k, v))
+        elif v is not None:
+            lines.append(f"{k} = {_toml_value(v)}")
+    out = "\n".join(lines)
+    for k, v in tables:
+        name = f"{prefix}.{k}" if prefix else k
+        out += f"\n\n[{name}]\n" + to_toml(v, name)
+    return out.strip() + "\n"
+
+
+# ---- study -> groups -----------------------------------------------------------------------------
+
+
+@dataclass
+class Group:
+    name: str  # folder under --out
+    env: str
+    budget: int
+    settings: dict  # a run.py --config dict
+    runs: list  # list[RunConfig]
+    workers: int | None
+
+
+def _merge(base: dict, over: dict) -> dict:
+    out = dict(base)
+    for k, v in over.items():
+        out[k] = _merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+    return out
+
+
+def _as_list(value, key: str, where: str) -> list:
+    if isinstance(value, (str, int)) and not isinstance(value, bool):
+        value = [value]
+    if not isinstance(value, list) or not value:
+        raise R.UsageError(f"{where}: {key} must be a non-empty list, e.g. {key} = [\"flat\", \"hills\"]" if key == "envs" else f"{where}: {key} must be a non-empty list of integers, e.g. {key} = [1, 30, 50]")
+    return value
+
+
+def load_study(path: Path) -> dict:
+    try:
+        data = tomllib.loads(Path(path).read_text())
+    except FileNotFoundError:
+        raise R.UsageError(f"{path}: no such study file") from None
+    except IsADirectoryError:
+        raise R.UsageError(f"{path}: is a folder, expected a study .toml file") from None
+    except tomllib.TOMLDecodeError as e:
+        raise R.UsageError(f"{path}: not valid TOML ({e})") from None
+    return data
+
+
+def plan_study(data: dict, source: str = "study") -> list[Group]:
+    """Validate a study dict and expand it into groups of RunConfigs (via run.configs_from_args)."""
+    run_keys = R._TOP_LEVEL_FILE_KEYS | set(R._SECTION_TYPES)
+    allowed = (run_keys - _PER_GROUP) | STUDY_KEYS
+    for key in data:
+        if key not in allowed:
+            raise R.UsageError(f"{source}: unknown key {key!r}; allowed: {', '.join(sorted(allowed))}")
+    shared = {k: v for k, v in data.items() if k not in STUDY_KEYS}
+    experiments = data.get("experiment", [{}])
+    if not isinstance(experiments, list) or not all(isinstance(e, dict) for e in experiments) or not experiments:
+        raise R.UsageError(f"{source}: 'experiment' must be an array of tables ([[experiment]])")
+    exp_allowed = (run_keys - _PER_GROUP) | EXPERIMENT_KEYS
+    groups: list[Group] = []
+    seen: dict[str, str] = {}
+    for n, exp in enumerate(experiments):
+        where = f"{source} [[experiment]] #{n + 1}" if "experiment" in data else source
+        for key in exp:
+            if key not in exp_allowed:
+                raise R.UsageError(f"{where}: unknown key {key!r}; allowed: {', '.join(sorted(exp_allowed))}")
+        envs = _as_list(exp.get("envs", data.get("envs", ["flat"])), "envs", where)
+        budgets = _as_list(exp.get("budgets", data.get("budgets", [30])), "budgets", where)
+        label = str(exp.get("label", ""))
+        merged = _merge(shared, {k: v for k, v in exp.items() if k not in EXPERIMENT_KEYS})
+        for env in envs:
+            for budget in budgets:
+                if isinstance(budget, bool) or not isinstance(budget, int):
+                    raise R.UsageError(f"{where}: budgets: {budget!r} is not an integer")
+                settings = {"env": env, "budget": budget, **merged}
+                name = f"{label}{env}-b{budget}"
+                ns = R.build_parser().parse_args([])
+                ns.config = _Text(to_toml(settings), where)
+                try:
+                    runs, host = R.configs_from_args(ns)
+                except R.UsageError as e:
+                    raise R.UsageError(f"{where} (env {env}, budget {budget}): {e}") from None
+                if name in seen:
+                    raise R.UsageError(f"{where}: group {name!r} is already made by {seen[name]}; give the experiment a distinct label")
+                seen[name] = where
+                groups.append(Group(name, str(env), int(budget), settings, runs, host["workers"]))
+    return groups
+
+
+# ---- state of runs on disk ------------------------------------------------------------------------
+
+
+def completed_generations(db_path: Path) -> int:
+    """Number of committed generations in a run database (0 when absent or unreadable)."""
+    if not db_path.exists():
+        return 0
+    try:
+        conn = sqlite3.connect(f"file:{db_path}?mode=ro", uri=True, timeout=5)
+        try:
+            row = conn.execute("SELECT MAX(generation) FROM generations").fetchone()
+        finally:
+            conn.close()
+    except sqlite3.Error:
+        return 0
+    return 0 if row[0] is None else int(row[0]) + 1
+
+
+def run_status(out: Path, group: Group, cfg) -> str:
+    """'done', 'partial' or 'new'."""
+    folder = out / group.name / cfg.name
+    done = completed_generations(folder / "run.sqlite")
+    if done >= cfg.generations + 1:
+        return "done"
+    return "partial" if folder.exists() else "new"
+
+
+def _run_one_group(group_name: str, runs: list, out: str, workers: int | None, quiet: bool) -> dict:
+    """Run (or resume) the unfinished runs of one group; returns a summary.  Also the Ray task."""
+    t0 = time.perf_counter()
+    states = R.run_group(runs, Path(out) / group_name, resume=True, workers=workers, quiet=quiet)
+    return {
+        "group": group_name,
+        "runs": [s.cfg.name for s in states],
+        "generations": [s.next_generation for s in states],
+        "wall_s": time.perf_counter() - t0,
+    }
+
+
+def _prepare_out(out: Path, study_path: Path, groups: list[Group]) -> None:
+    out.mkdir(parents=True, exist_ok=True)
+    target = out / "study.toml"
+    if not target.exists() or target.read_bytes() != Path(study_path).read_bytes():
+        shutil.copyfile(study_path, target)
+    for g in groups:
+        (out / g.name).mkdir(exist_ok=True)
+        (out / g.name / "group.toml").write_text(
+            f"# written by python -m mjxevo.study from {study_path}; runs: controllers x seeds below\n"
+            + to_toml({**g.settings, "controllers": sorted({c.control.n_controllers for c in g.runs}),
+                       "seeds": sorted({c.seed for c in g.runs})})
+        )
+
+
+def describe(out: Path, groups: list[Group]) -> str:
+    lines = []
+    total = {"done": 0, "partial": 0, "new": 0}
+    for g in groups:
+        st = [(cfg.name, run_status(out, g, cfg)) for cfg in g.runs]
+        for _, s in st:
+            total[s] += 1
+        first = g.runs[0]
+        lines.append(
+            f"{g.name}: env {g.env}, budget {g.budget}, {first.generations} generations, population {first.evolve.population}, "
+            f"offspring {first.evolve.offspring}, {len(g.runs)} runs: " + " ".join(f"{n}({s})" for n, s in st)
+        )
+    lines.append(f"{len(groups)} groups, {sum(total.values())} runs: {total['done']} done, {total['partial']} partial, {total['new']} new")
+    return "\n".join(lines)
+
+
+def run_study(study_path: Path, out: Path, ray_address: str | None = None, cpus_per_group: int = 1,
+              quiet: bool = False, dry_run: bool = False) -> list[dict]:
+    groups = plan_study(load_study(study_path), str(study_path))
+    if dry_run:
+        print(describe(out, groups))
+        return []
+    _prepare_out(out, study_path, groups)
+    todo = []
+    for g in groups:
+        pending = [cfg for cfg in g.runs if run_status(out, g, cfg) != "done"]
+        if not pending:
+            print(f"[study] {g.name}: all {len(g.runs)} runs finished, skipped", file=sys.stderr, flush=True)
+            continue
+        todo.append((g, pending))
+    if ray_address is None:
+        results = []
+        for i, (g, pending) in enumerate(todo):
+            print(f"[study] group {i + 1}/{len(todo)} {g.name}: {len(pending)} runs ({', '.join(c.name for c in pending)})", file=sys.stderr, flush=True)
+            r = _run_one_group(g.name, pending, str(out), g.workers, quiet)
+            print(f"[study] {g.name} finished in {r['wall_s']:.1f} s", file=sys.stderr, flush=True)
+            results.append(r)
+        return results
+    return _run_with_ray(todo, out, ray_address, cpus_per_group, quiet)
+
+
+def _import_ray():
+    try:
+        import ray
+    except ImportError:
+        raise R.UsageError("--ray-address: Ray is not installed; pip install 'mjxevo[ray]' (or run without --ray-address)") from None
+    return ray
+
+
+def _run_with_ray(todo, out: Path, address: str, cpus_per_group: int, quiet: bool) -> list[dict]:
+    ray = _import_ray()
+    if not ray.is_initialized():
+        try:
+            ray.init(address=address, log_to_driver=not quiet)
+        except Exception as e:  # ConnectionError and friends
+            raise R.UsageError(f"--ray-address {address}: cannot connect ({type(e).__name__}: {e})".splitlines()[0]) from None
+    resources = ray.cluster_resources()
+    gpus = int(resources.get("GPU", 0))
+    if gpus:
+        options = {"num_gpus": 1, "num_cpus": 1}
+    else:
+        options = {"num_cpus": cpus_per_group}
+    task = ray.remote(max_retries=2, **options)(_run_one_group)  # a retried group resumes from its last generation
+    print(f"[study] Ray at {address}: {resources.get('CPU', 0):.0f} CPUs, {gpus} GPUs; {len(todo)} groups with {options}", file=sys.stderr, flush=True)
+    pending = {task.remote(g.name, runs, str(out.absolute()), None if gpus else cpus_per_group, True): g.name for g, runs in todo}
+    results = []
+    while pending:
+        ready, _ = ray.wait(list(pending), num_returns=1)
+        name = pending.pop(ready[0])
+        r = ray.get(ready[0])
+        results.append(r)
+        print(f"[study] {name} finished in {r['wall_s']:.1f} s ({len(results)}/{len(todo)} groups)", file=sys.stderr, flush=True)
+    return results
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m mjxevo.study", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("study", type=Path, help="study TOML file, e.g. experiments/paper.toml")
+    p.add_argument("--out", type=Path, required=True, help="study folder (created; reused to resume)")
+    p.add_argument("--dry-run", action="store_true", help="list the groups and runs (and what is done) without running")
+    p.add_argument("--ray-address", help="run one Ray task per group on this cluster ('auto', 'ray://host:10001', 'local')")
+    p.add_argument("--cpus-per-group", type=int, default=1, help="with Ray on a CPU cluster: CPUs (and worker processes) per group (default 1)")
+    p.add_argument("--quiet", action="store_true", help="no per-generation progress")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    a = build_parser().parse_args(argv)
+    try:
+        if a.cpus_per_group < 1:
+            raise R.UsageError(f"--cpus-per-group {a.cpus_per_group}: must be >= 1")
+        run_study(a.study, a.out, a.ray_address, a.cpus_per_group, a.quiet, a.dry_run)
+    except R.UsageError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return EXIT_USAGE
+    except KeyboardInterrupt:
+        print("\ninterrupted: every completed generation is saved; run the same command again to resume", file=sys.stderr)
+        return 130
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
