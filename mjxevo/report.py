@@ -1,0 +1,235 @@
+"""python -m mjxevo.report STUDY_DIR --out REPORT_DIR: figures, report.md and report.json.
+
+    python -m mjxevo.report study/ --out report/
+
+Reads every ``run.sqlite`` under STUDY_DIR (read-only; the study may still be running) and
+writes into REPORT_DIR:
+
+- ``fitness_curves.png``: mean population fitness against bodies evaluated and against
+  function evaluations, mean +- std over all runs of a budget (controller counts pooled,
+  as in the paper's figure 2), one column per terrain;
+- ``fitness_curves_by_controllers.png``: the same per (budget, controllers) experiment;
+- ``boxplot_evaluations.png``: each run's population mean fitness at the first generation
+  with >= 100,000 function evaluations, per budget and terrain (figure 3); when some run
+  has fewer, at the largest count every run reached (report.md says which);
+- ``report.md``: the above plus rank tests between budgets per terrain (Mann-Whitney U and
+  Wilcoxon rank-sum, two-sided), the best body per experiment, runs missing or unfinished;
+- ``report.json``: every number of report.md.
+
+Missing runs are those a ``STUDY_DIR/study.toml`` (written by ``python -m mjxevo.study``)
+asks for but which have no database; without that file only unfinished runs are listed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from mjxevo import analysis as A
+
+EXIT_USAGE = 2
+_BUDGET_COLOURS = ["tab:blue", "tab:orange", "tab:green", "tab:red", "tab:purple", "tab:brown"]
+
+
+class UsageError(Exception):
+    pass
+
+
+def expected_runs(study_dir: Path) -> list[str] | None:
+    """Run names (group/cN-sS) the study file in the folder asks for; None without one."""
+    path = study_dir / "study.toml"
+    if not path.exists():
+        return None
+    from mjxevo import study as S
+
+    try:
+        groups = S.plan_study(S.load_study(path), str(path))
+    except Exception as e:  # a broken study.toml: report what there is
+        print(f"warning: {path}: {e}; missing runs are not listed", file=sys.stderr)
+        return None
+    return [f"{g.name}/{cfg.name}" for g in groups for cfg in g.runs]
+
+
+def compute(study_dir: Path, target: float = A.PAPER_EVALUATIONS) -> tuple[dict, list]:
+    runs = A.find_runs(study_dir)
+    expected = expected_runs(study_dir)
+    names = {r.name for r in runs}
+    missing = [n for n in expected if n not in names] if expected is not None else None
+    with_data = [r for r in runs if r.done_generations > 0]
+    at = A.fitness_at_evaluations(with_data, target)
+    result = {
+        "study": str(study_dir),
+        "n_runs_found": len(runs),
+        "n_runs_expected": None if expected is None else len(expected),
+        "missing_runs": missing,
+        "incomplete_runs": [{"run": r.name, "generations_done": r.done_generations, "generations_expected": r.expected_generations + 1}
+                            for r in runs if not r.complete],
+        "runs": [A.run_summary(r) for r in runs],
+        "curves_by_budget": {env: {str(b): c for b, c in d.items()} for env, d in A.curves_by_budget(with_data).items()},
+        "curves_by_experiment": {env: {f"b{b}-c{c}": v for (b, c), v in d.items()} for env, d in A.curves_by_experiment(with_data).items()},
+        "fitness_at_evaluations": {**at, "values": {env: {str(b): v for b, v in d.items()} for env, d in at["values"].items()}},
+        "rank_tests": A.rank_tests(at),
+        "best_per_experiment": A.best_per_experiment(with_data),
+    }
+    return result, with_data
+
+
+# ---- plotting ------------------------------------------------------------------------------------
+
+
+def _plt():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def plot_curves(curves: dict, path: Path, title: str) -> None:
+    plt = _plt()
+    envs = sorted(curves)
+    fig, axes = plt.subplots(2, len(envs), figsize=(6 * len(envs), 8), squeeze=False)
+    for j, env in enumerate(envs):
+        for i, (xkey, xlabel) in enumerate((("bodies", "bodies (morphologies) evaluated"), ("evaluations", "function evaluations"))):
+            ax = axes[i][j]
+            for k, (label, c) in enumerate(curves[env].items()):
+                x, m, s = (np.array(c[key]) for key in (xkey, "mean", "std"))
+                colour = _BUDGET_COLOURS[k % len(_BUDGET_COLOURS)]
+                ax.plot(x, m, label=label, color=colour)
+                ax.fill_between(x, m - s, m + s, color=colour, alpha=0.2)
+            ax.set_xlabel(xlabel)
+            ax.set_ylabel("mean population fitness (m)")
+            ax.set_title(env)
+            ax.grid(alpha=0.3)
+            ax.legend(fontsize=8)
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def plot_boxes(at: dict, path: Path) -> None:
+    plt = _plt()
+    envs = sorted(at["values"])
+    fig, axes = plt.subplots(1, max(1, len(envs)), figsize=(5 * max(1, len(envs)), 4.5), squeeze=False)
+    for j, env in enumerate(envs):
+        ax = axes[0][j]
+        budgets = sorted(at["values"][env], key=int)
+        data = [[v["mean_fitness"] for v in at["values"][env][b]] for b in budgets]
+        ax.boxplot(data)
+        ax.set_xticks(range(1, len(budgets) + 1), [f"B={b}" for b in budgets])
+        ax.set_title(env)
+        ax.set_ylabel("population mean fitness (m)")
+        ax.grid(alpha=0.3)
+    eff = at["effective"]
+    fig.suptitle(f"mean fitness of the generation after {eff:,.0f} function evaluations" if eff is not None else "no data")
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+# ---- markdown --------------------------------------------------------------------------------------
+
+
+def _f(v, digits=4) -> str:
+    if v is None:
+        return "n/a"
+    if isinstance(v, float):
+        return f"{v:.3g}" if abs(v) < 1e-3 and v != 0 else f"{v:.{digits}f}"
+    return str(v)
+
+
+def markdown(res: dict) -> str:
+    L = [f"# Study report: {res['study']}", ""]
+    exp = res["n_runs_expected"]
+    L.append(f"Runs found: {res['n_runs_found']}" + (f" of {exp} the study asks for." if exp is not None else " (no study.toml: the expected runs are unknown)."))
+    if res["missing_runs"]:
+        L.append(f"\n**Missing runs ({len(res['missing_runs'])})**, no database yet: " + ", ".join(res["missing_runs"]))
+    if res["incomplete_runs"]:
+        L.append(f"\n**Unfinished runs ({len(res['incomplete_runs'])})**: " + ", ".join(
+            f"{r['run']} ({r['generations_done']}/{r['generations_expected']} generations)" for r in res["incomplete_runs"]))
+    if not res["missing_runs"] and not res["incomplete_runs"]:
+        L.append("\nEvery run is complete." if exp is not None else "\nEvery run found is complete.")
+    L += ["", "## Mean population fitness (figure 2)", "",
+          "Mean +- std (ddof = 1) over all runs of a budget (controller counts and repetitions pooled); "
+          "where runs differ in length, each generation averages the runs that reached it.", "",
+          "![fitness curves](fitness_curves.png)", "", "Per experiment (budget, controllers):", "",
+          "![fitness curves per experiment](fitness_curves_by_controllers.png)", "",
+          "| terrain | budget | runs | last generation | bodies | evaluations | mean fitness | std |", "|---|---|---|---|---|---|---|---|"]
+    for env, d in res["curves_by_budget"].items():
+        for b, c in d.items():
+            L.append(f"| {env} | {b} | {c['n'][0]} | {c['generation'][-1]} | {c['bodies'][-1]:,.0f} | {c['evaluations'][-1]:,.0f} | {_f(c['mean'][-1])} | {_f(c['std'][-1])} |")
+    at = res["fitness_at_evaluations"]
+    L += ["", "## Fitness after a fixed number of function evaluations (figure 3)", "", f"{at['note']}.", "",
+          "![box plots](boxplot_evaluations.png)", "", "| terrain | budget | n | generations used | median | mean | min | max |", "|---|---|---|---|---|---|---|---|"]
+    for env, d in at["values"].items():
+        for b, vals in d.items():
+            x = np.array([v["mean_fitness"] for v in vals])
+            gens = sorted({v["generation"] for v in vals})
+            L.append(f"| {env} | {b} | {len(x)} | {', '.join(map(str, gens))} | {_f(float(np.median(x)))} | {_f(float(x.mean()))} | {_f(float(x.min()))} | {_f(float(x.max()))} |")
+    L += ["", "## Rank tests between budgets per terrain", "",
+          "Two-sided, on the values of the box plots. `scipy.stats.mannwhitneyu` (U) and `scipy.stats.ranksums` "
+          "(the paper's Wilcoxon rank-sum, normal approximation, z).", "",
+          "| terrain | budgets | n | medians | Mann-Whitney U | p (MWU) | rank-sum z | p (rank-sum) |", "|---|---|---|---|---|---|---|---|"]
+    for t in res["rank_tests"]:
+        L.append(f"| {t['env']} | {t['budget_a']} vs {t['budget_b']} | {t['n_a']} vs {t['n_b']} | {_f(t['median_a'])} vs {_f(t['median_b'])} | "
+                 f"{_f(t['mannwhitney_u'], 1)} | {_f(t['mannwhitney_p'])} | {_f(t['ranksums_z'], 3)} | {_f(t['ranksums_p'])} |")
+    L += ["", "Paper's claims (SPEC 7): on hills B=1 vs B=50 p < 0.05 and B=1 vs B=30 p < 0.01 after 100,000 evaluations; on flat little difference.",
+          "", "## Best body per experiment", "", "Fittest body ever evaluated (render it with `python -m mjxevo.render STUDY/RUN --individual ID --out best.mp4`).", "",
+          "| terrain | budget | controllers | fitness (m) | run | generation | individual id | modules | hinges |", "|---|---|---|---|---|---|---|---|---|"]
+    for b in res["best_per_experiment"]:
+        L.append(f"| {b['env']} | {b['budget']} | {b['controllers']} | {_f(b['fitness'])} | {b['run']} | {b['generation']} | {b['individual_id']} | {b['n_modules']} | {b['n_hinges']} |")
+    L += ["", "## Runs", "", "| run | terrain | budget | controllers | seed | generations | evaluations | mean fitness | best fitness |", "|---|---|---|---|---|---|---|---|---|"]
+    for r in res["runs"]:
+        f = r.get("final", {})
+        L.append(f"| {r['run']} | {r['env']} | {r['budget']} | {r['controllers']} | {r['seed']} | {r['generations_done']}/{r['generations_expected']} | "
+                 f"{f.get('evaluations', 0):,} | {_f(f.get('mean_fitness'))} | {_f(f.get('best_fitness'))} |")
+    return "\n".join(L) + "\n"
+
+
+def write_report(study_dir: Path, out: Path, target: float = A.PAPER_EVALUATIONS) -> dict:
+    study_dir, out = Path(study_dir), Path(out)
+    if not study_dir.is_dir():
+        raise UsageError(f"{study_dir}: no such study folder")
+    res, with_data = compute(study_dir, target)
+    if not res["runs"]:
+        raise UsageError(f"{study_dir}: no run databases (run.sqlite) found")
+    out.mkdir(parents=True, exist_ok=True)
+    by_budget = {env: {f"B={b}": c for b, c in d.items()} for env, d in res["curves_by_budget"].items()}
+    by_exp = {env: {f"B={k.split('-')[0][1:]} C={k.split('-')[1][1:]}": c for k, c in d.items()} for env, d in res["curves_by_experiment"].items()}
+    if with_data:
+        plot_curves(by_budget, out / "fitness_curves.png", "mean population fitness, mean +- std over runs of a budget")
+        plot_curves(by_exp, out / "fitness_curves_by_controllers.png", "mean population fitness per experiment")
+        plot_boxes(res["fitness_at_evaluations"], out / "boxplot_evaluations.png")
+    res["figures"] = sorted(p.name for p in out.glob("*.png"))
+    (out / "report.json").write_text(json.dumps(res, indent=1, allow_nan=True))
+    (out / "report.md").write_text(markdown(res))
+    return res
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m mjxevo.report", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("study", type=Path, help="study folder (python -m mjxevo.study --out)")
+    p.add_argument("--out", type=Path, help="report folder (default STUDY/report)")
+    p.add_argument("--evaluations", type=float, default=A.PAPER_EVALUATIONS, help="function evaluations for the box plots and rank tests (default 100000)")
+    a = p.parse_args(argv)
+    try:
+        if a.evaluations <= 0:
+            raise UsageError(f"--evaluations {a.evaluations}: must be > 0")
+        res = write_report(a.study, a.out or a.study / "report", a.evaluations)
+    except UsageError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return EXIT_USAGE
+    out = a.out or a.study / "report"
+    missing = len(res["missing_runs"] or []) + len(res["incomplete_runs"])
+    print(f"{out / 'report.md'}: {res['n_runs_found']} runs" + (f", {missing} missing or unfinished" if missing else ""), file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
