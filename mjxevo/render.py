@@ -1,0 +1,264 @@
+"""python -m mjxevo.render RUN_DIR: a headless video and a still of a body on its terrain.
+
+    python -m mjxevo.render study/hills-b30/c4-s0 --best --out best.mp4 --png still.png
+    python -m mjxevo.render study/hills-b30/c4-s0 --individual 1234 --out ind.gif --duration 10
+
+Everything comes from the run's database: the config (meta 'config'), the body (the
+individual's genotype) and its controller (its learned_params, i.e. its best learning
+sample).  The body is simulated with MuJoCo C exactly as `mjxevo.sim.cpu.rollout` does
+(each 20 Hz control tick: touch from sensordata, `control_step`, ctrl[0::2], mj_step
+substeps) and one frame is rendered per control tick (20 fps) by `mujoco.Renderer`,
+with a camera tracking the core.
+
+OpenGL: MUJOCO_GL is used when set; otherwise 'egl' with an NVIDIA GPU, else 'osmesa' when
+libOSMesa is installed (Debian: ``apt-get install -y libosmesa6``), else 'egl' (Mesa's EGL
+renders on the CPU too).  It must be chosen before mujoco is imported, so this module sets
+it at import time.
+
+Video: ``.mp4`` (or any ffmpeg format) needs imageio + imageio-ffmpeg
+(``pip install 'mjxevo[render]'``); without them the video falls back to an animated GIF
+next to it (Pillow), and without Pillow to a folder of PNG frames.  ``.gif`` asks for a GIF.
+"""
+
+from __future__ import annotations
+
+import ctypes.util
+import os
+import sys
+from pathlib import Path
+
+
+def choose_gl() -> str:
+    if os.environ.get("MUJOCO_GL"):
+        return os.environ["MUJOCO_GL"]
+    if os.path.exists("/dev/nvidia0") or os.path.exists("/proc/driver/nvidia"):
+        return "egl"
+    if ctypes.util.find_library("OSMesa"):
+        return "osmesa"
+    return "egl"
+
+
+if "mujoco" not in sys.modules:
+    os.environ["MUJOCO_GL"] = choose_gl()
+    if os.environ["MUJOCO_GL"] == "osmesa":
+        os.environ.setdefault("PYOPENGL_PLATFORM", "osmesa")
+    elif os.environ["MUJOCO_GL"] == "egl":
+        os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
+
+import argparse  # noqa: E402
+import json  # noqa: E402
+import sqlite3  # noqa: E402
+import zlib  # noqa: E402
+
+import numpy as np  # noqa: E402
+
+EXIT_USAGE = 2
+
+
+class UsageError(Exception):
+    pass
+
+
+# ---- from the database ------------------------------------------------------------------------
+
+
+def load_individual(run_dir: Path, individual_id: int | None = None) -> tuple[dict, dict]:
+    """(run config dict, individuals row) of an individual, or of the run's fittest one."""
+    db = Path(run_dir) / "run.sqlite"
+    if not db.exists():
+        raise UsageError(f"{run_dir}: no run.sqlite (give a run folder such as study/hills-b30/c1-s0)")
+    try:
+        conn = sqlite3.connect(f"file:{db.absolute()}?mode=ro", uri=True, timeout=10)
+        conn.row_factory = sqlite3.Row
+        meta = conn.execute("SELECT value FROM meta WHERE key = 'config'").fetchone()
+        if individual_id is None:
+            row = conn.execute("SELECT * FROM individuals WHERE fitness IS NOT NULL ORDER BY fitness DESC, id ASC LIMIT 1").fetchone()
+        else:
+            row = conn.execute("SELECT * FROM individuals WHERE id = ?", (int(individual_id),)).fetchone()
+        conn.close()
+    except sqlite3.Error as e:
+        raise UsageError(f"{db}: not a readable run database ({e})") from None
+    if meta is None:
+        raise UsageError(f"{db}: no 'config' in meta")
+    if row is None:
+        raise UsageError(f"{db}: no individual {individual_id}" if individual_id is not None else f"{db}: no evaluated individual yet")
+    return json.loads(meta[0]), dict(row)
+
+
+def build_scene(config: dict, row: dict):
+    """(MJCF xml, per-hinge genes [h, 5], neighbours [h, h], ControlConfig, FitnessConfig, joint range)."""
+    from mjxevo import config as C
+    from mjxevo.body.genotype import Body
+    from mjxevo.body.mjcf import body_to_mjcf
+    from mjxevo.control import hinge_genes
+
+    body_cfg = C.from_dict(C.BodyConfig, config["body"])
+    terrain = C.from_dict(C.TerrainConfig, config["terrain"])
+    control = C.from_dict(C.ControlConfig, config["control"])
+    fitness = C.from_dict(C.FitnessConfig, config["fitness"])
+    physics = C.physics_preset(config["physics"])
+    body = Body.from_json(row["genotype"])
+    learned = np.asarray(json.loads(row["learned_params"]) if isinstance(row["learned_params"], str) else row["learned_params"], dtype=float)
+    xml = body_to_mjcf(body, body_cfg, terrain, physics, fitness.spawn_clearance)
+    genes = hinge_genes(body, learned, control.genes_per_set)
+    return xml, genes, body.neighbour_matrix(control.neighbour_distance), control, fitness, body_cfg.geometry.joint_range
+
+
+# ---- simulate and render ------------------------------------------------------------------------
+
+
+def simulate_frames(xml: str, genes, neighbours, control, fitness_cfg, joint_range: float, duration: float | None = None,
+                    width: int = 640, height: int = 480, every: int = 1, distance: float = 1.6):
+    """Frames [n, H, W, 3] uint8 (one per ``every`` control ticks, the first before any step) and the replayed fitness."""
+    import dataclasses
+
+    import mujoco
+
+    from mjxevo.control import control_step, decode_genes
+    from mjxevo.sim.cpu import _blew_up, score
+
+    if duration is not None:
+        control = dataclasses.replace(control, duration=float(duration))
+    m = mujoco.MjModel.from_xml_string(xml)
+    m.vis.global_.offwidth = max(m.vis.global_.offwidth, width)
+    m.vis.global_.offheight = max(m.vis.global_.offheight, height)
+    d = mujoco.MjData(m)
+    mujoco.mj_forward(m, d)
+    n_hinges = len(genes)
+    substeps = int(round(control.control_dt / m.opt.timestep))
+    params = decode_genes(np.asarray(genes, dtype=float))
+    neighbours = np.asarray(neighbours, dtype=bool).reshape(n_hinges, n_hinges)
+    phase = np.zeros(n_hinges)
+    start_x = float(d.qpos[0])
+    cam = mujoco.MjvCamera()
+    cam.type = mujoco.mjtCamera.mjCAMERA_TRACKING
+    cam.trackbodyid = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "b0")
+    cam.distance, cam.azimuth, cam.elevation = distance, 115.0, -25.0
+    frames = []
+    nonfinite = False
+    opt = mujoco.MjvOption()
+    opt.sitegroup[:] = 0  # hide the touch-sensor boxes
+    renderer = mujoco.Renderer(m, height, width)
+    try:
+        renderer.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = False  # software GL draws shadow acne
+        renderer.scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = False
+
+        def grab():
+            renderer.update_scene(d, camera=cam, scene_option=opt)
+            renderer.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = False
+            renderer.scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = False
+            frames.append(renderer.render().copy())
+
+        grab()
+        for t in range(control.control_steps):
+            touch = d.sensordata[:n_hinges]
+            target, phase = control_step(phase, touch, params, neighbours, control, joint_range, np)
+            d.ctrl[0::2] = target
+            mujoco.mj_step(m, d, substeps)
+            if _blew_up(d):
+                nonfinite = True
+                break
+            if (t + 1) % every == 0:
+                grab()
+    finally:
+        renderer.close()  # explicitly: OSMesa's context must not be freed at interpreter exit
+    fit, _ = score(start_x, d.qpos[:3].copy(), nonfinite, fitness_cfg)
+    return np.stack(frames), fit
+
+
+# ---- writing images -----------------------------------------------------------------------------
+
+
+def write_png(path: Path, image: np.ndarray) -> None:
+    """An RGB uint8 image as PNG with zlib only (no imaging library needed)."""
+    h, w, _ = image.shape
+    raw = b"".join(b"\x00" + image[y].astype(np.uint8).tobytes() for y in range(h))
+
+    def chunk(tag: bytes, data: bytes) -> bytes:
+        return len(data).to_bytes(4, "big") + tag + data + zlib.crc32(tag + data).to_bytes(4, "big")
+
+    header = w.to_bytes(4, "big") + h.to_bytes(4, "big") + bytes([8, 2, 0, 0, 0])
+    Path(path).write_bytes(b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", header) + chunk(b"IDAT", zlib.compress(raw, 6)) + chunk(b"IEND", b""))
+
+
+def write_video(path: Path, frames: np.ndarray, fps: float) -> Path:
+    """Write frames; returns the path actually written (a fallback may change it)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    if path.suffix.lower() != ".gif":
+        try:
+            import imageio.v2 as iio
+            import imageio_ffmpeg  # noqa: F401  (the writer below needs its ffmpeg binary)
+
+            with iio.get_writer(path, fps=fps, codec="libx264", quality=7, macro_block_size=8, pixelformat="yuv420p") as w:
+                for f in frames:
+                    w.append_data(f)
+            return path
+        except ImportError:
+            print(f"warning: imageio / imageio-ffmpeg not installed (pip install 'mjxevo[render]'): writing a GIF instead of {path.name}", file=sys.stderr)
+            path = path.with_suffix(".gif")
+    try:
+        from PIL import Image
+
+        images = [Image.fromarray(f) for f in frames]
+        images[0].save(path, save_all=True, append_images=images[1:], duration=int(round(1000 / fps)), loop=0)
+        return path
+    except ImportError:
+        folder = path.with_suffix("")
+        folder = folder.with_name(folder.name + "_frames")
+        folder.mkdir(parents=True, exist_ok=True)
+        print(f"warning: neither imageio-ffmpeg nor Pillow installed: writing PNG frames to {folder}/", file=sys.stderr)
+        for i, f in enumerate(frames):
+            write_png(folder / f"frame_{i:05d}.png", f)
+        return folder
+
+
+def render(run_dir: Path, out: Path | None = None, png: Path | None = None, individual: int | None = None,
+           duration: float | None = None, width: int = 640, height: int = 480, still_time: float | None = None) -> dict:
+    config, row = load_individual(run_dir, individual)
+    xml, genes, neighbours, control, fitness_cfg, joint_range = build_scene(config, row)
+    frames, fit = simulate_frames(xml, genes, neighbours, control, fitness_cfg, joint_range, duration, width, height)
+    fps = 1.0 / control.control_dt
+    info = {"run": str(run_dir), "individual_id": int(row["id"]), "generation": int(row["generation"]),
+            "stored_fitness": row["fitness"], "replayed_fitness": fit, "stored_backend": row["backend"],
+            "frames": int(len(frames)), "fps": fps, "mujoco_gl": os.environ.get("MUJOCO_GL")}
+    if out is not None:
+        info["video"] = str(write_video(out, frames, fps))
+    if png is not None:
+        t = len(frames) - 1 if still_time is None else min(len(frames) - 1, int(round(still_time * fps)))
+        Path(png).parent.mkdir(parents=True, exist_ok=True)
+        write_png(Path(png), frames[t])
+        info["png"] = str(png)
+    return info
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m mjxevo.render", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("run", type=Path, help="run folder (holds run.sqlite)")
+    who = p.add_mutually_exclusive_group()
+    who.add_argument("--best", action="store_true", help="the fittest individual ever evaluated in the run (default)")
+    who.add_argument("--individual", type=int, help="an individual id (see report.md or the individuals table)")
+    p.add_argument("--out", type=Path, help="video file: .mp4 (imageio-ffmpeg) or .gif")
+    p.add_argument("--png", type=Path, help="still image (PNG) of the last frame, or of --still-time")
+    p.add_argument("--still-time", type=float, help="time of the still in s (default: the end)")
+    p.add_argument("--duration", type=float, help="simulated seconds (default: the run's evaluation duration)")
+    p.add_argument("--width", type=int, default=640)
+    p.add_argument("--height", type=int, default=480)
+    a = p.parse_args(argv)
+    try:
+        if a.out is None and a.png is None:
+            raise UsageError("give --out VIDEO and/or --png STILL")
+        if a.duration is not None and not 0 < a.duration <= 600:
+            raise UsageError(f"--duration {a.duration}: allowed (0, 600] s")
+        if not (16 <= a.width <= 4096 and 16 <= a.height <= 4096):
+            raise UsageError("--width/--height: allowed 16..4096")
+        info = render(a.run, a.out, a.png, a.individual, a.duration, a.width, a.height, a.still_time)
+    except UsageError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return EXIT_USAGE
+    print(json.dumps(info), file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
