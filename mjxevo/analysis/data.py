@@ -77,8 +77,9 @@ def load_run(run_dir: Path, root: Path | None = None) -> RunData | None:
     except (sqlite3.Error, json.JSONDecodeError):
         return None
     gens = {c: np.array([r[i] for r in rows], dtype=float) for i, c in enumerate(GEN_COLUMNS)}
-    for c in ("generation", "evaluations", "bodies"):
-        gens[c] = gens[c].astype(np.int64)
+    for c in ("generation", "evaluations", "bodies", "bound_hits", "nonfinite"):
+        if np.isfinite(gens[c]).all():
+            gens[c] = gens[c].astype(np.int64)
     name = str(Path(run_dir).relative_to(root)) if root is not None else Path(run_dir).name
     return RunData(Path(run_dir), name, config, gens)
 
