@@ -1,0 +1,103 @@
+"""Study planning, bad input, resume/extension, and the Ray path (when ray is installed)."""
+
+import sqlite3
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from mjxevo import study
+
+ROOT = Path(__file__).resolve().parents[2]
+TINY = Path(__file__).with_name("tiny.toml")
+
+
+def _gens(db: Path) -> int:
+    with sqlite3.connect(db) as c:
+        return c.execute("SELECT COUNT(*) FROM generations").fetchone()[0]
+
+
+def test_paper_study_plan():
+    groups = study.plan_study(study.load_study(ROOT / "experiments" / "paper.toml"))
+    assert sorted(g.name for g in groups) == sorted(f"{e}-b{b}" for e in ("flat", "hills") for b in (1, 30, 50))
+    runs = [r for g in groups for r in g.runs]
+    assert len(runs) == 90
+    assert {(r.terrain.name, r.learn.budget, r.control.n_controllers) for r in runs} == {
+        (e, b, c) for e in ("flat", "hills") for b in (1, 30, 50) for c in (1, 4, 8)}
+    for r in runs:
+        assert r.generations == (9995 if r.learn.budget == 1 else 495)
+        assert (r.evolve.population, r.evolve.offspring, r.terrain.hill_height, r.body.initial_modules_min) == (50, 10, 0.35, 5)
+    assert {r.seed for r in runs} == set(range(5))
+
+
+def test_paper_as_run_plan_has_150k_evaluations():
+    groups = study.plan_study(study.load_study(ROOT / "experiments" / "paper-as-run.toml"))
+    runs = [r for g in groups for r in g.runs]
+    assert len(runs) == 90
+    for r in runs:
+        assert r.learn.budget * (50 + 10 * r.generations) == 150_000
+        assert r.terrain.hill_height == 0.1225
+        assert (r.body.initial_modules_min, r.body.initial_modules_max) == (10, 19)
+
+
+@pytest.mark.parametrize("text, message", [
+    ("budgets = [0]\n", "--budget 0"),
+    ("envs = ['moon']\n", "--env 'moon'"),
+    ("bogus = 1\n", "unknown key 'bogus'"),
+    ("budget = 3\n", "unknown key 'budget'"),
+    ("[[experiment]]\nbudgets = [1]\n[[experiment]]\nbudgets = [1]\n", "already made by"),
+    ("[[experiment]]\nfoo = 1\n", "#1: unknown key 'foo'"),
+    ("[body]\nnope = 1\n", "[body]"),
+    ("envs = [\n", "not valid TOML"),
+])
+def test_bad_input_is_one_line_exit_2(tmp_path, capsys, text, message):
+    f = tmp_path / "s.toml"
+    f.write_text(text)
+    assert study.main([str(f), "--out", str(tmp_path / "o"), "--dry-run"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("error: ") and "\n" not in err and message in err, err
+
+
+def test_missing_file_exit_2(tmp_path, capsys):
+    assert study.main([str(tmp_path / "none.toml"), "--out", str(tmp_path)]) == 2
+    assert "no such study file" in capsys.readouterr().err
+
+
+def test_resume_extends_and_continues(tmp_path):
+    out = tmp_path / "s"
+    assert study.main([str(TINY), "--out", str(out), "--quiet"]) == 0
+    dbs = sorted(out.glob("*/*/run.sqlite"))
+    assert len(dbs) == 4 and all(_gens(d) == 2 for d in dbs)
+    longer = tmp_path / "longer.toml"
+    longer.write_text(TINY.read_text().replace("generations = 1", "generations = 2"))
+    groups = study.plan_study(study.load_study(longer))
+    assert {study.run_status(out, g, c) for g in groups for c in g.runs} == {"partial"}
+    assert study.main([str(longer), "--out", str(out), "--quiet"]) == 0
+    assert all(_gens(d) == 3 for d in dbs)
+    # a changed setting is refused, not silently mixed
+    other = tmp_path / "other.toml"
+    other.write_text(longer.read_text().replace("duration = 1.0", "duration = 1.5").replace("generations = 2", "generations = 3"))
+    assert study.main([str(other), "--out", str(out), "--quiet"]) == 2
+
+
+def test_ray_local_cluster(tmp_path):
+    pytest.importorskip("ray")
+    out = tmp_path / "s"
+    script = (
+        "import ray, sys\n"
+        "from mjxevo import study\n"
+        "ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)\n"
+        f"sys.exit(study.main([{str(TINY)!r}, '--out', {str(out)!r}, '--ray-address', 'auto', '--quiet']))\n"
+    )
+    p = subprocess.run([sys.executable, "-c", script], cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert p.returncode == 0, p.stderr[-3000:]
+    assert "2 CPUs" in p.stderr and "(2/2 groups)" in p.stderr
+    dbs = sorted(out.glob("*/*/run.sqlite"))
+    assert len(dbs) == 4 and all(_gens(d) == 2 for d in dbs)
+
+
+def test_ray_missing_is_a_usage_error(tmp_path, monkeypatch, capsys):
+    monkeypatch.setitem(sys.modules, "ray", None)
+    assert study.main([str(TINY), "--out", str(tmp_path / "o"), "--ray-address", "auto"]) == 2
+    assert "pip install 'mjxevo[ray]'" in capsys.readouterr().err

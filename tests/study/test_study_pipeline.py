@@ -1,0 +1,167 @@
+"""experiments/smoke.toml end to end: study -> report -> export, checked against sqlite3 directly."""
+
+import json
+import sqlite3
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy import stats
+
+from mjxevo import export, report, study
+
+ROOT = Path(__file__).resolve().parents[2]
+SMOKE = ROOT / "experiments" / "smoke.toml"
+
+
+def _study(*args, check=True, timeout=900):
+    p = subprocess.run([sys.executable, "-m", "mjxevo.study", *map(str, args)], cwd=ROOT, capture_output=True, text=True, timeout=timeout)
+    if check:
+        assert p.returncode == 0, p.stderr[-3000:]
+    return p
+
+
+@pytest.fixture(scope="module")
+def smoke(tmp_path_factory):
+    out = tmp_path_factory.mktemp("smoke") / "study"
+    p = _study(SMOKE, "--out", out, "--quiet")
+    return out, p
+
+
+def _sql_last_mean(db: Path) -> tuple[int, int, float]:
+    with sqlite3.connect(db) as c:
+        g, ev = c.execute("SELECT generation, evaluations FROM generations ORDER BY generation DESC LIMIT 1").fetchone()
+        (mean,) = c.execute(
+            "SELECT AVG(i.fitness) FROM population p JOIN individuals i ON i.id = p.individual_id WHERE p.generation = ?", (g,)
+        ).fetchone()
+    return g, ev, mean
+
+
+def _sql_means(db: Path) -> list[tuple[int, int, float]]:
+    with sqlite3.connect(db) as c:
+        return c.execute(
+            "SELECT p.generation, g.evaluations, AVG(i.fitness) FROM population p JOIN individuals i ON i.id = p.individual_id "
+            "JOIN generations g ON g.generation = p.generation GROUP BY p.generation ORDER BY p.generation"
+        ).fetchall()
+
+
+def test_smoke_study_runs_every_run(smoke):
+    out, p = smoke
+    dbs = sorted(out.glob("*/*/run.sqlite"))
+    assert len(dbs) == 16
+    assert sorted({d.parent.parent.name for d in dbs}) == ["flat-b1", "flat-b5", "hills-b1", "hills-b5"]
+    for db in dbs:
+        g, ev, _ = _sql_last_mean(db)
+        budget = int(db.parent.parent.name.split("-b")[1])
+        assert g == 3 and ev == budget * (6 + 3 * 4)
+    assert (out / "study.toml").read_text() == SMOKE.read_text()
+    assert (out / "flat-b1" / "group.toml").exists()
+    assert "group 4/4" in p.stderr
+
+
+def test_rerun_skips_finished_runs(smoke):
+    out, _ = smoke
+    before = {d: d.stat().st_mtime_ns for d in out.glob("*/*/run.sqlite")}
+    p = _study(SMOKE, "--out", out, "--quiet")
+    assert p.stderr.count("skipped") == 4
+    assert before == {d: d.stat().st_mtime_ns for d in out.glob("*/*/run.sqlite")}
+    d = _study(SMOKE, "--out", out, "--dry-run")
+    assert "16 runs: 16 done, 0 partial, 0 new" in d.stdout
+
+
+def test_report_matches_independent_sql(smoke, tmp_path):
+    out, _ = smoke
+    assert report.main([str(out), "--out", str(tmp_path)]) == 0
+    for f in ("report.md", "report.json", "fitness_curves.png", "fitness_curves_by_controllers.png", "boxplot_evaluations.png"):
+        assert (tmp_path / f).stat().st_size > 0, f
+    res = json.loads((tmp_path / "report.json").read_text())
+    assert res["missing_runs"] == [] and res["incomplete_runs"] == [] and res["n_runs_found"] == 16
+    # 1. each run's last-generation mean population fitness, recomputed in SQL
+    for r in res["runs"]:
+        g, ev, mean = _sql_last_mean(out / r["run"] / "run.sqlite")
+        assert r["final"]["generation"] == g and r["final"]["evaluations"] == ev
+        assert r["final"]["mean_fitness"] == pytest.approx(mean, abs=1e-12)
+    # 2. the curves: mean and std over the runs of a budget, per generation
+    for env in ("flat", "hills"):
+        for b in (1, 5):
+            per_run = [_sql_means(db) for db in sorted(out.glob(f"{env}-b{b}/*/run.sqlite"))]
+            vals = np.array([[m for _, _, m in rows] for rows in per_run])
+            c = res["curves_by_budget"][env][str(b)]
+            np.testing.assert_allclose(c["mean"], vals.mean(0), atol=1e-12)
+            np.testing.assert_allclose(c["std"], vals.std(0, ddof=1), atol=1e-12)
+            assert c["evaluations"] == [float(ev) for _, ev, _ in per_run[0]]
+    # 3. box-plot values and rank tests: smallest final evaluation count is 18 (B=1)
+    at = res["fitness_at_evaluations"]
+    assert at["effective"] == 18 and "fewer than 100,000" in at["note"]
+    for env in ("flat", "hills"):
+        xs = {}
+        for b in (1, 5):
+            xs[b] = []
+            for db in sorted(out.glob(f"{env}-b{b}/*/run.sqlite")):
+                rows = _sql_means(db)
+                xs[b].append(next(m for _, ev, m in rows if ev >= 18))
+            assert sorted(v["mean_fitness"] for v in at["values"][env][str(b)]) == pytest.approx(sorted(xs[b]), abs=1e-12)
+        t = next(t for t in res["rank_tests"] if t["env"] == env)
+        assert (t["budget_a"], t["budget_b"]) == (1, 5)
+        assert t["mannwhitney_p"] == pytest.approx(stats.mannwhitneyu(xs[1], xs[5]).pvalue)
+        assert t["ranksums_p"] == pytest.approx(stats.ranksums(xs[1], xs[5]).pvalue)
+    # 4. best body per experiment = max fitness over the experiment's individuals
+    assert len(res["best_per_experiment"]) == 8
+    for b in res["best_per_experiment"]:
+        best = -np.inf
+        for db in out.glob(f"{b['env']}-b{b['budget']}/c{b['controllers']}-s*/run.sqlite"):
+            with sqlite3.connect(db) as c:
+                best = max(best, c.execute("SELECT MAX(fitness) FROM individuals").fetchone()[0])
+        assert b["fitness"] == pytest.approx(best, abs=1e-12)
+        with sqlite3.connect(out / b["run"] / "run.sqlite") as c:
+            assert c.execute("SELECT fitness, generation FROM individuals WHERE id = ?", (b["individual_id"],)).fetchone() == (
+                pytest.approx(b["fitness"]), b["generation"])
+    md = (tmp_path / "report.md").read_text()
+    assert "Every run is complete" in md and "Mann-Whitney" in md and "![box plots](boxplot_evaluations.png)" in md
+
+
+def test_report_on_partial_study(smoke, tmp_path):
+    import shutil
+
+    out, _ = smoke
+    part = tmp_path / "partial"
+    shutil.copytree(out, part)
+    shutil.rmtree(part / "hills-b5" / "c4-s1")
+    with sqlite3.connect(part / "flat-b1" / "c1-s0" / "run.sqlite") as c:  # as if killed after generation 1
+        for t in ("population", "generations", "timing", "individuals"):
+            c.execute(f"DELETE FROM {t} WHERE generation > 1")
+    res = report.write_report(part, tmp_path / "rep")
+    assert res["missing_runs"] == ["hills-b5/c4-s1"]
+    assert res["incomplete_runs"] == [{"run": "flat-b1/c1-s0", "generations_done": 2, "generations_expected": 4}]
+    assert res["n_runs_found"] == 15
+    assert res["curves_by_budget"]["flat"]["1"]["n"] == [4, 4, 3, 3]
+    assert res["fitness_at_evaluations"]["effective"] == 10  # the truncated run has 6 + 4 evaluations
+    md = (tmp_path / "rep" / "report.md").read_text()
+    assert "Missing runs (1)" in md and "hills-b5/c4-s1" in md and "flat-b1/c1-s0 (2/4 generations)" in md
+    d = _study(part / "study.toml", "--out", part, "--dry-run")
+    assert "14 done, 1 partial, 1 new" in d.stdout
+
+
+def test_export_csv(smoke, tmp_path):
+    out, _ = smoke
+    assert export.main([str(out), "--out", str(tmp_path / "s.csv"), "--individuals", str(tmp_path / "i.csv")]) == 0
+    import csv
+
+    rows = list(csv.DictReader(open(tmp_path / "s.csv")))
+    assert len(rows) == 16 * 4
+    r = next(r for r in rows if r["run"] == "hills-b5/c4-s1" and r["generation"] == "3")
+    assert (r["env"], r["budget"], r["controllers"], r["seed"], r["evaluations"]) == ("hills", "5", "4", "1", "90")
+    _, _, mean = _sql_last_mean(out / "hills-b5" / "c4-s1" / "run.sqlite")
+    assert float(r["mean_fitness"]) == pytest.approx(mean, abs=1e-12)
+    inds = list(csv.DictReader(open(tmp_path / "i.csv")))
+    assert len(inds) == 16 * 18
+
+
+def test_export_parquet(smoke, tmp_path):
+    pq = pytest.importorskip("pyarrow.parquet")
+    out, _ = smoke
+    assert export.main([str(out), "--out", str(tmp_path / "s.parquet"), "--parquet"]) == 0
+    t = pq.read_table(tmp_path / "s.parquet")
+    assert t.num_rows == 64 and t.column("budget").to_pylist()[0] in (1, 5)
