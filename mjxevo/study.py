@@ -58,6 +58,10 @@ EXPERIMENT_KEYS = {"envs", "budgets", "label"}
 _PER_GROUP = {"env", "budget", "seed"}
 
 
+class GroupsFailed(Exception):
+    """Some groups of a Ray run failed (the others finished); exit status 1."""
+
+
 class _Text:
     """What ``run.load_config_file`` needs of a path: read_text() and a name for messages."""
 
@@ -302,13 +306,21 @@ def _run_with_ray(todo, out: Path, address: str, cpus_per_group: int, quiet: boo
     task = ray.remote(max_retries=2, **options)(_run_one_group)  # a retried group resumes from its last generation
     print(f"[study] Ray at {address}: {resources.get('CPU', 0):.0f} CPUs, {gpus} GPUs; {len(todo)} groups with {options}", file=sys.stderr, flush=True)
     pending = {task.remote(g.name, runs, str(out.absolute()), None if gpus else cpus_per_group, True): g.name for g, runs in todo}
-    results = []
+    results, failed = [], []
     while pending:
         ready, _ = ray.wait(list(pending), num_returns=1)
         name = pending.pop(ready[0])
-        r = ray.get(ready[0])
+        try:
+            r = ray.get(ready[0])
+        except Exception as e:  # RayTaskError wrapping the group's exception: the other groups go on
+            cause = getattr(e, "cause", None) or e
+            failed.append(f"{name}: {type(cause).__name__}: {str(cause).strip().splitlines()[-1] if str(cause).strip() else ''}")
+            print(f"[study] {name} FAILED ({failed[-1]})", file=sys.stderr, flush=True)
+            continue
         results.append(r)
-        print(f"[study] {name} finished in {r['wall_s']:.1f} s ({len(results)}/{len(todo)} groups)", file=sys.stderr, flush=True)
+        print(f"[study] {name} finished in {r['wall_s']:.1f} s ({len(results) + len(failed)}/{len(todo)} groups)", file=sys.stderr, flush=True)
+    if failed:
+        raise GroupsFailed(failed)
     return results
 
 
@@ -332,6 +344,11 @@ def main(argv: list[str] | None = None) -> int:
     except R.UsageError as e:
         print(f"error: {e}", file=sys.stderr)
         return EXIT_USAGE
+    except GroupsFailed as e:
+        for line in e.args[0]:
+            print(f"error: group {line}", file=sys.stderr)
+        print("the other groups finished; fix the cause and run the same command again to resume", file=sys.stderr)
+        return 1
     except KeyboardInterrupt:
         print("\ninterrupted: every completed generation is saved; run the same command again to resume", file=sys.stderr)
         return 130

@@ -84,15 +84,22 @@ def test_resume_extends_and_continues(tmp_path):
 def test_ray_local_cluster(tmp_path):
     pytest.importorskip("ray")
     out = tmp_path / "s"
+    other = tmp_path / "other.toml"  # the same runs with another duration: every group must refuse to resume
+    other.write_text(TINY.read_text().replace("duration = 1.0", "duration = 1.5").replace("generations = 1", "generations = 2"))
     script = (
         "import ray, sys\n"
         "from mjxevo import study\n"
         "ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)\n"
-        f"sys.exit(study.main([{str(TINY)!r}, '--out', {str(out)!r}, '--ray-address', 'auto', '--quiet']))\n"
+        f"rc = study.main([{str(TINY)!r}, '--out', {str(out)!r}, '--ray-address', 'auto', '--quiet'])\n"
+        "print('RC1', rc, file=sys.stderr)\n"
+        f"rc2 = study.main([{str(other)!r}, '--out', {str(out)!r}, '--ray-address', 'auto', '--quiet'])\n"
+        "print('RC2', rc2, file=sys.stderr)\n"
+        "sys.exit(rc)\n"
     )
     p = subprocess.run([sys.executable, "-c", script], cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert p.returncode == 0, p.stderr[-3000:]
     assert "2 CPUs" in p.stderr and "(2/2 groups)" in p.stderr
+    assert "RC2 1" in p.stderr and p.stderr.count("FAILED") == 2 and "different config" in p.stderr, p.stderr[-3000:]
     dbs = sorted(out.glob("*/*/run.sqlite"))
     assert len(dbs) == 4 and all(_gens(d) == 2 for d in dbs)
 
