@@ -79,12 +79,16 @@ class MjxSimulator:
         self.lookahead_adds = lookahead_adds
         self.max_templates = max_templates
         self._tight: tmpl.Template | None = None
+        self._reference = None
+        self._reference_leaves = None
         self.template: tmpl.Template | None = None
         self.template_growths = 0
         self._data0 = None
         g = body_cfg.geometry
-        # Half-diagonal of the largest module box (the core, or a servo if larger).
-        self.hfield_rbound = float(max(np.linalg.norm(np.array(v) / 2) for v in ((g.core_size,) * 3, (g.brick_size,) * 3, g.servo1_size, g.servo2_size, g.hinge_frame_size)))
+        # Half-diagonals: the core, and the largest box any other geom slot can hold.
+        half_diagonal = lambda size: float(np.linalg.norm(np.asarray(size) / 2))  # noqa: E731
+        self.core_rbound = half_diagonal((g.core_size,) * 3)
+        self.hfield_rbound = max(half_diagonal(v) for v in ((g.brick_size,) * 3, g.servo1_size, g.servo2_size, g.hinge_frame_size))
 
     # ---- host side: templates and stacking --------------------------------------------
     def fits(self, body: Body) -> bool:
@@ -116,6 +120,7 @@ class MjxSimulator:
         self.template = tmpl.Template(self._tight.parents, slots)
         self.template_growths += 1
         self._data0 = None
+        self._reference = None
         return [i for i, b in enumerate(bodies) if not self.fits(b)]
 
     def body_model(self, body: Body) -> tuple[mujoco.MjModel, np.ndarray, np.ndarray, np.ndarray]:
@@ -143,34 +148,42 @@ class MjxSimulator:
         m, *_ = self.body_model(body)
         return m.geom_rgba[:, 3] == 0
 
-    def stack(self, bodies: list[Body], context: list[Body] = ()) -> Batch:
+    def stack(self, bodies: list[Body], context: list[Body] = (), verify: bool = False) -> Batch:
+        """Stack bodies (repeats allowed) into one batch of ``batch_size`` (padded with body 0).
+
+        MuJoCo compiles every distinct body on the host; its dynamic MJX fields are read
+        straight from the MjModel (put_model runs once per template, for the structure).
+        ``verify`` also runs put_model per body and checks the MJX structure is shared.
+        """
         if not bodies or len(bodies) > self.batch_size:
             raise ValueError(f"batch of {len(bodies)} bodies: allowed 1..{self.batch_size}")
         if self.fit(bodies, context):
             raise ValueError("some bodies do not fit the template and the template budget is spent")
-        built = [self.body_model(b) for b in bodies]
-        models = []
-        for m, *_ in built:
-            mx = mjx.put_model(m)
-            margin = np.where(m.geom_rgba[:, 3] == 0, PARKED_MARGIN, m.geom_margin)  # parked geoms are transparent
-            models.append(mx.replace(geom_margin=jnp.asarray(margin, dtype=mx.geom_margin.dtype)))
-        # The heightfield sub-grid bound is static in MJX and changes which prisms a geom is
-        # tested against: every robot geom of every template gets the same bound (that of
-        # the largest module), so a body's contacts do not depend on what it is batched with.
-        rb = np.max([np.asarray(mx._impl.geom_rbound_hfield) for mx in models], axis=0)
-        rb[1:] = self.hfield_rbound
-        models = [mx.replace(_impl=mx._impl.replace(geom_rbound_hfield=rb)) for mx in models]
-        pad = [0] * (self.batch_size - len(models))
-        order = list(range(len(models))) + pad
-        structure = jax.tree.structure(models[0])
-        for i, mx in enumerate(models[1:], 1):
-            if jax.tree.structure(mx) != structure:
-                raise RuntimeError(f"body {i} has a different MJX structure than body 0 in the same template")
-        leaves = [jax.tree.leaves(mx) for mx in models]
-        stacked = [jnp.asarray(np.stack([np.asarray(leaves[i][k]) for i in order])) for k in range(len(leaves[0]))]
-        model = jax.tree.unflatten(structure, stacked)
-        if self._data0 is None:
-            self._data0 = mjx.make_data(models[0])
+        unique: dict[int, int] = {}
+        order = [unique.setdefault(id(b), len(unique)) for b in bodies]
+        distinct = [None] * len(unique)
+        for b in bodies:
+            distinct[unique[id(b)]] = b
+        built = [self.body_model(b) for b in distinct]
+        if self._reference is None:
+            self._reference = self._make_reference(built[0][0])
+            self._data0 = mjx.make_data(self._reference)
+        ref_leaves, treedef, getters = self._reference_leaves
+        per_body = [[get(m) for get in getters] for m, *_ in built]
+        if verify:
+            for i, (m, *_) in enumerate(built):
+                if jax.tree.structure(self._put(m)) != treedef:
+                    raise RuntimeError(f"body {i} has a different MJX structure than the template's reference")
+        order = order + [0] * (self.batch_size - len(order))
+        idx = np.asarray(order)
+        stacked = []
+        for k, ref in enumerate(ref_leaves):
+            if per_body[0][k] is None:  # not a per-body quantity: broadcast the reference
+                stacked.append(jnp.broadcast_to(jnp.asarray(ref), (self.batch_size,) + np.shape(ref)))
+            else:
+                values = np.stack([np.asarray(v[k], dtype=np.asarray(ref).dtype).reshape(np.shape(ref)) for v in per_body])
+                stacked.append(jnp.asarray(values[idx]))
+        model = jax.tree.unflatten(treedef, stacked)
         return Batch(
             model=model,
             set_slot=jnp.asarray(np.stack([built[i][1] for i in order])),
@@ -178,6 +191,27 @@ class MjxSimulator:
             neighbours=jnp.asarray(np.stack([built[i][3] for i in order])),
             n_bodies=len(bodies),
         )
+
+    def _put(self, m: mujoco.MjModel) -> mjx.Model:
+        mx = mjx.put_model(m)
+        rb = np.asarray(mx._impl.geom_rbound_hfield).copy()
+        # Robot geoms: the core box is geom 1 (first geom of the root cluster); any other
+        # slot can hold at most a brick, the largest of the other module boxes.
+        rb[1] = self.core_rbound
+        rb[2:] = self.hfield_rbound
+        return mx.replace(_impl=mx._impl.replace(geom_rbound_hfield=rb))
+
+    def _make_reference(self, m: mujoco.MjModel) -> mjx.Model:
+        """The template's MJX model, and for each leaf how to read it off a body's MjModel."""
+        ref = self._put(m)
+        paths, treedef = jax.tree_util.tree_flatten_with_path(ref)
+        getters, leaves = [], []
+        for path, leaf in paths:
+            names = [getattr(k, "name", getattr(k, "key", None)) for k in path]
+            leaves.append(leaf)
+            getters.append(_field_getter(names))
+        self._reference_leaves = (leaves, treedef, getters)
+        return ref
 
     # ---- device side ------------------------------------------------------------------
     def rollout(self, batch: Batch, learned: jax.Array, record: bool = False):
@@ -200,6 +234,18 @@ class MjxSimulator:
             fit.append(np.asarray(f)[: len(chunk)])
             bad.append(np.asarray(nf)[: len(chunk)])
         return np.concatenate(fit), np.concatenate(bad)
+
+
+def _field_getter(names: list[str]):
+    """Read an MJX leaf (by its path) from a MuJoCo model; None for template-wide leaves."""
+    if any(n.startswith("_") for n in names):
+        return lambda m: None  # MJX-private fields (solver options, sizes): same for all bodies
+    if names[0] in ("opt", "stat"):
+        return lambda m: getattr(getattr(m, names[0]), names[1])
+    if names[0] == "geom_margin":
+        # Parked geoms are the transparent ones: their contacts are switched off.
+        return lambda m: np.where(m.geom_rgba[:, 3] == 0, PARKED_MARGIN, m.geom_margin)
+    return lambda m: getattr(m, names[0])
 
 
 def rollout_one(model, data0, set_slot, hinge_active, neighbours, learned, *, control, fitness, joint_range, genes_per_set, substeps, record):

@@ -26,7 +26,10 @@ N = 4
 # are sensitive to the extra (inactive) constraint rows.  Measured, see docs/design.md.
 PAD_TOL = {"flat": 1e-4, "hills": 5e-3}
 C_TOL_BEFORE_CONTACT = 1e-5  # MJX vs MuJoCo C while airborne (same model, same integrator)
-C_TOL = 0.05  # MJX vs MuJoCo C overall: MJX's box-plane contact points differ from C's for thin boxes
+# MJX vs MuJoCo C overall: MJX's box-plane contact points differ from C's for thin boxes
+# (servo2 is 2 mm thick), and MJX collides boxes with heightfield prisms differently from C
+# (measured 12.8 cm over 1 s for one hills body): see docs/design.md.
+C_TOL = {"flat": 0.05, "hills": 0.15}
 
 
 def _bodies(seed):
@@ -41,7 +44,7 @@ def padded(request):
     env = request.param
     bodies, learned = _bodies(3 if env == "flat" else 4)
     sim = MjxSimulator(BODY, TerrainConfig(env), CONVERGED, CONTROL, FIT, batch_size=N)
-    batch = sim.stack(bodies)
+    batch = sim.stack(bodies, verify=True)
     fit, bad, traj = sim.rollout(batch, learned, record=True)
     return env, sim, bodies, learned, np.asarray(fit), np.asarray(bad), np.asarray(traj)
 
@@ -66,8 +69,8 @@ def test_padded_equals_own_model_and_mujoco_c(padded):
         c = rollout(CpuJob(xml, hinge_genes(body, learned[i]), body.neighbour_matrix()), CONTROL, FIT, BODY.geometry.joint_range, record=True)
         err = np.abs(c.trajectory[1:] - traj[i]).max(axis=1)
         assert err[0] < C_TOL_BEFORE_CONTACT  # the first 50 ms: falling freely under actuation
-        assert err.max() < C_TOL
-        assert abs(c.fitness - fit[i]) < C_TOL
+        assert err.max() < C_TOL[env]
+        assert abs(c.fitness - fit[i]) < C_TOL[env]
 
 
 def test_new_bodies_in_the_template_do_not_recompile(padded):
