@@ -110,6 +110,9 @@ PHYSICS_PRESETS: dict[str, PhysicsConfig] = {
     "reference": PhysicsConfig("reference", timestep=0.001, integrator="RK4", iterations=100, ls_iterations=50),
     # Ours: 5 ms implicit-fast Euler, few solver iterations; chosen by bench/bench_fidelity.py.
     "fast": PhysicsConfig("fast", timestep=0.005, integrator="implicitfast", iterations=4, ls_iterations=8),
+    # Candidates measured next to it; see bench/RESULTS.md.
+    "coarse": PhysicsConfig("coarse", timestep=0.01, integrator="implicitfast", iterations=4, ls_iterations=8),
+    "balanced": PhysicsConfig("balanced", timestep=0.002, integrator="implicitfast", iterations=10, ls_iterations=20),
 }
 DEFAULT_PHYSICS = "fast"
 
