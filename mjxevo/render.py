@@ -6,7 +6,7 @@
 Everything comes from the run's database: the config (meta 'config'), the body (the
 individual's genotype) and its controller (its learned_params, i.e. its best learning
 sample).  The body is simulated with MuJoCo C exactly as `mjxevo.sim.cpu.rollout` does
-(each 20 Hz control tick: touch from sensordata, `control_step`, ctrl[0::2], mj_step
+(`mjxevo.sim.cpu.rollout` with an observer: each 20 Hz control tick: touch, `control_step`, ctrl, mj_step
 substeps) and one frame is rendered per control tick (20 fps) by `mujoco.Renderer`,
 with a camera tracking the core.
 
@@ -114,28 +114,18 @@ def simulate_frames(xml: str, genes, neighbours, control, fitness_cfg, joint_ran
 
     import mujoco
 
-    from mjxevo.control import control_step, decode_genes
-    from mjxevo.sim.cpu import _blew_up, score
+    from mjxevo.sim.cpu import CpuJob, rollout
 
     if duration is not None:
         control = dataclasses.replace(control, duration=float(duration))
     m = mujoco.MjModel.from_xml_string(xml)
     m.vis.global_.offwidth = max(m.vis.global_.offwidth, width)
     m.vis.global_.offheight = max(m.vis.global_.offheight, height)
-    d = mujoco.MjData(m)
-    mujoco.mj_forward(m, d)
-    n_hinges = len(genes)
-    substeps = int(round(control.control_dt / m.opt.timestep))
-    params = decode_genes(np.asarray(genes, dtype=float))
-    neighbours = np.asarray(neighbours, dtype=bool).reshape(n_hinges, n_hinges)
-    phase = np.zeros(n_hinges)
-    start_x = float(d.qpos[0])
     cam = mujoco.MjvCamera()
     cam.type = mujoco.mjtCamera.mjCAMERA_TRACKING
     cam.trackbodyid = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "b0")
     cam.distance, cam.azimuth, cam.elevation = distance, 115.0, -25.0
     frames = []
-    nonfinite = False
     opt = mujoco.MjvOption()
     opt.sitegroup[:] = 0  # hide the touch-sensor boxes
     renderer = mujoco.Renderer(m, height, width)
@@ -143,26 +133,19 @@ def simulate_frames(xml: str, genes, neighbours, control, fitness_cfg, joint_ran
         renderer.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = False  # software GL draws shadow acne
         renderer.scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = False
 
-        def grab():
+        def grab(tick, d):
+            if (tick + 1) % every:
+                return
             renderer.update_scene(d, camera=cam, scene_option=opt)
             renderer.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = False
             renderer.scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = False
             frames.append(renderer.render().copy())
 
-        grab()
-        for t in range(control.control_steps):
-            touch = d.sensordata[:n_hinges]
-            target, phase = control_step(phase, touch, params, neighbours, control, joint_range, np)
-            d.ctrl[0::2] = target
-            mujoco.mj_step(m, d, substeps)
-            if _blew_up(d):
-                nonfinite = True
-                break
-            if (t + 1) % every == 0:
-                grab()
+        # The same closed loop the MuJoCo C backend evaluates, with a frame every `every` ticks.
+        result = rollout(CpuJob(xml, np.asarray(genes, float), np.asarray(neighbours, bool)), control, fitness_cfg, joint_range, model=m, observer=grab)
     finally:
         renderer.close()  # explicitly: OSMesa's context must not be freed at interpreter exit
-    fit, _ = score(start_x, d.qpos[:3].copy(), nonfinite, fitness_cfg)
+    fit = result.fitness
     return np.stack(frames), fit
 
 

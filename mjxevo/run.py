@@ -436,9 +436,9 @@ def step_generation(backend, runs: list[RunState], progress: Progress | None) ->
                 "id": member.id, "generation": generation, "parent1": p1, "parent2": p2, "mutation": mutation,
                 "genotype": stored_body.to_json(), "n_modules": body.n_modules, "n_hinges": body.n_hinges,
                 "learn_dim": int(len(o.params)), "fitness": o.fitness, "n_evaluations": int(len(o.samples_y)),
-                "learned_params": [round(float(v), 9) for v in o.params], "nonfinite": o.nonfinite,
+                "learned_params": [float(v) for v in o.params], "nonfinite": o.nonfinite,
                 "backend": backend.name,
-                "samples": [(float(y), [round(float(v), 9) for v in x]) for x, y in zip(o.samples_x, o.samples_y)],
+                "samples": [(float(y), [float(v) for v in x]) for x, y in zip(o.samples_x, o.samples_y)],
             })
         if generation == 0:
             population = new_members

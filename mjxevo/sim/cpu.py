@@ -65,9 +65,15 @@ def rollout(
     joint_range: float,
     record: bool = False,
     model: mujoco.MjModel | None = None,
+    observer=None,
 ) -> RolloutResult:
+    """One closed-loop rollout. ``observer(tick, data)`` (optional) sees the state before
+    the first control tick (tick -1) and after every tick (e.g. to render frames)."""
     m = model if model is not None else compiled_model(job.xml)
     d = mujoco.MjData(m)
+    if observer is not None:
+        mujoco.mj_forward(m, d)
+        observer(-1, d)
     n_hinges = len(job.genes)
     substeps = int(round(control.control_dt / m.opt.timestep))
     params = decode_genes(np.asarray(job.genes, dtype=float))
@@ -76,7 +82,7 @@ def rollout(
     start_x = float(d.qpos[0])
     traj = [d.qpos[:3].copy()] if record else None
     nonfinite = False
-    for _ in range(control.control_steps):
+    for tick in range(control.control_steps):
         touch = d.sensordata[:n_hinges]
         target, phase = control_step(phase, touch, params, neighbours, control, joint_range, np)
         d.ctrl[0::2] = target
@@ -88,6 +94,8 @@ def rollout(
             break
         if record:
             traj.append(d.qpos[:3].copy())
+        if observer is not None:
+            observer(tick, d)
     fitness, fell = score(start_x, d.qpos[:3].copy(), nonfinite, fitness_cfg)
     return RolloutResult(fitness, nonfinite, fell, np.array(traj) if record else None)
 
