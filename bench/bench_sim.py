@@ -72,6 +72,7 @@ def main() -> int:
     p.add_argument("--cpu-workers", type=int, default=os.cpu_count())
     p.add_argument("--cpu-evals", type=int, default=0, help="MuJoCo C evaluations per terrain (0: 4 per worker)")
     p.add_argument("--skip-raw", action="store_true")
+    p.add_argument("--unroll", type=int, default=1, help="physics substeps unrolled per device loop iteration")
     p.add_argument("--time-budget", type=float, default=1e9, help="stop starting new rows after this many seconds")
     p.add_argument("--out", type=Path, default=Path("bench/sim.json"))
     a = p.parse_args()
@@ -90,7 +91,7 @@ def main() -> int:
     result = {
         "bench": "sim", "date": time.strftime("%Y-%m-%d %H:%M:%S"), "device": device_name(), "host": platform.node(),
         "cpu_count": os.cpu_count(), "physics": dataclasses.asdict(physics), "duration_s": a.duration,
-        "steps_per_rollout": steps, "argv": sys.argv[1:], "rows": [],
+        "steps_per_rollout": steps, "unroll": a.unroll, "argv": sys.argv[1:], "rows": [],
     }
     a.out.parent.mkdir(parents=True, exist_ok=True)
 
@@ -111,11 +112,11 @@ def main() -> int:
                     save()
                     return 0
                 if kind == "padded":
-                    sim = MjxSimulator(body_cfg, terrain, physics, control, fit_cfg, batch_size=batch)
+                    sim = MjxSimulator(body_cfg, terrain, physics, control, fit_cfg, batch_size=batch, unroll=a.unroll)
                     sim.fit(bodies)
                     use = bodies
                 else:
-                    sim = MjxSimulator(body_cfg, terrain, physics, control, fit_cfg, batch_size=batch, geom_headroom=0, geom_headroom_factor=1.0, lookahead_adds=0)
+                    sim = MjxSimulator(body_cfg, terrain, physics, control, fit_cfg, batch_size=batch, geom_headroom=0, geom_headroom_factor=1.0, lookahead_adds=0, unroll=a.unroll)
                     use = [fixed]
                 row = dict(env=env, backend=f"mjx-{kind}", batch=batch)
                 try:

@@ -69,6 +69,7 @@ class MjxSimulator:
         geom_headroom_factor: float = 1.25,
         lookahead_adds: int = 2,
         max_templates: int = 8,
+        unroll: int = 1,
     ):
         self.body_cfg, self.terrain, self.physics = body_cfg, terrain, physics
         self.control, self.fitness = control, fitness
@@ -78,6 +79,7 @@ class MjxSimulator:
         self.geom_headroom_factor = geom_headroom_factor
         self.lookahead_adds = lookahead_adds
         self.max_templates = max_templates
+        self.unroll = unroll  # physics substeps unrolled per loop iteration (fewer device loop trips)
         self._tight: tmpl.Template | None = None
         self._reference = None
         self._reference_leaves = None
@@ -219,7 +221,7 @@ class MjxSimulator:
         return _rollout_batch(
             batch.model, self._data0, batch.set_slot, batch.hinge_active, batch.neighbours, jnp.asarray(learned),
             control=self.control, fitness=self.fitness, joint_range=self.body_cfg.geometry.joint_range,
-            genes_per_set=self.control.genes_per_set, substeps=self.physics.substeps(self.control.control_dt), record=record,
+            genes_per_set=self.control.genes_per_set, substeps=self.physics.substeps(self.control.control_dt), unroll=self.unroll, record=record,
         )
 
     def evaluate(self, bodies: list[Body], learned: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -248,7 +250,7 @@ def _field_getter(names: list[str]):
     return lambda m: getattr(m, names[0])
 
 
-def rollout_one(model, data0, set_slot, hinge_active, neighbours, learned, *, control, fitness, joint_range, genes_per_set, substeps, record):
+def rollout_one(model, data0, set_slot, hinge_active, neighbours, learned, *, control, fitness, joint_range, genes_per_set, substeps, unroll, record):
     """One body, one controller: the 30-s closed-loop rollout. Pure and traceable."""
     sets = learned.reshape(-1, genes_per_set)
     genes = sets[set_slot] * hinge_active[:, None]
@@ -265,7 +267,7 @@ def rollout_one(model, data0, set_slot, hinge_active, neighbours, learned, *, co
         touch = d.sensordata[:n_h]
         target, phase = control_step(phase, touch, params, neighbours, control, joint_range, jnp)
         d = d.replace(ctrl=d.ctrl.at[0::2].set(target * mask))
-        d = jax.lax.fori_loop(0, substeps, physics_step, d)
+        d = jax.lax.fori_loop(0, substeps, physics_step, d, unroll=unroll)
         return (d, phase), (d.qpos[:3] if record else None)
 
     (data, _), traj = jax.lax.scan(control_tick, (data, jnp.zeros(n_h, data.qpos.dtype)), None, length=control.control_steps)
@@ -278,11 +280,11 @@ def rollout_one(model, data0, set_slot, hinge_active, neighbours, learned, *, co
 
 
 
-@functools.partial(jax.jit, static_argnames=("control", "fitness", "joint_range", "genes_per_set", "substeps", "record"))
-def _rollout_batch(model, data0, set_slot, hinge_active, neighbours, learned, *, control, fitness, joint_range, genes_per_set, substeps, record):
+@functools.partial(jax.jit, static_argnames=("control", "fitness", "joint_range", "genes_per_set", "substeps", "unroll", "record"))
+def _rollout_batch(model, data0, set_slot, hinge_active, neighbours, learned, *, control, fitness, joint_range, genes_per_set, substeps, unroll, record):
     _COMPILES["count"] += 1  # runs at trace time only
     fn = functools.partial(
         rollout_one, control=control, fitness=fitness, joint_range=joint_range, genes_per_set=genes_per_set,
-        substeps=substeps, record=record,
+        substeps=substeps, unroll=unroll, record=record,
     )
     return jax.vmap(fn, in_axes=(0, None, 0, 0, 0, 0))(model, data0, set_slot, hinge_active, neighbours, learned)
