@@ -106,6 +106,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-modules", type=int, help="maximum body size, core included (default 30)")
     p.add_argument("--duration", type=float, help="simulated seconds per evaluation (default 30)")
     p.add_argument("--workers", type=int, help="CPU worker processes for the mujoco backend (default: all cores)")
+    p.add_argument("--devices", type=int, help="accelerators the MJX batch is sharded over (default: all local ones)")
     p.add_argument("--out", type=Path, default=Path("runs/default"), help="output folder (default runs/default)")
     p.add_argument("--resume", action="store_true", help="continue the runs in --out from their last complete generation")
     p.add_argument("--quiet", action="store_true", help="no progress display")
@@ -120,7 +121,7 @@ _SECTION_TYPES = {
     "evolve": C.EvolveConfig,
     "fitness": C.FitnessConfig,
 }
-_TOP_LEVEL_FILE_KEYS = {"env", "budget", "controllers", "seed", "seeds", "generations", "population", "offspring", "learner", "lamarckian", "backend", "physics", "hill_height", "max_modules", "duration", "workers"}
+_TOP_LEVEL_FILE_KEYS = {"env", "budget", "controllers", "seed", "seeds", "generations", "population", "offspring", "learner", "lamarckian", "backend", "physics", "hill_height", "max_modules", "duration", "workers", "devices"}
 
 
 def load_config_file(path: Path) -> dict:
@@ -229,7 +230,10 @@ def configs_from_args(a: argparse.Namespace) -> tuple[list[RunConfig], dict]:
         for c in controllers
         for s in seeds
     ]
-    return runs, {"workers": None if workers is None else int(workers)}
+    devices = pick("devices", None)
+    if devices is not None and int(devices) < 1:
+        raise UsageError(f"--devices {devices}: must be >= 1")
+    return runs, {"workers": None if workers is None else int(workers), "devices": None if devices is None else int(devices)}
 
 
 # ---- one run's state and persistence ----------------------------------------------------------
@@ -489,7 +493,7 @@ def restore_backend(backend, state: dict | None) -> None:
     sim.template_growths = int(state["template_growths"])
 
 
-def run_group(runs_cfg: list[RunConfig], out: Path, resume: bool, workers: int | None = None, quiet: bool = False) -> list[RunState]:
+def run_group(runs_cfg: list[RunConfig], out: Path, resume: bool, workers: int | None = None, quiet: bool = False, devices: int | None = None) -> list[RunState]:
     """Run (or resume) several runs that share the same learning budget and terrain."""
     from mjxevo.sim import SimSettings, make_backend, resolve_backend
 
@@ -498,7 +502,10 @@ def run_group(runs_cfg: list[RunConfig], out: Path, resume: bool, workers: int |
     folders = [out / cfg.name for cfg in runs_cfg]
     runs = [RunState(cfg, folder, resume, resolved) for cfg, folder in zip(runs_cfg, folders)]
     settings = SimSettings(first.body, first.terrain, C.physics_preset(first.physics), first.control, first.fitness)
-    backend = make_backend(resolved, settings, batch_size=first.evolve.offspring * len(runs), workers=workers)
+    try:
+        backend = make_backend(resolved, settings, batch_size=first.evolve.offspring * len(runs), workers=workers, devices=devices)
+    except ValueError as e:
+        raise UsageError(str(e)) from None
     restore_backend(backend, next((r.checkpoint for r in runs if r.checkpoint is not None), None))
     label = f"{first.terrain.name} B{first.learn.budget} {len(runs)} run{'s' if len(runs) > 1 else ''}"
     progress = Progress(label, first.generations, quiet)
@@ -520,7 +527,7 @@ def main(argv: list[str] | None = None) -> int:
         runs_cfg, host = configs_from_args(a)
         if a.resume and not a.out.exists():
             raise UsageError(f"--resume: {a.out} does not exist; run without --resume to start")
-        runs = run_group(runs_cfg, a.out, a.resume, host["workers"], a.quiet)
+        runs = run_group(runs_cfg, a.out, a.resume, host["workers"], a.quiet, host["devices"])
     except UsageError as e:
         print(f"error: {e}", file=sys.stderr)
         return EXIT_USAGE

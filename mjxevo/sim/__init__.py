@@ -79,13 +79,15 @@ class MjxBackend:
 
     name = "mjx"
 
-    def __init__(self, settings: SimSettings, batch_size: int, max_templates: int = 8, workers: int | None = None):
+    def __init__(self, settings: SimSettings, batch_size: int, max_templates: int = 8, workers: int | None = None, devices: int | None = None):
+        from mjxevo.sim import sharding
         from mjxevo.sim.mjx_backend import MjxSimulator
 
         s = settings
         self.s = settings
-        self.batch_size = batch_size
-        self.sim = MjxSimulator(s.body, s.terrain, s.physics, s.control, s.fitness, batch_size, max_templates=max_templates)
+        # Every device gets an equal share of the batch (padding repeats body 0).
+        self.batch_size = sharding.round_up_batch(batch_size, sharding.local_devices(devices))
+        self.sim = MjxSimulator(s.body, s.terrain, s.physics, s.control, s.fitness, self.batch_size, max_templates=max_templates, devices=devices)
         self.fallback = MujocoBackend(settings, batch_size, workers)
         self.fallback_bodies = 0
 
@@ -123,8 +125,8 @@ class MjxBackend:
         self.fallback.close()
 
 
-def make_backend(name: str, settings: SimSettings, batch_size: int, workers: int | None = None):
+def make_backend(name: str, settings: SimSettings, batch_size: int, workers: int | None = None, devices: int | None = None):
     resolved = resolve_backend(name)
     if resolved == "mjx":
-        return MjxBackend(settings, batch_size, workers=workers)
+        return MjxBackend(settings, batch_size, workers=workers, devices=devices)
     return MujocoBackend(settings, batch_size, workers)

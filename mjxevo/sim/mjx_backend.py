@@ -23,6 +23,7 @@ from mjxevo.body.layout import layout
 from mjxevo.body.mjcf import build_xml, spawn_height
 from mjxevo.config import BodyConfig, ControlConfig, FitnessConfig, PhysicsConfig, TerrainConfig
 from mjxevo.control import control_step, decode_genes
+from mjxevo.sim import sharding
 from mjxevo.sim import template as tmpl
 
 PARKED_MARGIN = -1e3  # a geom with this margin can never be in contact (MJX-NOTES)
@@ -70,6 +71,7 @@ class MjxSimulator:
         lookahead_adds: int = 2,
         max_templates: int = 8,
         unroll: int = 1,
+        devices: int | None = None,
     ):
         self.body_cfg, self.terrain, self.physics = body_cfg, terrain, physics
         self.control, self.fitness = control, fitness
@@ -80,6 +82,10 @@ class MjxSimulator:
         self.lookahead_adds = lookahead_adds
         self.max_templates = max_templates
         self.unroll = unroll  # physics substeps unrolled per loop iteration (fewer device loop trips)
+        self.devices = sharding.local_devices(devices)
+        self.sharding = sharding.batch_sharding(self.devices)
+        if batch_size % len(self.devices):
+            raise ValueError(f"batch size {batch_size} must be a multiple of the {len(self.devices)} devices")
         self._tight: tmpl.Template | None = None
         self._reference = None
         self._reference_leaves = None
@@ -169,7 +175,7 @@ class MjxSimulator:
         built = [self.body_model(b) for b in distinct]
         if self._reference is None:
             self._reference = self._make_reference(built[0][0])
-            self._data0 = mjx.make_data(self._reference)
+            self._data0 = sharding.put_replicated(mjx.make_data(self._reference), self.sharding)
         ref_leaves, treedef, getters = self._reference_leaves
         per_body = [[get(m) for get in getters] for m, *_ in built]
         if verify:
@@ -181,18 +187,16 @@ class MjxSimulator:
         stacked = []
         for k, ref in enumerate(ref_leaves):
             if per_body[0][k] is None:  # not a per-body quantity: broadcast the reference
-                stacked.append(jnp.broadcast_to(jnp.asarray(ref), (self.batch_size,) + np.shape(ref)))
+                stacked.append(np.broadcast_to(np.asarray(ref), (self.batch_size,) + np.shape(ref)))
             else:
                 values = np.stack([np.asarray(v[k], dtype=np.asarray(ref).dtype).reshape(np.shape(ref)) for v in per_body])
-                stacked.append(jnp.asarray(values[idx]))
+                stacked.append(values[idx])
         model = jax.tree.unflatten(treedef, stacked)
-        return Batch(
-            model=model,
-            set_slot=jnp.asarray(np.stack([built[i][1] for i in order])),
-            hinge_active=jnp.asarray(np.stack([built[i][2] for i in order])),
-            neighbours=jnp.asarray(np.stack([built[i][3] for i in order])),
-            n_bodies=len(bodies),
+        arrays = sharding.put_batched(
+            (model, np.stack([built[i][1] for i in order]), np.stack([built[i][2] for i in order]), np.stack([built[i][3] for i in order])),
+            self.sharding,
         )
+        return Batch(*arrays, n_bodies=len(bodies))
 
     def _put(self, m: mujoco.MjModel) -> mjx.Model:
         mx = mjx.put_model(m)
@@ -219,7 +223,7 @@ class MjxSimulator:
     def rollout(self, batch: Batch, learned: jax.Array, record: bool = False):
         """learned [batch_size, 5 * max_sets] -> (fitness [B], nonfinite [B][, trajectory])."""
         return _rollout_batch(
-            batch.model, self._data0, batch.set_slot, batch.hinge_active, batch.neighbours, jnp.asarray(learned),
+            batch.model, self._data0, batch.set_slot, batch.hinge_active, batch.neighbours, sharding.put_batched(np.asarray(learned, np.float32), self.sharding),
             control=self.control, fitness=self.fitness, joint_range=self.body_cfg.geometry.joint_range,
             genes_per_set=self.control.genes_per_set, substeps=self.physics.substeps(self.control.control_dt), unroll=self.unroll, record=record,
         )
