@@ -60,10 +60,11 @@ def main() -> int:
     p.add_argument("--workers", type=int, default=os.cpu_count())
     p.add_argument("--mjx", action="store_true", help="also run the default preset on MJX and compare with MuJoCo C")
     p.add_argument("--mjx-preset", default="fast")
+    p.add_argument("--no-reference", action="store_true", help="skip the reference rows (e.g. on the GPU host: compare MJX with C only)")
     p.add_argument("--out", type=Path, default=Path("bench/fidelity.json"))
     a = p.parse_args()
     body_cfg = BodyConfig()
-    presets = ["reference"] + a.presets.split(",")
+    presets = ([] if a.no_reference else ["reference"]) + a.presets.split(",")
     result = {"bench": "fidelity", "date": time.strftime("%Y-%m-%d %H:%M:%S"), "pairs": a.pairs, "workers": a.workers, "rows": []}
     a.out.parent.mkdir(parents=True, exist_ok=True)
     ctx = mp.get_context("spawn")
@@ -75,7 +76,7 @@ def main() -> int:
             genes = [hinge_genes(b, learned[i]) for i, b in enumerate(bodies)]
             fit: dict[str, np.ndarray] = {}
             secs: dict[str, float] = {}
-            for name in presets + ["reference+1e-6"]:
+            for name in presets + ([] if a.no_reference else ["reference+1e-6"]):
                 physics = PHYSICS_PRESETS[name.split("+")[0]]
                 perturb = 1e-6 if "+" in name else 0.0
                 tasks = [(body_to_mjcf(b, body_cfg, TerrainConfig(env), physics), genes[i], b.neighbour_matrix(), perturb) for i, b in enumerate(bodies)]
@@ -84,8 +85,8 @@ def main() -> int:
                 secs[name] = float(np.mean([o[2] for o in out]))
                 nonfinite = int(sum(o[1] for o in out))
                 row = {"env": env, "preset": name, "seconds_per_eval": secs[name], "nonfinite": nonfinite,
-                       "mean_fitness": float(fit[name].mean())}
-                if name != "reference":
+                       "mean_fitness": float(fit[name].mean()), "fitness": fit[name].tolist()}
+                if name != "reference" and "reference" in fit:
                     row["spearman_vs_reference"] = spearman(fit[name], fit["reference"])
                 result["rows"].append(row)
                 print(f"{env:6} {name:16} {secs[name]:7.3f} s/eval  rho={row.get('spearman_vs_reference', 1.0):.3f}  nonfinite={nonfinite}", flush=True)
@@ -98,11 +99,12 @@ def main() -> int:
                 t0 = time.perf_counter()
                 f, bad = sim.evaluate(bodies, learned.astype(np.float32))
                 row = {"env": env, "preset": f"mjx-{a.mjx_preset}", "wall_s_incl_compile": time.perf_counter() - t0,
-                       "nonfinite": int(np.asarray(bad).sum()), "mean_fitness": float(np.mean(f)),
-                       "spearman_vs_reference": spearman(f, fit["reference"]),
+                       "nonfinite": int(np.asarray(bad).sum()), "mean_fitness": float(np.mean(f)), "fitness": np.asarray(f).tolist(),
                        "spearman_vs_mujoco_same_preset": spearman(f, fit[a.mjx_preset])}
+                if "reference" in fit:
+                    row["spearman_vs_reference"] = spearman(f, fit["reference"])
                 result["rows"].append(row)
-                print(f"{env:6} mjx-{a.mjx_preset:12} rho vs reference={row['spearman_vs_reference']:.3f} vs C {a.mjx_preset}={row['spearman_vs_mujoco_same_preset']:.3f}", flush=True)
+                print(f"{env:6} mjx-{a.mjx_preset:12} rho vs reference={row.get('spearman_vs_reference', float('nan')):.3f} vs C {a.mjx_preset}={row['spearman_vs_mujoco_same_preset']:.3f}", flush=True)
                 a.out.write_text(json.dumps(result, indent=1))
     print(f"wrote {a.out}")
     return 0
