@@ -1,0 +1,39 @@
+#!/usr/bin/env bash
+# One device call: every GPU measurement of this project, each step time-boxed, results in $OUT.
+#   bash bench/gpu_session.sh sim|learn|runs|study ...   (steps to run, in order)
+set -u
+OUT=${OUT:-/tmp/out}; mkdir -p "$OUT"
+export PYTHONUNBUFFERED=1
+log() { echo "== $(date +%H:%M:%S) $*" | tee -a "$OUT/log.txt"; }
+run_timing() {  # per-generation wall time and evaluations/s of every run under $1
+  python3 - "$1" "$2" <<'PY'
+import json, sqlite3, sys, pathlib
+rows = []
+for db in sorted(pathlib.Path(sys.argv[1]).glob("*/run.sqlite")):
+    c = sqlite3.connect(db)
+    for g, wall, eps, comp in c.execute("SELECT generation, wall_s, evals_per_s, compiles FROM timing ORDER BY generation"):
+        rows.append(dict(run=db.parent.name, generation=g, wall_s=wall, evals_per_s=eps, compiles=comp))
+pathlib.Path(sys.argv[2]).write_text(json.dumps(rows, indent=1))
+for r in rows:
+    print(r)
+PY
+}
+for step in "$@"; do
+  case $step in
+    sim) log sim; timeout 330 python3 bench/bench_sim.py --batches 1,1024,8192,32768 --envs flat,hills --duration 1 --distinct 256 --cpu-workers 16 --time-budget 290 --out "$OUT/sim.json" 2>&1 | grep -v -i warp | tee -a "$OUT/log.txt" ;;
+    learn) log learn; timeout 150 python3 bench/bench_learn.py --out "$OUT/learn.json" 2>&1 | tail -12 | tee -a "$OUT/log.txt" ;;
+    runs)
+      for seeds in 0-4 0; do
+        log "run hills B30 seeds $seeds"
+        timeout 200 python3 -m mjxevo.run --backend mjx --env hills --budget 30 --seeds $seeds --generations 2 --population 10 --offspring 10 --out /tmp/runs-$seeds 2>&1 | grep -v -i warp | tail -6 | tee -a "$OUT/log.txt"
+      done
+      mkdir -p /tmp/allruns && cp -r /tmp/runs-0-4 /tmp/allruns/seeds5 2>/dev/null; cp -r /tmp/runs-0 /tmp/allruns/seeds1 2>/dev/null
+      run_timing /tmp/runs-0-4 "$OUT/run5.json" | tee -a "$OUT/log.txt"; run_timing /tmp/runs-0 "$OUT/run1.json" | tee -a "$OUT/log.txt" ;;
+    study)
+      log "study group: hills B30, 3 controllers x 5 seeds (batch 150)"
+      timeout 240 python3 -m mjxevo.run --backend mjx --env hills --budget 30 --seeds 0-4 --controllers 1,4,8 --generations 1 --population 10 --offspring 10 --out /tmp/study15 2>&1 | grep -v -i warp | tail -4 | tee -a "$OUT/log.txt"
+      run_timing /tmp/study15 "$OUT/study15.json" | tail -3 | tee -a "$OUT/log.txt" ;;
+    fidelity) log fidelity; timeout 200 python3 bench/bench_fidelity.py --pairs 200 --workers 16 --presets fast --no-reference --mjx --out "$OUT/fidelity-mjx.json" 2>&1 | grep -v -i warp | tee -a "$OUT/log.txt" ;;
+  esac
+done
+log done
