@@ -26,17 +26,23 @@ def _generations(db_path: Path) -> int:
         return 0
 
 
-@pytest.mark.parametrize("budget", [1, 3])
+@pytest.mark.parametrize("budget", [1, 3, 30, 50])
 def test_short_run_per_budget(tmp_path, budget):
-    assert main(["--env", "hills", "--budget", str(budget), "--generations", "2", "--out", str(tmp_path), *SMALL]) == 0
+    gens = 2 if budget < 30 else 1
+    assert main(["--env", "hills", "--budget", str(budget), "--generations", str(gens), "--out", str(tmp_path), *SMALL]) == 0
     with RunDatabase(tmp_path / "c1-s0" / "run.sqlite") as db:
         stats = db.generation_stats()
-        assert [s["generation"] for s in stats] == [0, 1, 2]
-        assert stats[-1]["bodies"] == 6 + 2 * 4
-        assert stats[-1]["evaluations"] == budget * (6 + 2 * 4)
-        pop = db.load_population(2)
+        assert [s["generation"] for s in stats] == list(range(gens + 1))
+        assert stats[-1]["bodies"] == 6 + gens * 4
+        assert stats[-1]["evaluations"] == budget * (6 + gens * 4)
+        pop = db.load_population(gens)
         assert len(pop) == 6
         assert all(r["n_evaluations"] == budget for r in pop)
+        # every sample is stored, and the body's fitness is its best sample
+        for r in pop:
+            samples = db.load_samples(r["id"])
+            assert len(samples) == budget
+            assert max(f for f, _ in samples) == pytest.approx(r["fitness"])
         # "fitness of the best body per generation" in one SQL query
         best = db.conn.execute(
             "SELECT p.generation, MAX(i.fitness) FROM population p JOIN individuals i ON i.id = p.individual_id GROUP BY p.generation"
