@@ -147,3 +147,28 @@ def test_config_file_and_unknown_keys(tmp_path, capsys):
     cfg.write_text('[terrain]\nheight = 3\n')
     assert main(["--config", str(cfg), "--out", str(tmp_path / "p"), *SMALL]) == 2
     assert "unknown config key 'height'" in capsys.readouterr().err
+
+
+def test_evosearch_inherits_and_lamarckian_writes_back(tmp_path):
+    import json
+
+    import numpy as np
+
+    from mjxevo.body import Body
+
+    assert main(["--env", "flat", "--budget", "1", "--learner", "evosearch", "--generations", "1", "--out", str(tmp_path / "evo"), *SMALL]) == 0
+    with RunDatabase(tmp_path / "evo" / "c1-s0" / "run.sqlite") as db:
+        for r in db.load_population(1):
+            body = Body.from_json(r["genotype"])
+            used = body.used_controller_sets() or [0]
+            # evosearch evaluates the body's own genes: its one sample is its genotype
+            assert np.allclose(np.asarray(body.controller_genes)[used].reshape(-1), r["learned_params"])
+    assert main(["--env", "flat", "--budget", "3", "--lamarckian", "--generations", "1", "--out", str(tmp_path / "lam"), *SMALL]) == 0
+    with RunDatabase(tmp_path / "lam" / "c1-s0" / "run.sqlite") as db:
+        rows = db.load_population(1)
+        for r in rows:
+            body = Body.from_json(r["genotype"])
+            used = body.used_controller_sets() or [0]
+            assert np.allclose(np.asarray(body.controller_genes)[used].reshape(-1), r["learned_params"])
+        stored = json.loads(db.get_meta("config"))
+        assert stored["learn"]["lamarckian"] is True
