@@ -38,7 +38,6 @@ every Ray node sees.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import shutil
 import sqlite3

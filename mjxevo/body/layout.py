@@ -16,7 +16,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from mjxevo.body.genotype import BRICK, CORE, FACE_DIRECTIONS, HINGE, Body
+from mjxevo.body.genotype import BRICK, CORE, FACE_DIRECTIONS, Body
 from mjxevo.config import ModuleGeometry
 
 
@@ -53,23 +53,6 @@ class BodyLayout:
     @property
     def n_hinges(self) -> int:
         return len(self.clusters) - 1
-
-    def shape(self) -> tuple:
-        """The unordered cluster tree with geom counts: what the MJX template must host."""
-
-        def node(i: int):
-            c = self.clusters[i]
-            return (len(c.geoms), tuple(sorted((node(j) for j in c.children), key=_shape_sort_key)))
-
-        return node(0)
-
-
-def _shape_sort_key(s) -> tuple:
-    return (-_shape_size(s), s)
-
-
-def _shape_size(s) -> int:
-    return 1 + sum(_shape_size(c) for c in s[1])
 
 
 def layout(body: Body, geometry: ModuleGeometry) -> BodyLayout:
@@ -161,4 +144,4 @@ def rot_to_quat(r: np.ndarray) -> np.ndarray:
     return q
 
 
-__all__ = ["BodyLayout", "Cluster", "GeomSpec", "layout", "rot_to_quat", "total_mass", "HINGE"]
+__all__ = ["BodyLayout", "Cluster", "GeomSpec", "layout", "rot_to_quat", "total_mass"]

@@ -152,10 +152,6 @@ class MjxSimulator:
         neighbours[np.ix_(slots, slots)] = own
         return m, set_slot, active, neighbours
 
-    def parked_geoms(self, body: Body) -> np.ndarray:
-        m, *_ = self.body_model(body)
-        return m.geom_rgba[:, 3] == 0
-
     def stack(self, bodies: list[Body], context: list[Body] = (), verify: bool = False) -> Batch:
         """Stack bodies (repeats allowed) into one batch of ``batch_size`` (padded with body 0).
 

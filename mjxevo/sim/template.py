@@ -44,9 +44,6 @@ class Template:
     def children(self, i: int) -> list[int]:
         return [j for j, p in enumerate(self.parents) if p == i]
 
-    def key(self) -> tuple:
-        return (self.parents, self.geom_slots)
-
 
 # ---- a mutable tree used while building and matching templates ----------------------------
 
