@@ -172,3 +172,20 @@ def test_evosearch_inherits_and_lamarckian_writes_back(tmp_path):
             assert np.allclose(np.asarray(body.controller_genes)[used].reshape(-1), r["learned_params"])
         stored = json.loads(db.get_meta("config"))
         assert stored["learn"]["lamarckian"] is True
+
+
+def test_config_from_another_version_is_refused(tmp_path, capsys):
+    import json
+
+    base = ["--env", "flat", "--budget", "1", "--generations", "1", "--out", str(tmp_path), *SMALL]
+    assert main(base) == 0
+    db_path = tmp_path / "c1-s0" / "run.sqlite"
+    with RunDatabase(db_path) as db:
+        stored = json.loads(db.get_meta("config"))
+        stored["config_version"] = 999
+        db.write_meta(config=stored)
+    before = db_path.read_bytes()
+    assert main([*base, "--resume"]) == 2
+    err = capsys.readouterr().err
+    assert "config version 999" in err and len(err.strip().splitlines()) == 1
+    assert db_path.read_bytes() == before
