@@ -75,9 +75,7 @@ def _learn_chunk(backend, bodies, keys, cfg: LearnConfig, context) -> list[BodyO
         return full
 
     if cfg.learner == "evosearch":
-        genes = np.zeros((size, D_MAX), np.float32)
-        for i, b in enumerate(bodies):
-            genes[i, : dims[i]] = _inherited(b)[: dims[i]]
+        genes = _inherited_batch(bodies, dims, size)
         f = objective(genes)
         xs, ys, best_x, best_y = genes[:, None, :], f[:, None], genes, f
     else:
@@ -86,10 +84,7 @@ def _learn_chunk(backend, bodies, keys, cfg: LearnConfig, context) -> list[BodyO
         state = bo.init_from_keys(jnp.asarray(all_keys), jnp.asarray(dim_mask), config)
         if cfg.lamarckian and config.budget > 1:
             # The inherited (written-back) controller is the body's first sample.
-            first = np.zeros((size, D_MAX), np.float32)
-            for i, b in enumerate(bodies):
-                first[i, : dims[i]] = _inherited(b)[: dims[i]]
-            first[n_real:] = first[0]
+            first = _inherited_batch(bodies, dims, size)
             design = state.initial_design.at[:, 0].set(jnp.asarray(first, state.initial_design.dtype))
             state = dataclasses.replace(state, initial_design=design)
         for _ in range(config.budget):
@@ -103,6 +98,15 @@ def _learn_chunk(backend, bodies, keys, cfg: LearnConfig, context) -> list[BodyO
         fit = float(best_y[i]) if np.isfinite(best_y[i]) else 0.0
         outcomes.append(BodyOutcome(fit, best_x[i, :d].copy(), xs[i, :, :d].copy(), ys[i].copy(), int(nonfinite[i])))
     return outcomes
+
+
+def _inherited_batch(bodies: list[Body], dims: np.ndarray, size: int) -> np.ndarray:
+    """[size, D_MAX] inherited genes of each body (padding rows repeat body 0)."""
+    genes = np.zeros((size, D_MAX), np.float32)
+    for i, b in enumerate(bodies):
+        genes[i, : dims[i]] = _inherited(b)[: dims[i]]
+    genes[len(bodies) :] = genes[0]
+    return genes
 
 
 def _inherited(body: Body) -> np.ndarray:

@@ -100,7 +100,10 @@ class MjxSimulator:
 
     # ---- host side: templates and stacking --------------------------------------------
     def fits(self, body: Body) -> bool:
-        return self.template is not None and tmpl.embed(self.template, layout(body, self.body_cfg.geometry)) is not None
+        return self._hosts(layout(body, self.body_cfg.geometry))
+
+    def _hosts(self, lay) -> bool:
+        return self.template is not None and tmpl.embed(self.template, lay) is not None
 
     def fit(self, bodies: list[Body], context: list[Body] = ()) -> list[int]:
         """Grow the template (within the compile budget) to host ``bodies``.
@@ -110,12 +113,13 @@ class MjxSimulator:
         so that one growth covers the next generations too.  Returns the indices of the
         bodies that still do not fit (only once ``max_templates`` is spent).
         """
-        missing = [i for i, b in enumerate(bodies) if not self.fits(b)]
+        geometry = self.body_cfg.geometry
+        own = [layout(b, geometry) for b in bodies]  # laid out once, checked before and after growth
+        missing = [i for i, lay in enumerate(own) if not self._hosts(lay)]
         if not missing or self.template_growths >= self.max_templates:
             return missing
-        geometry = self.body_cfg.geometry
         rng = np.random.default_rng(self.template_growths)  # deterministic look-ahead
-        lays = [layout(bodies[i], geometry) for i in missing] + [layout(b, geometry) for b in context]
+        lays = [own[i] for i in missing] + [layout(b, geometry) for b in context]
         for b in context:
             grown = b.copy()
             for _ in range(self.lookahead_adds):
@@ -129,7 +133,7 @@ class MjxSimulator:
         self.template_growths += 1
         self._data0 = None
         self._reference = None
-        return [i for i, b in enumerate(bodies) if not self.fits(b)]
+        return [i for i, lay in enumerate(own) if not self._hosts(lay)]
 
     def body_model(self, body: Body) -> tuple[mujoco.MjModel, np.ndarray, np.ndarray, np.ndarray]:
         """The body written into the template: (MjModel, set_slot[H], active[H], neighbours[H,H])."""
