@@ -12,7 +12,7 @@ import json
 from dataclasses import dataclass, field
 from typing import Any
 
-CONFIG_VERSION = 1
+CONFIG_VERSION = 2  # 2: PhysicsConfig.max_contacts
 
 
 @dataclass(frozen=True)
@@ -97,6 +97,13 @@ class PhysicsConfig:
     ls_iterations: int = 50
     tolerance: float = 1e-8
     cone: str = "pyramidal"
+    # MJX only: keep the `max_contacts` deepest contact candidates per step (MJX's
+    # `max_contact_points`).  MJX computes a fixed set of contact slots (4 per robot
+    # box and terrain), and every slot becomes constraint rows whether it touches or not;
+    # a walking robot of <= 30 modules has at most ~25 penetrating contacts at once
+    # (bench/RESULTS.md), so the cap drops only empty slots.  0: no cap.  MuJoCo C
+    # has dynamic contacts and ignores it.
+    max_contacts: int = 32
 
     def substeps(self, control_dt: float) -> int:
         n = control_dt / self.timestep

@@ -131,10 +131,16 @@ def build_xml(
         )
         sensors.append(f'<touch name="t{i}" site="s{i}"/>')
     robot = "\n".join(body_xml(0, "    "))
+    custom = (
+        f'<custom><numeric name="max_contact_points" data="{physics.max_contacts}"/></custom>'
+        if physics.max_contacts > 0
+        else ""
+    )
     return f"""<mujoco model="mjxevo">
   <compiler angle="radian" autolimits="true"/>
   {_option_xml(physics)}
   <size memory="64M"/>
+  {custom}
   <asset>{asset}</asset>
   <worldbody>
     <light pos="0 0 5" dir="0 0 -1" directional="true"/>

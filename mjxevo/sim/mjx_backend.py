@@ -27,6 +27,10 @@ from mjxevo.sim import sharding
 from mjxevo.sim import template as tmpl
 
 PARKED_MARGIN = -1e3  # a geom with this margin can never be in contact (MJX-NOTES)
+# With `max_contact_points` MJX keeps the deepest contact candidates.  A parked geom is a
+# 1 mm box at its body's origin, which lies inside the robot, so its candidates are never
+# deeper than a real penetrating contact (dist < 0) and cannot crowd one out.  (Moving
+# parked geoms away does not work: a flipped body would carry them under the ground.)
 
 _COMPILES = {"count": 0}
 

@@ -4,6 +4,8 @@ Physics here is converged (50 solver iterations) so that padding cannot change w
 unconverged solve stops (MJX-NOTES); horizons are short to keep CPU time small.
 """
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -71,6 +73,18 @@ def test_padded_equals_own_model_and_mujoco_c(padded):
         assert err[0] < C_TOL_BEFORE_CONTACT  # the first 50 ms: falling freely under actuation
         assert err.max() < C_TOL[env]
         assert abs(c.fitness - fit[i]) < C_TOL[env]
+
+
+def test_contact_cap_drops_only_empty_contact_slots(padded):
+    """max_contacts keeps the deepest candidates: with fewer real contacts than the cap the
+    rollout equals the uncapped one (the cap only removes empty constraint rows)."""
+    env, sim, bodies, learned, fit, bad, traj = padded
+    assert CONVERGED.max_contacts > 0 and 4 * sim.template.n_geoms > CONVERGED.max_contacts  # the cap is active
+    uncapped = dataclasses.replace(CONVERGED, max_contacts=0)
+    free = MjxSimulator(BODY, TerrainConfig(env), uncapped, CONTROL, FIT, batch_size=N)
+    f_free, _, t_free = free.rollout(free.stack(bodies), learned, record=True)
+    assert free.template.n_geoms == sim.template.n_geoms
+    assert np.abs(np.asarray(t_free) - traj).max() < PAD_TOL[env]
 
 
 def test_new_bodies_in_the_template_do_not_recompile(padded):
