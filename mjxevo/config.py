@@ -12,7 +12,7 @@ import json
 from dataclasses import dataclass, field
 from typing import Any
 
-CONFIG_VERSION = 2  # 2: PhysicsConfig.max_contacts
+CONFIG_VERSION = 2  # 2: PhysicsConfig.max_contacts / max_geom_pairs, TerrainConfig.hill_geometry
 
 
 @dataclass(frozen=True)
@@ -76,12 +76,31 @@ class TerrainConfig:
     length: float = 40.0  # along x (walking direction), centred on the spawn
     width: float = 40.0  # along y
     grid_step: float = 0.1  # heightfield resolution along x (m)
+    # How hills are built: "hfield" (a 2-row heightfield, any profile) or "boxes" (two
+    # slanted boxes per ridge on the ground plane: exact for the triangle profile, and in
+    # MJX robot-vs-box pairs are culled to the nearest few, unlike heightfield prisms:
+    # ~10x faster, bench/RESULTS.md).  "auto": boxes where they are exact, else hfield.
+    hill_geometry: str = "auto"
 
     def __post_init__(self) -> None:
         if self.name not in TERRAINS:
             raise ValueError(f"terrain name {self.name!r}: allowed {', '.join(TERRAINS)}")
         if self.hill_profile not in ("triangle", "sine"):
             raise ValueError(f"hill_profile {self.hill_profile!r}: allowed triangle, sine")
+        if self.hill_geometry not in ("auto", "hfield", "boxes"):
+            raise ValueError(f"hill_geometry {self.hill_geometry!r}: allowed auto, hfield, boxes")
+        if self.hill_geometry == "boxes" and self.hill_profile != "triangle":
+            raise ValueError("hill_geometry 'boxes' builds triangle ridges only: use hill_profile 'triangle' or hill_geometry 'hfield'")
+        if self.hill_geometry == "boxes" and self.hill_height > self.hill_base / 2:
+            # Steeper than 45 degrees, a slope box's far end would poke out of the other slope.
+            raise ValueError(f"hill_geometry 'boxes' needs slopes <= 45 degrees: hill_height {self.hill_height} > hill_base / 2")
+
+    @property
+    def ridge_boxes(self) -> bool:
+        """Whether hills are built from boxes (see hill_geometry)."""
+        if self.hill_geometry == "auto":
+            return self.hill_profile == "triangle" and self.hill_height <= self.hill_base / 2
+        return self.hill_geometry == "boxes"
 
 
 TERRAINS = ("flat", "hills")
@@ -104,6 +123,9 @@ class PhysicsConfig:
     # (bench/RESULTS.md), so the cap drops only empty slots.  0: no cap.  MuJoCo C
     # has dynamic contacts and ignores it.
     max_contacts: int = 32
+    # MJX only: box-box candidate pairs (robot vs terrain boxes) kept after a bounding-sphere
+    # cull (MJX's `max_geom_pairs`); plane and heightfield pairs are never culled.  0: off.
+    max_geom_pairs: int = 64
 
     def substeps(self, control_dt: float) -> int:
         n = control_dt / self.timestep

@@ -131,11 +131,9 @@ def build_xml(
         )
         sensors.append(f'<touch name="t{i}" site="s{i}"/>')
     robot = "\n".join(body_xml(0, "    "))
-    custom = (
-        f'<custom><numeric name="max_contact_points" data="{physics.max_contacts}"/></custom>'
-        if physics.max_contacts > 0
-        else ""
-    )
+    numerics = [("max_contact_points", physics.max_contacts), ("max_geom_pairs", physics.max_geom_pairs)]
+    numerics = "".join(f'<numeric name="{k}" data="{v}"/>' for k, v in numerics if v > 0)
+    custom = f"<custom>{numerics}</custom>" if numerics else ""
     return f"""<mujoco model="mjxevo">
   <compiler angle="radian" autolimits="true"/>
   {_option_xml(physics)}

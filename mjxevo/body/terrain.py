@@ -2,10 +2,11 @@
 
 Hills are ridges across the walking direction (+x), one every ``hill_period`` metres,
 the first ``first_ridge`` metres ahead of the spawn (and mirrored behind it, so a robot
-walking backwards meets the same terrain).  They are a MuJoCo heightfield of two rows
-(the profile only varies along x); with the default 0.1 m grid the triangular ridges'
-corners land exactly on grid points, so the piecewise-linear heightfield *is* the
-profile, not an approximation of it.
+walking backwards meets the same terrain).  Triangular ridges are built from two slanted boxes each
+on the ground plane (exact, and cheap in MJX: box pairs are culled by distance); other
+profiles are a MuJoCo heightfield of two rows (the profile only varies along x).  With the
+default 0.1 m grid the triangular ridges' corners land exactly on grid points, so the
+piecewise-linear heightfield is exact for them too.
 """
 
 from __future__ import annotations
@@ -46,14 +47,48 @@ def max_height_between(cfg: TerrainConfig, x0: float, x1: float) -> float:
     return float(height_at(cfg, xs).max())
 
 
+RIDGE_BOX_THICKNESS = 0.4  # m: deep enough that every slope box's underside stays underground
+
+
+def _plane(cfg: TerrainConfig, contact: str) -> str:
+    return f'<geom name="terrain" type="plane" size="{cfg.length / 2} {cfg.width / 2} 0.1" {contact} rgba="0.6 0.7 0.6 1"/>'
+
+
+def _ridge_boxes(cfg: TerrainConfig, contact: str) -> list[str]:
+    """Two boxes per triangular ridge whose top faces are its two slopes.
+
+    A slope box's top face runs exactly from the ridge foot to its crest; the box extends
+    below it (perpendicular to the slope), so its foot end lies underground and, for slopes
+    of at most 45 degrees, its crest end lies inside the other slope's box: the union's
+    surface is the triangle profile, nothing else.
+    """
+    half_base, h, t = cfg.hill_base / 2, cfg.hill_height, RIDGE_BOX_THICKNESS
+    slope = float(np.hypot(half_base, h))
+    angle = float(np.arctan2(h, half_base))
+    out = []
+    for k, c in enumerate(ridge_centres(cfg)):
+        for side, sign in (("up", -1.0), ("down", 1.0)):
+            # Centre: the slope's midpoint moved t/2 into the ridge along the slope's inward normal.
+            mid = np.array([c + sign * half_base / 2, h / 2])
+            inward = np.array([-sign * np.sin(angle), -np.cos(angle)])
+            centre = mid + inward * t / 2
+            # Rotation about +y by -sign*angle tilts the box's top face onto the slope.
+            a = -sign * angle
+            quat = f"{np.cos(-a / 2):.12g} 0 {np.sin(-a / 2):.12g} 0"
+            out.append(
+                f'<geom name="ridge{k}_{side}" type="box" size="{slope / 2:.12g} {cfg.width / 2} {t / 2}" '
+                f'pos="{centre[0]:.12g} 0 {centre[1]:.12g}" quat="{quat}" {contact} rgba="0.6 0.7 0.6 1"/>'
+            )
+    return out
+
+
 def terrain_xml(cfg: TerrainConfig) -> tuple[str, str]:
     """(asset xml, worldbody xml) of the terrain. Terrain geoms collide with robots only."""
     contact = 'contype="0" conaffinity="1"'
     if cfg.name == "flat" or cfg.hill_height == 0:
-        return "", (
-            f'<geom name="terrain" type="plane" size="{cfg.length / 2} {cfg.width / 2} 0.1" '
-            f'{contact} rgba="0.6 0.7 0.6 1"/>'
-        )
+        return "", _plane(cfg, contact)
+    if cfg.ridge_boxes:
+        return "", "\n    ".join([_plane(cfg, contact)] + _ridge_boxes(cfg, contact))
     xs = heightfield_columns(cfg)
     row = height_at(cfg, xs) / cfg.hill_height
     data = " ".join(f"{v:.9g}" for v in np.concatenate([row, row]))

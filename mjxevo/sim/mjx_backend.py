@@ -27,6 +27,7 @@ from mjxevo.sim import sharding
 from mjxevo.sim import template as tmpl
 
 PARKED_MARGIN = -1e3  # a geom with this margin can never be in contact (MJX-NOTES)
+PARKED_CULL_RADIUS = 1e6
 # With `max_contact_points` MJX keeps the deepest contact candidates.  A parked geom is a
 # 1 mm box at its body's origin, which lies inside the robot, so its candidates are never
 # deeper than a real penetrating contact (dist < 0) and cannot crowd one out.  (Moving
@@ -205,10 +206,11 @@ class MjxSimulator:
     def _put(self, m: mujoco.MjModel) -> mjx.Model:
         mx = mjx.put_model(m)
         rb = np.asarray(mx._impl.geom_rbound_hfield).copy()
-        # Robot geoms: the core box is geom 1 (first geom of the root cluster); any other
-        # slot can hold at most a brick, the largest of the other module boxes.
-        rb[1] = self.core_rbound
-        rb[2:] = self.hfield_rbound
+        # Robot geoms follow the terrain's: the core box is the first (the root cluster's
+        # first geom); any other slot can hold at most a brick, the largest other module box.
+        first = int(np.argmax(m.geom_bodyid > 0))
+        rb[first] = self.core_rbound
+        rb[first + 1 :] = self.hfield_rbound
         return mx.replace(_impl=mx._impl.replace(geom_rbound_hfield=rb))
 
     def _make_reference(self, m: mujoco.MjModel) -> mjx.Model:
@@ -252,6 +254,10 @@ def _field_getter(names: list[str]):
         return lambda m: None  # MJX-private fields (solver options, sizes): same for all bodies
     if names[0] in ("opt", "stat"):
         return lambda m: getattr(getattr(m, names[0]), names[1])
+    if names[0] == "geom_rbound":
+        # Bounding spheres only serve MJX's pair cull (max_geom_pairs): a negative radius
+        # ranks a parked geom's pairs last, so they never take a real pair's place.
+        return lambda m: np.where(m.geom_rgba[:, 3] == 0, -PARKED_CULL_RADIUS, m.geom_rbound)
     if names[0] == "geom_margin":
         # Parked geoms are the transparent ones: their contacts are switched off.
         return lambda m: np.where(m.geom_rgba[:, 3] == 0, PARKED_MARGIN, m.geom_margin)

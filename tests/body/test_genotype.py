@@ -112,6 +112,6 @@ def test_spawn_puts_bounding_box_bottom_above_ground():
         d = mujoco.MjData(m)
         mujoco.mj_forward(m, d)
         # Bottom of each robot box: centre z minus its half extent along world z.
-        lows = [d.geom_xpos[g][2] - (np.abs(d.geom_xmat[g].reshape(3, 3)) @ m.geom_size[g])[2] for g in range(1, m.ngeom)]
+        lows = [d.geom_xpos[g][2] - (np.abs(d.geom_xmat[g].reshape(3, 3)) @ m.geom_size[g])[2] for g in np.flatnonzero(m.geom_bodyid > 0)]
         assert min(lows) == pytest.approx(0.1, abs=1e-9)
         assert d.qpos[0] == 0 and d.qpos[1] == 0

@@ -34,6 +34,11 @@ C_TOL_BEFORE_CONTACT = 1e-5  # MJX vs MuJoCo C while airborne (same model, same 
 C_TOL = {"flat": 0.05, "hills": 0.15}
 
 
+def _terrain(env):
+    # Hills with the first ridge under the robots, so that slopes are touched within 1 s.
+    return TerrainConfig(env, first_ridge=0.3) if env == "hills" else TerrainConfig(env)
+
+
 def _bodies(seed):
     rng = np.random.default_rng(seed)
     bodies = [random_body(rng, int(rng.integers(5, 11)), 4) for _ in range(N)]
@@ -45,7 +50,7 @@ def _bodies(seed):
 def padded(request):
     env = request.param
     bodies, learned = _bodies(3 if env == "flat" else 4)
-    sim = MjxSimulator(BODY, TerrainConfig(env), CONVERGED, CONTROL, FIT, batch_size=N)
+    sim = MjxSimulator(BODY, _terrain(env), CONVERGED, CONTROL, FIT, batch_size=N)
     batch = sim.stack(bodies, verify=True)
     fit, bad, traj = sim.rollout(batch, learned, record=True)
     return env, sim, bodies, learned, np.asarray(fit), np.asarray(bad), np.asarray(traj)
@@ -54,13 +59,13 @@ def padded(request):
 def test_template_pads_bodies(padded):
     env, sim, bodies, *_ = padded
     assert sim.template.n_hinges >= max(b.n_hinges for b in bodies)
-    assert sim.template.n_geoms > max(len(sim.body_model(b)[0].geom_bodyid) - 1 for b in bodies) - 1
+    assert sim.template.n_geoms >= max(int((sim.body_model(b)[0].geom_bodyid > 0).sum()) for b in bodies)
 
 
 def test_padded_equals_own_model_and_mujoco_c(padded):
     env, sim, bodies, learned, fit, bad, traj = padded
     assert not bad.any()
-    terrain = TerrainConfig(env)
+    terrain = _terrain(env)
     for i in (0, 1):  # two bodies against their own unpadded template: one compile each
         own = MjxSimulator(BODY, terrain, CONVERGED, CONTROL, FIT, batch_size=1, geom_headroom=0, geom_headroom_factor=1.0, lookahead_adds=0)
         f_own, _, t_own = own.rollout(own.stack([bodies[i]]), learned[i : i + 1], record=True)
@@ -80,8 +85,8 @@ def test_contact_cap_drops_only_empty_contact_slots(padded):
     rollout equals the uncapped one (the cap only removes empty constraint rows)."""
     env, sim, bodies, learned, fit, bad, traj = padded
     assert CONVERGED.max_contacts > 0 and 4 * sim.template.n_geoms > CONVERGED.max_contacts  # the cap is active
-    uncapped = dataclasses.replace(CONVERGED, max_contacts=0)
-    free = MjxSimulator(BODY, TerrainConfig(env), uncapped, CONTROL, FIT, batch_size=N)
+    uncapped = dataclasses.replace(CONVERGED, max_contacts=0, max_geom_pairs=0)
+    free = MjxSimulator(BODY, _terrain(env), uncapped, CONTROL, FIT, batch_size=N)
     f_free, _, t_free = free.rollout(free.stack(bodies), learned, record=True)
     assert free.template.n_geoms == sim.template.n_geoms
     assert np.abs(np.asarray(t_free) - traj).max() < PAD_TOL[env]
