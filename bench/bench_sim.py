@@ -71,6 +71,9 @@ def main() -> int:
     p.add_argument("--max-modules", type=int, default=15)
     p.add_argument("--cpu-workers", type=int, default=os.cpu_count())
     p.add_argument("--cpu-evals", type=int, default=0, help="MuJoCo C evaluations per terrain (0: 4 per worker)")
+    p.add_argument("--cpu-duration", type=float, default=0.0, help="simulated seconds per MuJoCo C evaluation (0: --duration)")
+    p.add_argument("--hill-geometry", default="auto", help="auto | boxes | hfield")
+    p.add_argument("--max-contacts", type=int, default=None, help="override the preset's MJX contact cap (0: none)")
     p.add_argument("--skip-raw", action="store_true")
     p.add_argument("--unroll", type=int, default=1, help="physics substeps unrolled per device loop iteration")
     p.add_argument("--time-budget", type=float, default=1e9, help="stop starting new rows after this many seconds")
@@ -84,6 +87,8 @@ def main() -> int:
 
     start = time.perf_counter()
     physics = PHYSICS_PRESETS[a.physics]
+    if a.max_contacts is not None:
+        physics = dataclasses.replace(physics, max_contacts=a.max_contacts)
     control = ControlConfig(duration=a.duration)
     steps = control.control_steps * physics.substeps(control.control_dt)
     scale = 30.0 / a.duration
@@ -91,7 +96,7 @@ def main() -> int:
     result = {
         "bench": "sim", "date": time.strftime("%Y-%m-%d %H:%M:%S"), "device": device_name(), "host": platform.node(),
         "cpu_count": os.cpu_count(), "physics": dataclasses.asdict(physics), "duration_s": a.duration,
-        "steps_per_rollout": steps, "unroll": a.unroll, "argv": sys.argv[1:], "rows": [],
+        "steps_per_rollout": steps, "unroll": a.unroll, "hill_geometry": a.hill_geometry, "argv": sys.argv[1:], "rows": [],
     }
     a.out.parent.mkdir(parents=True, exist_ok=True)
 
@@ -100,7 +105,7 @@ def main() -> int:
 
     print(f"{'env':6} {'backend':8} {'batch':>6} {'nodes':>5} {'geoms':>5} {'compile s':>9} {'run s':>8} {'evals30/s':>10} {'Msteps/s':>9} {'vs raw':>7}")
     for env in a.envs.split(","):
-        terrain = TerrainConfig(env)
+        terrain = TerrainConfig(env, hill_geometry=a.hill_geometry)
         bodies, learned = bodies_for(1, a.distinct, a.min_modules, a.max_modules)
         fixed = sorted(bodies, key=lambda b: b.n_modules)[len(bodies) // 2]
         for batch in [int(b) for b in a.batches.split(",")]:
@@ -139,20 +144,24 @@ def main() -> int:
                     ratio = f"{pad['ratio_vs_raw']:.2f}" if (raw and pad and kind == 'raw') else ""
                     print(f"{env:6} {kind:8} {batch:6d} {row['nodes']:5d} {row['geoms']:5d} {row['compile_s']:9.1f} {row['run_s']:8.3f} {row['evals30_per_s']:10.1f} {row['robot_steps_per_s'] / 1e6:9.3f} {ratio:>7}", flush=True)
                 save()
-        # MuJoCo C on all cores: the same distinct bodies, same preset and duration.
+        # MuJoCo C on all cores: the same distinct bodies, same preset (30-s evaluations
+        # with --cpu-duration 30, so per-job overhead does not flatter MJX).
         n = a.cpu_evals or 4 * a.cpu_workers
+        cpu_control = ControlConfig(duration=a.cpu_duration or a.duration)
+        cpu_steps = cpu_control.control_steps * physics.substeps(cpu_control.control_dt)
+        cpu_scale = 30.0 / cpu_control.duration
         jobs = []
         for i in range(n):
             b = bodies[i % len(bodies)]
             xml = body_to_mjcf(b, body_cfg, terrain, physics)
             jobs.append(CpuJob(xml, hinge_genes(b, learned[i % len(bodies)]), b.neighbour_matrix()))
-        with CpuPool(control, fit_cfg, body_cfg.geometry.joint_range, workers=a.cpu_workers) as pool:
+        with CpuPool(cpu_control, fit_cfg, body_cfg.geometry.joint_range, workers=a.cpu_workers) as pool:
             pool.map(jobs[: a.cpu_workers])  # start the workers, compile their first models
             t0 = time.perf_counter()
             pool.map(jobs)
             run_s = time.perf_counter() - t0
-        row = dict(env=env, backend="mujoco-c", batch=n, workers=a.cpu_workers, run_s=run_s,
-                   evals30_per_s=n / run_s / scale, robot_steps_per_s=n * steps / run_s)
+        row = dict(env=env, backend="mujoco-c", batch=n, workers=a.cpu_workers, run_s=run_s, duration_s=cpu_control.duration,
+                   evals30_per_s=n / run_s / cpu_scale, robot_steps_per_s=n * cpu_steps / run_s)
         result["rows"].append(row)
         print(f"{env:6} {'mujoco':8} {n:6d} {'':5} {'':5} {'':9} {run_s:8.3f} {row['evals30_per_s']:10.1f} {row['robot_steps_per_s'] / 1e6:9.3f}   ({a.cpu_workers} workers)", flush=True)
         save()

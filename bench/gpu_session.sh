@@ -21,6 +21,7 @@ PY
 for step in "$@"; do
   case $step in
     sim) log sim; timeout 330 python3 bench/bench_sim.py --batches 1,1024,8192,32768 --envs flat,hills --duration 1 --distinct 256 --cpu-workers 16 --time-budget 290 --out "$OUT/sim.json" 2>&1 | grep -v -i warp | tee -a "$OUT/log.txt" ;;
+    sim2) log sim2; timeout 540 python3 bench/bench_sim.py --batches 1,1024,8192,32768 --envs flat,hills --duration 1 --distinct 256 --cpu-workers 16 --cpu-evals 256 --cpu-duration 30 --time-budget 480 --out "$OUT/sim2.json" 2>&1 | grep -v -i warp | tee -a "$OUT/log.txt" ;;
     learn) log learn; timeout 150 python3 bench/bench_learn.py --out "$OUT/learn.json" 2>&1 | tail -12 | tee -a "$OUT/log.txt" ;;
     runs)
       for seeds in 0-4 0; do
