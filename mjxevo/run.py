@@ -206,7 +206,10 @@ def configs_from_args(a: argparse.Namespace) -> tuple[list[RunConfig], dict]:
     if hill is not None:
         if not 0 <= float(hill) <= 2:
             raise UsageError(f"--hill-height {hill}: allowed 0..2 m")
-        terrain = dataclasses.replace(terrain, hill_height=float(hill))
+        try:
+            terrain = dataclasses.replace(terrain, hill_height=float(hill))
+        except ValueError as e:  # e.g. too steep for box-built hills
+            raise UsageError(f"--hill-height {hill}: {e}") from None
     control = _section(C.ControlConfig, C.ControlConfig(), file.get("control", {}), "[control]")
     duration = pick("duration", None)
     if duration is not None:

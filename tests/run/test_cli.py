@@ -98,12 +98,25 @@ def test_kill9_and_resume_equals_uninterrupted(tmp_path):
         (["--physics", "turbo"], "--physics 'turbo': allowed"),
         (["--learner", "sgd"], "--learner 'sgd': allowed"),
         (["--seed", "1", "--seeds", "0-2"], "--seed and --seeds"),
+        (["--hill-height", "3"], "--hill-height 3"),
     ],
 )
 def test_bad_flags_exit_2_with_one_line(capsys, tmp_path, argv, message):
     assert main([*argv, "--out", str(tmp_path / "x")]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and message in err[0]
+    assert not (tmp_path / "x").exists()
+
+
+def test_bad_terrain_settings_in_a_config_file_exit_2(capsys, tmp_path):
+    cfg = tmp_path / "c.toml"
+    cfg.write_text('[terrain]\nhill_geometry = "boxes"\n')
+    assert main(["--config", str(cfg), "--env", "hills", "--hill-height", "0.6", "--out", str(tmp_path / "x")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "45 degrees" in err[0]
+    cfg.write_text('[terrain]\nhill_geometry = "mesh"\n')
+    assert main(["--config", str(cfg), "--out", str(tmp_path / "x")]) == 2
+    assert "allowed auto, hfield, boxes" in capsys.readouterr().err
     assert not (tmp_path / "x").exists()
 
 
