@@ -27,6 +27,7 @@ for step in "$@"; do
       log "run hills B30 30-s seeds $seeds"
       timeout 420 python3 -m mjxevo.run --backend mjx --env hills --budget 30 --seeds $seeds --generations 2 --population 10 --offspring 10 --out /tmp/$step 2>&1 | grep -v -i warp | tr '\r' '\n' | tail -8 | tee -a "$OUT/log.txt"
       run_timing /tmp/$step "$OUT/$step.json" | tee -a "$OUT/log.txt" ;;
+    latency) log latency; timeout 420 python3 bench/bench_latency.py --batches 1,64,1024 --envs hills --timeout 130 --out "$OUT/latency.json" 2>&1 | grep -v -i warp | tee -a "$OUT/log.txt" ;;
     learn) log learn; timeout 150 python3 bench/bench_learn.py --out "$OUT/learn.json" 2>&1 | tail -12 | tee -a "$OUT/log.txt" ;;
     runs)
       for seeds in 0-4 0; do
