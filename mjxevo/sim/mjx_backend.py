@@ -72,7 +72,7 @@ class MjxSimulator:
         batch_size: int,
         max_sets: int = 8,
         geom_headroom: int = 1,
-        geom_headroom_factor: float = 1.25,
+        geom_headroom_factor: float = 1.0,
         lookahead_adds: int = 2,
         max_templates: int = 8,
         unroll: int = 1,
