@@ -227,7 +227,8 @@ class MjxSimulator:
 
     # ---- device side ------------------------------------------------------------------
     def rollout(self, batch: Batch, learned: jax.Array, record: bool = False):
-        """learned [batch_size, 5 * max_sets] -> (fitness [B], nonfinite [B][, trajectory])."""
+        """learned [batch_size, 5 * max_sets] -> (fitness [B], nonfinite [B]); with ``record``
+        also the core position [B, T, 3] and the active contact count [B, T] after each tick."""
         return _rollout_batch(
             batch.model, self._data0, batch.set_slot, batch.hinge_active, batch.neighbours, sharding.put_batched(np.asarray(learned, np.float32), self.sharding),
             control=self.control, fitness=self.fitness, joint_range=self.body_cfg.geometry.joint_range,
@@ -282,7 +283,7 @@ def rollout_one(model, data0, set_slot, hinge_active, neighbours, learned, *, co
         target, phase = control_step(phase, touch, params, neighbours, control, joint_range, jnp)
         d = d.replace(ctrl=d.ctrl.at[0::2].set(target * mask))
         d = jax.lax.fori_loop(0, substeps, physics_step, d, unroll=unroll)
-        return (d, phase), (d.qpos[:3] if record else None)
+        return (d, phase), ((d.qpos[:3], active_contacts(d)) if record else None)
 
     (data, _), traj = jax.lax.scan(control_tick, (data, jnp.zeros(n_h, data.qpos.dtype)), None, length=control.control_steps)
     end = data.qpos[:3]
@@ -290,7 +291,15 @@ def rollout_one(model, data0, set_slot, hinge_active, neighbours, learned, *, co
     fell = end[2] < fitness.fall_z
     score = jnp.where(nonfinite | fell, 0.0, end[0] - model.qpos0[0])
     score = jnp.where(jnp.isfinite(score), score, 0.0)
-    return (score, nonfinite, traj) if record else (score, nonfinite)
+    return (score, nonfinite, *traj) if record else (score, nonfinite)
+
+
+def active_contacts(d) -> jax.Array:
+    """Contacts that generate force in this state (dist below the included margin).
+
+    With `max_contacts` = K, a count of K means the cap may have dropped a real contact."""
+    contact = d._impl.contact
+    return jnp.sum(contact.dist < contact.includemargin)
 
 
 

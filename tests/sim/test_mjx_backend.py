@@ -52,8 +52,8 @@ def padded(request):
     bodies, learned = _bodies(3 if env == "flat" else 4)
     sim = MjxSimulator(BODY, _terrain(env), CONVERGED, CONTROL, FIT, batch_size=N)
     batch = sim.stack(bodies, verify=True)
-    fit, bad, traj = sim.rollout(batch, learned, record=True)
-    return env, sim, bodies, learned, np.asarray(fit), np.asarray(bad), np.asarray(traj)
+    fit, bad, traj, contacts = sim.rollout(batch, learned, record=True)
+    return env, sim, bodies, learned, np.asarray(fit), np.asarray(bad), np.asarray(traj), np.asarray(contacts)
 
 
 def test_template_pads_bodies(padded):
@@ -63,12 +63,12 @@ def test_template_pads_bodies(padded):
 
 
 def test_padded_equals_own_model_and_mujoco_c(padded):
-    env, sim, bodies, learned, fit, bad, traj = padded
+    env, sim, bodies, learned, fit, bad, traj, _ = padded
     assert not bad.any()
     terrain = _terrain(env)
     for i in (0, 1):  # two bodies against their own unpadded template: one compile each
         own = MjxSimulator(BODY, terrain, CONVERGED, CONTROL, FIT, batch_size=1, geom_headroom=0, geom_headroom_factor=1.0, lookahead_adds=0)
-        f_own, _, t_own = own.rollout(own.stack([bodies[i]]), learned[i : i + 1], record=True)
+        f_own, _, t_own, _ = own.rollout(own.stack([bodies[i]]), learned[i : i + 1], record=True)
         assert own.template.n_nodes == bodies[i].n_hinges + 1
         assert np.abs(np.asarray(t_own)[0] - traj[i]).max() < PAD_TOL[env]
     for i, body in enumerate(bodies):
@@ -83,12 +83,15 @@ def test_padded_equals_own_model_and_mujoco_c(padded):
 def test_contact_cap_drops_only_empty_contact_slots(padded):
     """max_contacts keeps the deepest candidates: with fewer real contacts than the cap the
     rollout equals the uncapped one (the cap only removes empty constraint rows)."""
-    env, sim, bodies, learned, fit, bad, traj = padded
+    env, sim, bodies, learned, fit, bad, traj, contacts = padded
     assert CONVERGED.max_contacts > 0 and 4 * sim.template.n_geoms > CONVERGED.max_contacts  # the cap is active
     uncapped = dataclasses.replace(CONVERGED, max_contacts=0, max_geom_pairs=0)
     free = MjxSimulator(BODY, _terrain(env), uncapped, CONTROL, FIT, batch_size=N)
-    f_free, _, t_free = free.rollout(free.stack(bodies), learned, record=True)
+    f_free, _, t_free, c_free = free.rollout(free.stack(bodies), learned, record=True)
     assert free.template.n_geoms == sim.template.n_geoms
+    # The premise: the robots touch (and on hills, the ridge), but never with more than K points.
+    c_free = np.asarray(c_free)
+    assert 0 < c_free.max() < CONVERGED.max_contacts and contacts.max() < CONVERGED.max_contacts
     assert np.abs(np.asarray(t_free) - traj).max() < PAD_TOL[env]
 
 
