@@ -65,6 +65,27 @@ def matern52(r: jax.Array) -> jax.Array:
     return (1.0 + sr + (5.0 / 3.0) * r * r) * jnp.exp(-sr)
 
 
+def cholesky_lower(a: jax.Array) -> jax.Array:
+    """Lower Cholesky factor of one SPD matrix in plain jnp ops (NaN/inf when not SPD).
+
+    Not `jnp.linalg.cholesky`: on the CPU, jaxlib 0.10 runs a vmapped batch of those as
+    LAPACK calls spread over XLA's intra-op pool, and two such calls running at once (the
+    jitter fallbacks below are independent) can wait on each other's sub-tasks forever
+    (docs/design.md).  Left-looking, one column per step; N <= 50 here, so the loop is short
+    on any device.
+    """
+    n = a.shape[-1]
+    rows = jnp.arange(n)
+
+    def column(j, L):
+        lj = L[j]  # row j: columns < j are final, the rest still 0
+        diag = jnp.sqrt(a[j, j] - jnp.dot(lj, lj))
+        below = (a[:, j] - L @ lj) / diag
+        return L.at[:, j].set(jnp.where(rows > j, below, jnp.where(rows == j, diag, 0.0)))
+
+    return jax.lax.fori_loop(0, n, column, jnp.zeros_like(a))
+
+
 def _safe_sqrt(x: jax.Array) -> jax.Array:
     """sqrt with a zero (not NaN/inf) gradient at 0: query points may coincide with data."""
     positive = x > 0.0
@@ -132,7 +153,7 @@ def fit(
         j = jnp.asarray(jitter * factor, dtype)
         # Real observations: correlation + jitter; padding: exactly the identity.
         K = corr + eye * jnp.where(obs, j, 1.0)[:, None]
-        L = jnp.linalg.cholesky(K)
+        L = cholesky_lower(K)
         ok = jnp.all(jnp.isfinite(L))
         if chol is None:
             chol, jitter_used, found = L, j, ok
