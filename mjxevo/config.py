@@ -89,17 +89,23 @@ class TerrainConfig:
             raise ValueError(f"hill_profile {self.hill_profile!r}: allowed triangle, sine")
         if self.hill_geometry not in ("auto", "hfield", "boxes"):
             raise ValueError(f"hill_geometry {self.hill_geometry!r}: allowed auto, hfield, boxes")
-        if self.hill_geometry == "boxes" and self.hill_profile != "triangle":
-            raise ValueError("hill_geometry 'boxes' builds triangle ridges only: use hill_profile 'triangle' or hill_geometry 'hfield'")
-        if self.hill_geometry == "boxes" and self.hill_height > self.hill_base / 2:
+        if self.hill_geometry == "boxes" and self._why_not_boxes():
+            raise ValueError(self._why_not_boxes())
+
+    def _why_not_boxes(self) -> str | None:
+        """Why box-built ridges would not be exactly these hills (None: they would be)."""
+        if self.hill_profile != "triangle":
+            return "hill_geometry 'boxes' builds triangle ridges only: use hill_profile 'triangle' or hill_geometry 'hfield'"
+        if self.hill_height > self.hill_base / 2:
             # Steeper than 45 degrees, a slope box's far end would poke out of the other slope.
-            raise ValueError(f"hill_geometry 'boxes' needs slopes <= 45 degrees: hill_height {self.hill_height} > hill_base / 2")
+            return f"hill_geometry 'boxes' needs slopes <= 45 degrees: hill_height {self.hill_height} > hill_base / 2"
+        return None
 
     @property
     def ridge_boxes(self) -> bool:
         """Whether hills are built from boxes (see hill_geometry)."""
         if self.hill_geometry == "auto":
-            return self.hill_profile == "triangle" and self.hill_height <= self.hill_base / 2
+            return self._why_not_boxes() is None
         return self.hill_geometry == "boxes"
 
 

@@ -26,12 +26,18 @@ from mjxevo.control import control_step, decode_genes
 from mjxevo.sim import sharding
 from mjxevo.sim import template as tmpl
 
+# Parked geoms (the transparent ones) are switched off in MJX by their per-body values:
 PARKED_MARGIN = -1e3  # a geom with this margin can never be in contact (MJX-NOTES)
-PARKED_CULL_RADIUS = 1e6
+PARKED_CULL_RADIUS = 1e6  # a negative bounding radius ranks its pairs last in max_geom_pairs
 # With `max_contact_points` MJX keeps the deepest contact candidates.  A parked geom is a
 # 1 mm box at its body's origin, which lies inside the robot, so its candidates are never
 # deeper than a real penetrating contact (dist < 0) and cannot crowd one out.  (Moving
 # parked geoms away does not work: a flipped body would carry them under the ground.)
+
+
+def _parked(m: mujoco.MjModel) -> np.ndarray:
+    """[ngeom] bool: the template's parked geoms (written transparent by build_xml)."""
+    return m.geom_rgba[:, 3] == 0
 
 _COMPILES = {"count": 0}
 
@@ -258,10 +264,9 @@ def _field_getter(names: list[str]):
     if names[0] == "geom_rbound":
         # Bounding spheres only serve MJX's pair cull (max_geom_pairs): a negative radius
         # ranks a parked geom's pairs last, so they never take a real pair's place.
-        return lambda m: np.where(m.geom_rgba[:, 3] == 0, -PARKED_CULL_RADIUS, m.geom_rbound)
+        return lambda m: np.where(_parked(m), -PARKED_CULL_RADIUS, m.geom_rbound)
     if names[0] == "geom_margin":
-        # Parked geoms are the transparent ones: their contacts are switched off.
-        return lambda m: np.where(m.geom_rgba[:, 3] == 0, PARKED_MARGIN, m.geom_margin)
+        return lambda m: np.where(_parked(m), PARKED_MARGIN, m.geom_margin)
     return lambda m: getattr(m, names[0])
 
 
