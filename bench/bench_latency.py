@@ -8,7 +8,8 @@ the same compiled program:
   * ``default``: as shipped;
   * ``graphs``: XLA command buffers (CUDA graphs) also for while loops and conditionals,
     so the solver's loops and the rollout's scan stop syncing with the host every trip;
-  * ``unroll``: the 10 physics substeps of a control tick unrolled into one loop body.
+  * ``unroll``: the 10 physics substeps of a control tick unrolled into one loop body;
+  * ``graphs_unroll``: both.
 
 Each variant runs in its own process (XLA flags are read at start-up).
 
@@ -28,10 +29,12 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
+_GRAPHS = "--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,WHILE,CONDITIONAL --xla_gpu_graph_min_graph_size=1"
 VARIANTS = {
     "default": ({}, 1),
-    "graphs": ({"XLA_FLAGS": "--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,WHILE,CONDITIONAL"}, 1),
+    "graphs": ({"XLA_FLAGS": _GRAPHS}, 1),
     "unroll": ({}, 10),
+    "graphs_unroll": ({"XLA_FLAGS": _GRAPHS}, 10),
 }
 
 

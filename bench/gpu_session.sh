@@ -22,12 +22,14 @@ for step in "$@"; do
   case $step in
     sim) log sim; timeout 330 python3 bench/bench_sim.py --batches 1,1024,8192,32768 --envs flat,hills --duration 1 --distinct 256 --cpu-workers 16 --time-budget 290 --out "$OUT/sim.json" 2>&1 | grep -v -i warp | tee -a "$OUT/log.txt" ;;
     sim2) log sim2; timeout 540 python3 bench/bench_sim.py --batches 1,1024,8192,32768 --envs flat,hills --duration 1 --distinct 256 --cpu-workers 16 --cpu-evals 256 --cpu-duration 30 --time-budget 480 --out "$OUT/sim2.json" 2>&1 | grep -v -i warp | tee -a "$OUT/log.txt" ;;
-    run5|run1)  # issue 4: hills, budget 30, 30-s evaluations, 2 generations; 5 seeds or 1
+    run5|run1)  # issue 4: hills, budget 30, 5 seeds or 1; RUN_DURATION (s of sim, 30), RUN_GENS (2), RUN_BOX (s, 420)
       seeds=$([ $step = run5 ] && echo 0-4 || echo 0)
-      log "run hills B30 30-s seeds $seeds"
-      timeout 420 python3 -m mjxevo.run --backend mjx --env hills --budget 30 --seeds $seeds --generations 2 --population 10 --offspring 10 --out /tmp/$step 2>&1 | grep -v -i warp | tr '\r' '\n' | tail -8 | tee -a "$OUT/log.txt"
-      run_timing /tmp/$step "$OUT/$step.json" | tee -a "$OUT/log.txt" ;;
-    latency) log latency; timeout 420 python3 bench/bench_latency.py --batches 1,64,1024 --envs hills --timeout 130 --out "$OUT/latency.json" 2>&1 | grep -v -i warp | tee -a "$OUT/log.txt" ;;
+      dur=${RUN_DURATION:-30}; gens=${RUN_GENS:-2}
+      log "run hills B30 ${dur}-s seeds $seeds generations $gens"
+      rm -rf /tmp/$step
+      timeout ${RUN_BOX:-420} python3 -m mjxevo.run --backend mjx --env hills --budget 30 --seeds $seeds --generations $gens --duration $dur --population 10 --offspring 10 --out /tmp/$step 2>&1 | grep -v -i warp | tr '\r' '\n' | tail -8 | tee -a "$OUT/log.txt"
+      run_timing /tmp/$step "$OUT/$step-${dur}s.json" | tee -a "$OUT/log.txt" ;;
+    latency) log latency; timeout 420 python3 bench/bench_latency.py --batches 1,50 --envs hills --timeout 140 --out "$OUT/latency.json" 2>&1 | grep -v -i warp | tee -a "$OUT/log.txt" ;;
     learn) log learn; timeout 150 python3 bench/bench_learn.py --out "$OUT/learn.json" 2>&1 | tail -12 | tee -a "$OUT/log.txt" ;;
     runs)
       for seeds in 0-4 0; do
