@@ -74,6 +74,8 @@ def main() -> int:
     p.add_argument("--cpu-duration", type=float, default=0.0, help="simulated seconds per MuJoCo C evaluation (0: --duration)")
     p.add_argument("--hill-geometry", default="auto", help="auto | boxes | hfield")
     p.add_argument("--max-contacts", type=int, default=None, help="override the preset's MJX contact cap (0: none)")
+    p.add_argument("--solver", default=None, help="override the preset's solver: Newton | CG")
+    p.add_argument("--iterations", type=int, default=None, help="override the preset's solver iterations")
     p.add_argument("--skip-raw", action="store_true")
     p.add_argument("--unroll", type=int, default=1, help="physics substeps unrolled per device loop iteration")
     p.add_argument("--time-budget", type=float, default=1e9, help="stop starting new rows after this many seconds")
@@ -87,6 +89,10 @@ def main() -> int:
 
     start = time.perf_counter()
     physics = PHYSICS_PRESETS[a.physics]
+    if a.solver is not None:
+        physics = dataclasses.replace(physics, solver=a.solver)
+    if a.iterations is not None:
+        physics = dataclasses.replace(physics, iterations=a.iterations)
     if a.max_contacts is not None:
         physics = dataclasses.replace(physics, max_contacts=a.max_contacts)
     control = ControlConfig(duration=a.duration)

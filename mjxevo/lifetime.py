@@ -51,9 +51,17 @@ def bo_config(cfg: LearnConfig) -> bo.BOConfig:
 
 
 def learn_bodies(backend, bodies: list[Body], keys: np.ndarray, cfg: LearnConfig, context: list[Body] = ()) -> list[BodyOutcome]:
-    """Learn a controller for every body; chunks of ``backend.batch_size`` bodies."""
+    """Learn a controller for every body; chunks of ``backend.batch_size`` bodies.
+
+    ``context`` (the current populations) lets a template-based backend grow once for the
+    generations ahead.  Without one (generation 0, when nothing has been selected yet) the
+    whole generation is the context, so that the first chunk grows the template for every
+    chunk after it: otherwise each chunk of a large initial population could cost its own
+    compile (4 of them in the first generation of the paper's B=1 group on a GPU).
+    """
     out: list[BodyOutcome] = []
     n = backend.batch_size
+    context = list(context) if len(context) else list(bodies)
     for start in range(0, len(bodies), n):
         out.extend(_learn_chunk(backend, bodies[start : start + n], keys[start : start + n], cfg, context))
     return out
