@@ -41,6 +41,16 @@ def body_key(seed: int, generation: int, index: int) -> np.ndarray:
     return np.asarray(jax.random.fold_in(jax.random.fold_in(k, generation), index))
 
 
+def body_keys(seed: int, generation: int, n: int) -> np.ndarray:
+    """``body_key(seed, generation, i)`` for i < n, [n, 2], in one device call.
+
+    One call per body cost ~1.3 ms of host dispatch, i.e. seconds per generation of a
+    large lockstep group; the values are the same.
+    """
+    base = jax.random.fold_in(jax.random.PRNGKey(seed), generation)
+    return np.asarray(jax.vmap(lambda i: jax.random.fold_in(base, i))(jnp.arange(n, dtype=jnp.uint32)))
+
+
 def bo_config(cfg: LearnConfig) -> bo.BOConfig:
     return bo.BOConfig(
         budget=cfg.budget,

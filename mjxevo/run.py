@@ -390,12 +390,12 @@ def generation_rng(seed: int, generation: int) -> np.random.Generator:
 
 def evaluate_group(backend, runs: list[RunState], bodies_per_run: list[list[Body]], generation: int) -> list[list]:
     """Learn every new body of every run in one batched pass; outcomes per run."""
-    from mjxevo.lifetime import body_key, learn_bodies
+    from mjxevo.lifetime import body_keys, learn_bodies
 
     bodies, keys = [], []
     for run, bodies_of_run in zip(runs, bodies_per_run):
         bodies.extend(bodies_of_run)
-        keys.extend(body_key(run.cfg.seed, generation, i) for i in range(len(bodies_of_run)))
+        keys.extend(body_keys(run.cfg.seed, generation, len(bodies_of_run)))
     context = [m.body for run in runs for m in run.population]
     outcomes = learn_bodies(backend, bodies, np.stack(keys), runs[0].cfg.learn, context)
     out, start = [], 0
