@@ -33,6 +33,8 @@ import jax
 import jax.numpy as jnp
 from jax.scipy.linalg import solve_triangular
 
+from mjxevo.linalg import cholesky_lower  # plain jnp, not LAPACK: see mjxevo/linalg.py
+
 SQRT5 = math.sqrt(5.0)
 # Jitter multipliers tried in order when the Cholesky factor is not finite.
 JITTER_FALLBACK_FACTORS = (1.0, 1e2, 1e4)
@@ -63,27 +65,6 @@ def matern52(r: jax.Array) -> jax.Array:
     """Matern nu=5/2 correlation as a function of the scaled distance r = |x - x'| / l."""
     sr = SQRT5 * r
     return (1.0 + sr + (5.0 / 3.0) * r * r) * jnp.exp(-sr)
-
-
-def cholesky_lower(a: jax.Array) -> jax.Array:
-    """Lower Cholesky factor of one SPD matrix in plain jnp ops (NaN/inf when not SPD).
-
-    Not `jnp.linalg.cholesky`: on the CPU, jaxlib 0.10 runs a vmapped batch of those as
-    LAPACK calls spread over XLA's intra-op pool, and two such calls running at once (the
-    jitter fallbacks below are independent) can wait on each other's sub-tasks forever
-    (docs/design.md).  Left-looking, one column per step; N <= 50 here, so the loop is short
-    on any device.
-    """
-    n = a.shape[-1]
-    rows = jnp.arange(n)
-
-    def column(j, L):
-        lj = L[j]  # row j: columns < j are final, the rest still 0
-        diag = jnp.sqrt(a[j, j] - jnp.dot(lj, lj))
-        below = (a[:, j] - L @ lj) / diag
-        return L.at[:, j].set(jnp.where(rows > j, below, jnp.where(rows == j, diag, 0.0)))
-
-    return jax.lax.fori_loop(0, n, column, jnp.zeros_like(a))
 
 
 def _safe_sqrt(x: jax.Array) -> jax.Array:

@@ -23,6 +23,7 @@ from mjxevo.body.layout import layout
 from mjxevo.body.mjcf import build_xml, spawn_height
 from mjxevo.config import BodyConfig, ControlConfig, FitnessConfig, PhysicsConfig, TerrainConfig
 from mjxevo.control import control_step, decode_genes
+from mjxevo.linalg import plain_cholesky_in_jax_scipy
 from mjxevo.sim import sharding
 from mjxevo.sim import template as tmpl
 
@@ -235,11 +236,14 @@ class MjxSimulator:
     def rollout(self, batch: Batch, learned: jax.Array, record: bool = False):
         """learned [batch_size, 5 * max_sets] -> (fitness [B], nonfinite [B]); with ``record``
         also the core position [B, T, 3] and the active contact count [B, T] after each tick."""
-        return _rollout_batch(
-            batch.model, self._data0, batch.set_slot, batch.hinge_active, batch.neighbours, sharding.put_batched(np.asarray(learned, np.float32), self.sharding),
-            control=self.control, fitness=self.fitness, joint_range=self.body_cfg.geometry.joint_range,
-            genes_per_set=self.control.genes_per_set, substeps=self.physics.substeps(self.control.control_dt), unroll=self.unroll, record=record,
-        )
+        # On the CPU, MJX's Cholesky factorisations are traced as plain jnp loops instead of
+        # batched LAPACK calls, which can deadlock XLA's 2-thread pool (mjxevo/linalg.py).
+        with plain_cholesky_in_jax_scipy(jax.default_backend() == "cpu"):
+            return _rollout_batch(
+                batch.model, self._data0, batch.set_slot, batch.hinge_active, batch.neighbours, sharding.put_batched(np.asarray(learned, np.float32), self.sharding),
+                control=self.control, fitness=self.fitness, joint_range=self.body_cfg.geometry.joint_range,
+                genes_per_set=self.control.genes_per_set, substeps=self.physics.substeps(self.control.control_dt), unroll=self.unroll, record=record,
+            )
 
     def evaluate(self, bodies: list[Body], learned: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Convenience: any number of (body, learned vector) pairs, in batches of batch_size."""

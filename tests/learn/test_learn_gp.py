@@ -133,19 +133,3 @@ def test_no_observations_gives_prior_and_duplicates_stay_finite():
     mu, var = gp.predict(post, Xd)
     assert np.all(np.isfinite(mu)) and np.all(np.isfinite(var))
     assert np.all(np.asarray(var) < 0.05 * float(post.y_scale) ** 2)
-
-
-def test_cholesky_lower_matches_lapack_and_flags_non_spd():
-    from mjxevo.learn.gp import cholesky_lower
-
-    rng = np.random.default_rng(7)
-    for n in (1, 7, 50):
-        a = rng.normal(size=(n, n))
-        k = a @ a.T + n * np.eye(n)
-        ref = np.linalg.cholesky(k)
-        ours = np.asarray(jax.jit(cholesky_lower)(jnp.asarray(k, jnp.float32)))
-        assert np.abs(ours - ref).max() < 1e-5 * np.abs(ref).max()  # float32
-        assert not np.triu(ours, 1).any()
-    batch = jnp.asarray(np.stack([np.eye(3) * 2.0, np.array([[1.0, 2.0, 0], [2.0, 1.0, 0], [0, 0, 1.0]])]))
-    out = np.asarray(jax.vmap(cholesky_lower)(batch))
-    assert np.allclose(out[0], np.eye(3) * np.sqrt(2.0)) and not np.isfinite(out[1]).all()
