@@ -34,6 +34,8 @@ def main() -> int:
     p.add_argument("--envs", default="flat,hills")
     p.add_argument("--physics", default="fast")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--first-ridge", type=float, default=0.3,
+                   help="hills: distance of the first ridge from the spawn (m); the study's 1.1 m is out of reach of random controllers in 5 s")
     p.add_argument("--out", type=Path, default=Path("bench/contacts.json"))
     a = p.parse_args()
 
@@ -50,7 +52,7 @@ def main() -> int:
               "argv": sys.argv[1:], "physics": dataclasses.asdict(physics), "rows": []}
     print(f"{'env':6} {'modules':>7} {'max active':>10} {'median':>6} {'ticks at cap':>12}   (cap {cap})")
     for env in a.envs.split(","):
-        sim = MjxSimulator(BodyConfig(), TerrainConfig(env), physics, ControlConfig(duration=a.duration), FitnessConfig(), batch_size=a.bodies)
+        sim = MjxSimulator(BodyConfig(), TerrainConfig(env, first_ridge=a.first_ridge), physics, ControlConfig(duration=a.duration), FitnessConfig(), batch_size=a.bodies)
         _, _, _, counts = sim.rollout(sim.stack(bodies), learned, record=True)
         counts = np.asarray(counts)  # [bodies, ticks]
         for b, c in zip(bodies, counts):
