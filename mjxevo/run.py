@@ -18,6 +18,7 @@ import argparse
 import dataclasses
 import json
 import shutil
+import os
 import sys
 import time
 import tomllib
@@ -496,6 +497,21 @@ def restore_backend(backend, state: dict | None) -> None:
     sim.template_growths = int(state["template_growths"])
 
 
+# Below this many bodies per BO step, MuJoCo C on a GPU host's CPU cores beat MJX on its GPU
+# in every measurement (bench/RESULTS.md: 7-10x at 50 bodies on 16 cores; MJX ahead only
+# from ~8192 bodies on flat ground).
+MJX_PAYS_FROM_BATCH = 4096
+
+
+def backend_hint(asked: str, resolved: str, batch_size: int) -> str | None:
+    """One line for the user when `auto` chose MJX for a batch where the CPU is faster."""
+    if asked != "auto" or resolved != "mjx" or batch_size >= MJX_PAYS_FROM_BATCH:
+        return None
+    return (f"note: --backend auto chose MJX for {batch_size} bodies per BO step; below ~{MJX_PAYS_FROM_BATCH}, "
+            f"MuJoCo C on a 16-core GPU host was 7-10x faster than MJX in our measurements (bench/RESULTS.md); "
+            f"this machine has {os.cpu_count()} CPU cores: try --backend mujoco")
+
+
 def run_group(runs_cfg: list[RunConfig], out: Path, resume: bool, workers: int | None = None, quiet: bool = False, devices: int | None = None) -> list[RunState]:
     """Run (or resume) several runs that share the same learning budget and terrain."""
     from mjxevo.sim import SimSettings, make_backend, resolve_backend
@@ -510,6 +526,9 @@ def run_group(runs_cfg: list[RunConfig], out: Path, resume: bool, workers: int |
     except ValueError as e:
         raise UsageError(str(e)) from None
     restore_backend(backend, next((r.checkpoint for r in runs if r.checkpoint is not None), None))
+    hint = backend_hint(first.backend, resolved, backend.batch_size)
+    if hint and not quiet:
+        print(hint, file=sys.stderr)
     label = f"{first.terrain.name} B{first.learn.budget} {len(runs)} run{'s' if len(runs) > 1 else ''}"
     progress = Progress(label, first.generations, quiet)
     try:

@@ -202,3 +202,13 @@ def test_config_from_another_version_is_refused(tmp_path, capsys):
     err = capsys.readouterr().err
     assert "config version 999" in err and len(err.strip().splitlines()) == 1
     assert db_path.read_bytes() == before
+
+
+def test_backend_hint_only_when_auto_picked_mjx_for_a_small_batch():
+    from mjxevo.run import MJX_PAYS_FROM_BATCH, backend_hint
+
+    hint = backend_hint("auto", "mjx", 50)
+    assert hint is not None and "--backend mujoco" in hint and "50 bodies" in hint
+    assert backend_hint("mjx", "mjx", 50) is None  # asked for explicitly
+    assert backend_hint("auto", "mujoco", 50) is None
+    assert backend_hint("auto", "mjx", MJX_PAYS_FROM_BATCH) is None
