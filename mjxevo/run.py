@@ -498,8 +498,8 @@ def restore_backend(backend, state: dict | None) -> None:
 
 
 # Below this many bodies per BO step, MuJoCo C on a GPU host's CPU cores beat MJX on its GPU
-# in every measurement (bench/RESULTS.md: 7-10x at 50 bodies on 16 cores; MJX ahead only
-# from ~8192 bodies on flat ground).
+# in every measurement (bench/RESULTS.md, 16 cores vs an H200: 7-10x at 50 bodies, ~1.4x at
+# 900 from the step latency; MJX ahead only from ~8192 bodies, and only on flat ground).
 MJX_PAYS_FROM_BATCH = 4096
 
 
@@ -507,8 +507,8 @@ def backend_hint(asked: str, resolved: str, batch_size: int) -> str | None:
     """One line for the user when `auto` chose MJX for a batch where the CPU is faster."""
     if asked != "auto" or resolved != "mjx" or batch_size >= MJX_PAYS_FROM_BATCH:
         return None
-    return (f"note: --backend auto chose MJX for {batch_size} bodies per BO step; below ~{MJX_PAYS_FROM_BATCH}, "
-            f"MuJoCo C on a 16-core GPU host was 7-10x faster than MJX in our measurements (bench/RESULTS.md); "
+    return (f"note: --backend auto chose MJX for {batch_size} bodies per BO step; on a 16-core GPU host MuJoCo C "
+            f"was 7-10x faster than MJX at 50 bodies and ~1.4x at 900 (bench/RESULTS.md); "
             f"this machine has {os.cpu_count()} CPU cores: try --backend mujoco")
 
 
