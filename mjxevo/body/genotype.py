@@ -150,12 +150,17 @@ class Body:
         return out
 
     def modules(self) -> Iterator[Module]:
-        for p in self.placed():
-            yield p.module
+        """Modules in the order of `placed()`, without computing cells and rotations
+        (a plain tree walk: this sits in the hot path of every evaluation's bookkeeping)."""
+        stack = [self.core]
+        while stack:
+            m = stack.pop()
+            yield m
+            stack.extend(m.children[f] for f in reversed(CHILD_FACES[m.type]) if f in m.children)
 
     @property
     def n_modules(self) -> int:
-        return len(self.placed())
+        return sum(1 for _ in self.modules())
 
     @property
     def n_hinges(self) -> int:

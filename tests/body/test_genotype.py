@@ -115,3 +115,12 @@ def test_spawn_puts_bounding_box_bottom_above_ground():
         lows = [d.geom_xpos[g][2] - (np.abs(d.geom_xmat[g].reshape(3, 3)) @ m.geom_size[g])[2] for g in np.flatnonzero(m.geom_bodyid > 0)]
         assert min(lows) == pytest.approx(0.1, abs=1e-9)
         assert d.qpos[0] == 0 and d.qpos[1] == 0
+
+
+def test_module_walk_is_the_placement_order():
+    rng = np.random.default_rng(5)
+    for _ in range(50):
+        b = random_body(rng, int(rng.integers(1, 31)), 4)
+        walked = list(b.modules())
+        assert [id(m) for m in walked] == [id(p.module) for p in b.placed()]
+        assert b.n_modules == len(b.placed()) and b.n_hinges == len(b.hinges())
