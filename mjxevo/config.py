@@ -89,8 +89,8 @@ class TerrainConfig:
             raise ValueError(f"hill_profile {self.hill_profile!r}: allowed triangle, sine")
         if self.hill_geometry not in ("auto", "hfield", "boxes"):
             raise ValueError(f"hill_geometry {self.hill_geometry!r}: allowed auto, hfield, boxes")
-        if self.hill_geometry == "boxes" and self._why_not_boxes():
-            raise ValueError(self._why_not_boxes())
+        if self.hill_geometry == "boxes" and (why := self._why_not_boxes()):
+            raise ValueError(why)
 
     def _why_not_boxes(self) -> str | None:
         """Why box-built ridges would not be exactly these hills (None: they would be)."""

@@ -43,8 +43,8 @@ def solve_lower(L: jax.Array, b: jax.Array, transpose: bool = False) -> jax.Arra
     L = jnp.tril(L)
     A = L.T if transpose else L  # upper triangular when transposed: solve backwards
     vector = b.ndim == 1
-    x = jnp.zeros_like(b[:, None] if vector else b)
     rhs = b[:, None] if vector else b
+    x = jnp.zeros_like(rhs)
 
     def row(step, x):
         i = n - 1 - step if transpose else step

@@ -40,6 +40,7 @@ def _parked(m: mujoco.MjModel) -> np.ndarray:
     """[ngeom] bool: the template's parked geoms (written transparent by build_xml)."""
     return m.geom_rgba[:, 3] == 0
 
+
 _COMPILES = {"count": 0}
 
 
