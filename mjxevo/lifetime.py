@@ -60,7 +60,8 @@ def bo_config(cfg: LearnConfig) -> bo.BOConfig:
     )
 
 
-def learn_bodies(backend, bodies: list[Body], keys: np.ndarray, cfg: LearnConfig, context: list[Body] = ()) -> list[BodyOutcome]:
+def learn_bodies(backend, bodies: list[Body], keys: np.ndarray, cfg: LearnConfig, context: list[Body] = (),
+                 on_evaluated=None) -> list[BodyOutcome]:
     """Learn a controller for every body; chunks of ``backend.batch_size`` bodies.
 
     ``context`` (the current populations) lets a template-based backend grow once for the
@@ -68,16 +69,18 @@ def learn_bodies(backend, bodies: list[Body], keys: np.ndarray, cfg: LearnConfig
     whole generation is the context, so that the first chunk grows the template for every
     chunk after it: otherwise each chunk of a large initial population could cost its own
     compile (4 of them in the first generation of the paper's B=1 group on a GPU).
+    ``on_evaluated(n)`` (optional) is called after every batched evaluation of n bodies, so
+    that a caller can show progress inside a generation.
     """
     out: list[BodyOutcome] = []
     n = backend.batch_size
     context = list(context) if len(context) else list(bodies)
     for start in range(0, len(bodies), n):
-        out.extend(_learn_chunk(backend, bodies[start : start + n], keys[start : start + n], cfg, context))
+        out.extend(_learn_chunk(backend, bodies[start : start + n], keys[start : start + n], cfg, context, on_evaluated))
     return out
 
 
-def _learn_chunk(backend, bodies, keys, cfg: LearnConfig, context) -> list[BodyOutcome]:
+def _learn_chunk(backend, bodies, keys, cfg: LearnConfig, context, on_evaluated=None) -> list[BodyOutcome]:
     n_real, size = len(bodies), backend.batch_size
     handle = backend.prepare(bodies, context)
     dims = np.array([b.learn_dimension(GENES_PER_SET) for b in bodies] + [0] * (size - n_real))
@@ -88,6 +91,8 @@ def _learn_chunk(backend, bodies, keys, cfg: LearnConfig, context) -> list[BodyO
     def objective(x: np.ndarray) -> np.ndarray:
         f, bad = backend.evaluate(handle, np.asarray(x, np.float32)[:n_real])
         nonfinite[:n_real] += bad
+        if on_evaluated is not None:
+            on_evaluated(n_real)
         full = np.zeros(size)
         full[:n_real] = f
         return full

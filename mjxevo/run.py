@@ -22,6 +22,7 @@ import shutil
 import sys
 import time
 import tomllib
+from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -68,20 +69,22 @@ def default_generations(budget: int) -> int:
 # ---- argument parsing ---------------------------------------------------------------------
 
 
-def parse_int_list(text: str, flag: str) -> list[int]:
-    """'0-4' or '0,2,5' or '3' -> list of ints."""
+def parse_int_list(text: str, label: str) -> list[int]:
+    """'0-4' or '0,2,5' or '3' -> list of ints; ``label`` names the input in errors."""
     out: list[int] = []
-    try:
-        for part in text.split(","):
+    for part in text.split(","):
+        try:
             if "-" in part.strip()[1:]:
-                lo, hi = part.split("-", 1)
-                out.extend(range(int(lo), int(hi) + 1))
+                lo, hi = (int(v) for v in part.split("-", 1))
+                if hi < lo:
+                    raise UsageError(f"{label}: the range {lo}-{hi} is reversed; write {hi}-{lo}")
+                out.extend(range(lo, hi + 1))
             else:
                 out.append(int(part))
-    except ValueError:
-        raise UsageError(f"{flag} {text!r}: expected integers like 0-4 or 0,2,5") from None
+        except ValueError:
+            raise UsageError(f"{label}: expected integers like 0-4 or 0,2,5") from None
     if not out or len(set(out)) != len(out):
-        raise UsageError(f"{flag} {text!r}: expected distinct integers like 0-4 or 0,2,5")
+        raise UsageError(f"{label}: expected distinct integers like 0-4 or 0,2,5")
     return out
 
 
@@ -89,8 +92,8 @@ def build_parser() -> argparse.ArgumentParser:
     from mjxevo.lifetime import LEARNERS
     from mjxevo.sim import BACKENDS
 
-    p = argparse.ArgumentParser(prog="python -m mjxevo.run", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--config", type=Path, help="TOML file with [body] [terrain] [learn] [evolve] [control] [fitness] tables and top-level flags")
+    p = argparse.ArgumentParser(prog="python -m mjxevo.run", description=__doc__, epilog=_EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--config", type=Path, help="TOML file with [body] [terrain] [learn] [evolve] [control] [fitness] tables and top-level keys named like the flags (population = 10); a flag given on the command line overrides the file")
     p.add_argument("--env", help=f"terrain: {', '.join(C.TERRAINS)} (default flat)")
     p.add_argument("--budget", type=int, help="evaluations per body's learning: 1, 30, 50, ... (default 30)")
     p.add_argument("--controllers", help="parameter sets per body, 1..8; a list like 1,4,8 batches several runs (default 1)")
@@ -102,16 +105,34 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--learner", help=f"lifetime learner: {', '.join(LEARNERS)} (default bo)")
     p.add_argument("--lamarckian", action="store_true", default=None, help="write learned controllers back into the genotype")
     p.add_argument("--backend", help=f"simulator: {', '.join(BACKENDS)} (default auto: mjx with a GPU/TPU, else mujoco)")
-    p.add_argument("--physics", help=f"physics preset: {', '.join(C.PHYSICS_PRESETS)} (default {C.DEFAULT_PHYSICS})")
+    p.add_argument("--physics", help=f"physics preset: {_presets_help()} (default {C.DEFAULT_PHYSICS})")
     p.add_argument("--hill-height", type=float, help="override the hills' height in m (paper 0.35; the authors' run simulated 0.1225)")
     p.add_argument("--max-modules", type=int, help="maximum body size, core included (default 30)")
     p.add_argument("--duration", type=float, help="simulated seconds per evaluation (default 30)")
     p.add_argument("--workers", type=int, help="CPU worker processes for the mujoco backend (default: all cores)")
     p.add_argument("--devices", type=int, help="accelerators the MJX batch is sharded over (default: all local ones)")
     p.add_argument("--out", type=Path, default=Path("runs/default"), help="output folder (default runs/default)")
-    p.add_argument("--resume", action="store_true", help="continue the runs in --out from their last complete generation")
+    p.add_argument("--resume", action="store_true", help="continue the runs in --out from their last complete generation, with their stored config (flags are not needed; any given must agree with it, except a larger --generations)")
     p.add_argument("--quiet", action="store_true", help="no progress display")
     return p
+
+
+_EPILOG = """\
+Config file and flags: a top-level key of a --config file is the flag's name (hill_height =
+0.2 for --hill-height 0.2); a table key sets the same value in place ([evolve] population =
+10 is population = 10).  Where the file gives both, they must agree.  A flag on the command
+line overrides the file (a note says so).  Every value is checked (type, range, allowed
+values) before anything is written; a wrong one is a one-line error and exit code 2.
+
+--resume: `--resume --out DIR` continues every run in DIR with its stored config; --seed,
+--seeds and --controllers pick some of them; any other flag must agree with the stored
+config (all differences are listed), except a larger --generations, which extends a run.
+--resume never starts a run.
+"""
+
+
+def _presets_help() -> str:
+    return ", ".join(f"{name} ({p.timestep * 1000:g} ms {p.integrator}, {p.iterations} solver iterations)" for name, p in C.PHYSICS_PRESETS.items())
 
 
 _SECTION_TYPES = {
@@ -122,7 +143,34 @@ _SECTION_TYPES = {
     "evolve": C.EvolveConfig,
     "fitness": C.FitnessConfig,
 }
-_TOP_LEVEL_FILE_KEYS = {"env", "budget", "controllers", "seed", "seeds", "generations", "population", "offspring", "learner", "lamarckian", "backend", "physics", "hill_height", "max_modules", "duration", "workers", "devices"}
+# Top-level keys of a --config file, each also a command-line flag (hill_height: --hill-height),
+# and where its value lives in a RunConfig.  A table key at the same place ([evolve] population)
+# sets the same value: a file may give both only when they agree.
+SHORTHANDS: dict[str, tuple[str, ...]] = {
+    "env": ("terrain", "name"),
+    "budget": ("learn", "budget"),
+    "learner": ("learn", "learner"),
+    "lamarckian": ("learn", "lamarckian"),
+    "population": ("evolve", "population"),
+    "offspring": ("evolve", "offspring"),
+    "generations": ("evolve", "generations"),
+    "hill_height": ("terrain", "hill_height"),
+    "max_modules": ("body", "max_modules"),
+    "duration": ("control", "duration"),
+    "seed": ("seed",),
+    "backend": ("backend",),
+    "physics": ("physics",),
+}
+RUN_LISTS = {"controllers": ("control", "n_controllers"), "seeds": ("seed",)}  # several runs
+HOST_KEYS = ("workers", "devices")  # how to compute, not what: not stored, free to change on --resume
+_TOP_LEVEL_FILE_KEYS = set(SHORTHANDS) | set(RUN_LISTS) | set(HOST_KEYS)
+
+C.RULES["RunConfig"] = {
+    "seed": C.Check(lo=0),
+    "backend": C.Check(allowed="mjxevo.sim:BACKENDS"),
+    "physics": C.Check(allowed="mjxevo.config:PHYSICS_PRESETS"),
+    "generations": C.Check(lo=0),
+}
 
 
 def load_config_file(path: Path) -> dict:
@@ -130,6 +178,8 @@ def load_config_file(path: Path) -> dict:
         data = tomllib.loads(path.read_text())
     except FileNotFoundError:
         raise UsageError(f"--config {path}: no such file") from None
+    except IsADirectoryError:
+        raise UsageError(f"--config {path}: is a folder, expected a TOML file") from None
     except tomllib.TOMLDecodeError as e:
         raise UsageError(f"--config {path}: not valid TOML ({e})") from None
     for key in data:
@@ -138,106 +188,218 @@ def load_config_file(path: Path) -> dict:
     return data
 
 
-def _section(cls, base, overrides: dict, where: str):
+@dataclass(frozen=True)
+class Given:
+    """A value the user gave, and how it is named in messages ("--population 10",
+    "c.toml: [evolve] population = 10")."""
+
+    value: object
+    label: str
+    from_flag: bool = False
+
+
+@dataclass
+class Request:
+    """Everything one invocation asks for, validated value by value, before anything is run."""
+
+    values: dict  # RunConfig path (tuple of field names) -> Given
+    controllers: Given | None  # list of controller counts
+    seeds: Given | None  # list of seeds
+    host: dict  # workers, devices (int or None)
+
+    def label(self, path: tuple, fallback: str | None = None) -> str:
+        for p, g in self.values.items():
+            if p[: len(path)] == path:
+                return g.label
+        return fallback or ".".join(path)
+
+
+def _flag(key: str) -> str:
+    return "--" + key.replace("_", "-")
+
+
+def _check_leaf(path: tuple, given: Given) -> Given:
+    """Type and range of one value at ``path`` of a RunConfig; a UsageError names it."""
+    cls = RunConfig
+    import typing
+
+    for key in path[:-1]:
+        hint = typing.get_type_hints(cls).get(key)
+        if hint is None or not dataclasses.is_dataclass(hint):
+            break
+        cls = hint
+    else:
+        try:
+            return dataclasses.replace(given, value=C.check_value(cls, path[-1], given.value))
+        except C.ConfigValueError as e:
+            raise UsageError(f"{given.label}: {e.reason}") from None
+    raise UsageError(f"{given.label}: {'.'.join(path[:-1])} is not a table")
+
+
+def _leaves(table: dict, path: tuple) -> list[tuple[tuple, object]]:
+    out = []
+    for k, v in table.items():
+        out.extend(_leaves(v, (*path, k)) if isinstance(v, dict) else [((*path, k), v)])
+    return out
+
+
+def _int_list(g: Given) -> list[int]:
+    """A list of ints from a flag's text ('0-4', '0,3,7', '3') or a file's list, text or int."""
+    value = g.value
+    if isinstance(value, list):
+        if not value or not all(isinstance(v, int) and not isinstance(v, bool) for v in value) or len(set(value)) != len(value):
+            raise UsageError(f"{g.label}: expected a list of distinct integers like [0, 1, 2]")
+        return list(value)
+    if isinstance(value, bool) or not isinstance(value, (int, str)):
+        raise UsageError(f"{g.label}: expected integers like 0-4 or 0,2,5")
+    return parse_int_list(str(value).replace(" ", ""), g.label)
+
+
+def _run_list(listed: Given, path: tuple) -> Given:
+    """The checked list of values at ``path`` (controller counts or seeds), one per run."""
+    items = _int_list(listed)
+    for v in items:
+        _check_leaf(path, Given(v, f"{listed.label.split(' ')[0]} {v}" if listed.from_flag else f"{listed.label} ({v})"))
+    return dataclasses.replace(listed, value=items)
+
+
+def _checked_layer(values: dict, lists: dict, host: dict) -> None:
+    """Check, in place, every value of one source (the file, or the flags) on its own, so
+    that a wrong value is refused even where the other source overrides it."""
+    for path in values:
+        values[path] = _check_leaf(path, values[path])
+    for key in lists:
+        lists[key] = _run_list(lists[key], RUN_LISTS[key])
+    for g in host.values():
+        if isinstance(g.value, bool) or not isinstance(g.value, int) or g.value < 1:
+            raise UsageError(f"{g.label}: must be an integer >= 1")
+
+
+def _file_layer(file: dict, src: str) -> tuple[dict, dict, dict]:
+    values: dict[tuple, Given] = {}
+    for section in _SECTION_TYPES:
+        table = file.get(section)
+        if table is None:
+            continue
+        if not isinstance(table, dict):
+            raise UsageError(f"{src}: {section} = {table!r}: must be a table [{section}]")
+        for path, v in _leaves(table, (section,)):
+            values[path] = Given(v, f"{src}: [{'.'.join(path[:-1])}] {path[-1]} = {v!r}")
+
+    def both(g: Given, other: Given) -> UsageError:
+        return UsageError(f"{g.label} and {other.label.split(': ', 1)[1]} disagree; give one of them")
+
+    for key, path in SHORTHANDS.items():
+        if key in file:
+            g = Given(file[key], f"{src}: {key} = {file[key]!r}")
+            if path in values and values[path].value != g.value:
+                raise both(g, values[path])
+            values[path] = g
+    if "seed" in file and "seeds" in file:
+        raise UsageError(f"{src}: seed and seeds: give one of them")
+    lists = {k: Given(file[k], f"{src}: {k} = {file[k]!r}") for k in RUN_LISTS if k in file}
+    host = {k: Given(file[k], f"{src}: {k} = {file[k]!r}") for k in HOST_KEYS if k in file}
+    _checked_layer(values, lists, host)
+    n_path = RUN_LISTS["controllers"]
+    if "controllers" in lists and n_path in values and lists["controllers"].value != [values[n_path].value]:
+        raise both(lists["controllers"], values[n_path])
+    return values, lists, host
+
+
+def _flag_layer(a: argparse.Namespace) -> tuple[dict, dict, dict]:
+    if a.seeds is not None and a.seed is not None:
+        raise UsageError("--seed and --seeds: give one of them")
+    values, lists, host = {}, {}, {}
+    for key in [*SHORTHANDS, *RUN_LISTS, *HOST_KEYS]:
+        v = getattr(a, key, None)
+        if v is None:
+            continue
+        g = Given(v, _flag(key) if v is True else f"{_flag(key)} {v!r}" if isinstance(v, str) else f"{_flag(key)} {v}", from_flag=True)
+        if key in RUN_LISTS:
+            lists[key] = g
+        elif key in HOST_KEYS:
+            host[key] = g
+        else:
+            values[SHORTHANDS[key]] = g
+    _checked_layer(values, lists, host)
+    return values, lists, host
+
+
+def read_request(a: argparse.Namespace) -> Request:
+    """The values the command line and its --config file give, each checked.
+
+    Precedence: a flag on the command line over the file (a note says so).  Inside the file
+    a top-level key and the table key for the same value must agree."""
+    values, lists, host = _file_layer(load_config_file(a.config), str(a.config)) if a.config else ({}, {}, {})
+    flag_values, flag_lists, flag_host = _flag_layer(a)
+    overridden = []
+    # A flag replaces the file's value for the same thing, however the file named it.
+    same = {("seed",): ["seeds"], RUN_LISTS["controllers"]: []}
+    for path, g in flag_values.items():
+        overridden += [values.pop(path)] if path in values else []
+        overridden += [lists.pop(k) for k in same.get(path, []) if k in lists]
+        values[path] = g
+    for key, g in flag_lists.items():
+        path = RUN_LISTS[key]
+        overridden += [lists.pop(key)] if key in lists else []
+        overridden += [values.pop(path)] if path in values else []
+        lists[key] = g
+    for key, g in flag_host.items():
+        overridden += [host.pop(key)] if key in host else []
+        host[key] = g
+    if overridden and not getattr(a, "quiet", False):
+        print(f"note: the command line overrides {', '.join(g.label for g in overridden)}", file=sys.stderr)
+    controllers = lists.get("controllers")
+    if controllers is None and RUN_LISTS["controllers"] in values:
+        g = values.pop(RUN_LISTS["controllers"])
+        controllers = dataclasses.replace(g, value=[g.value])
+    elif controllers is not None:
+        values.pop(RUN_LISTS["controllers"], None)
+    seeds = lists.get("seeds")
+    if seeds is None and ("seed",) in values:
+        g = values.pop(("seed",))
+        seeds = dataclasses.replace(g, value=[g.value])
+    return Request(values, controllers, seeds, {k: host[k].value if k in host else None for k in HOST_KEYS})
+
+
+def _with_values(base: dict, req: Request) -> dict:
+    """``base`` (a RunConfig dict) with every requested value set."""
+    out = json.loads(json.dumps(base))
+    for path, g in req.values.items():
+        d = out
+        for k in path[:-1]:
+            d = d.setdefault(k, {})
+        d[path[-1]] = list(g.value) if isinstance(g.value, tuple) else g.value
+    return out
+
+
+def _build(values: dict, req: Request, controllers: int, seed: int) -> RunConfig:
+    """One RunConfig from a full dict; a refused combination names the user's keys."""
+    d = dict(values, seed=seed)
+    d["control"] = dict(d["control"], n_controllers=controllers)
+    d["generations"] = d["evolve"]["generations"]
     try:
-        merged = {**dataclasses.asdict(base), **overrides}
-        return C.from_dict(cls, merged)
-    except (TypeError, ValueError) as e:
-        raise UsageError(f"{where}: {e}") from None
+        cfg = C.from_dict(RunConfig, d)
+        C.physics_preset(cfg.physics).substeps(cfg.control.control_dt)
+    except C.ConfigValueError as e:
+        paths = [tuple(f.split(".")) for f in e.fields] or [()]
+        label = next((req.label(p) for p in paths if any(q[: len(p)] == p for q in req.values)), e.fields[0] if e.fields else "config")
+        raise UsageError(f"{label}: {e.reason}") from None
+    except ValueError as e:  # the physics timestep does not divide the control period
+        raise UsageError(f"{req.label(('physics',), 'physics ' + repr(d['physics']))}: {e}") from None
+    return cfg
 
 
 def configs_from_args(a: argparse.Namespace) -> tuple[list[RunConfig], dict]:
-    """All runs this invocation asks for, validated; plus host-only options."""
-    from mjxevo.lifetime import LEARNERS
-    from mjxevo.sim import BACKENDS
-
-    file = load_config_file(a.config) if a.config else {}
-
-    def pick(name, default):
-        v = getattr(a, name, None)
-        return v if v is not None else file.get(name, default)
-
-    env = pick("env", "flat")
-    if env not in C.TERRAINS:
-        raise UsageError(f"--env {env!r}: allowed {', '.join(C.TERRAINS)}")
-    budget = int(pick("budget", 30))
-    if budget < 1:
-        raise UsageError(f"--budget {budget}: must be >= 1 (the study uses 1, 30, 50)")
-    controllers_raw = pick("controllers", "1")
-    controllers = parse_int_list(str(controllers_raw).strip("[]").replace(" ", ""), "--controllers")
-    for c in controllers:
-        if not 1 <= c <= 8:
-            raise UsageError(f"--controllers {c}: allowed 1..8")
-    if a.seeds is not None and a.seed is not None:
-        raise UsageError("--seed and --seeds: give one of them")
-    seeds_raw = a.seeds if a.seeds is not None else file.get("seeds")
-    seeds = parse_int_list(str(seeds_raw).strip("[]").replace(" ", ""), "--seeds") if seeds_raw is not None else [int(pick("seed", 0))]
-    if any(s < 0 for s in seeds):
-        raise UsageError("--seed: must be >= 0")
-    generations = int(pick("generations", default_generations(budget)))
-    if generations < 0:
-        raise UsageError(f"--generations {generations}: must be >= 0")
-    population = int(pick("population", 50))
-    if population < 2:
-        raise UsageError(f"--population {population}: must be >= 2")
-    offspring = int(pick("offspring", 10))
-    if offspring < 2 or offspring % 2:
-        raise UsageError(f"--offspring {offspring}: must be an even number >= 2")
-    learner = pick("learner", "bo")
-    if learner not in LEARNERS:
-        raise UsageError(f"--learner {learner!r}: allowed {', '.join(LEARNERS)}")
-    backend = pick("backend", "auto")
-    if backend not in BACKENDS:
-        raise UsageError(f"--backend {backend!r}: allowed {', '.join(BACKENDS)}")
-    physics = pick("physics", C.DEFAULT_PHYSICS)
-    if physics not in C.PHYSICS_PRESETS:
-        raise UsageError(f"--physics {physics!r}: allowed {', '.join(C.PHYSICS_PRESETS)}")
-    workers = pick("workers", None)
-    if workers is not None and int(workers) < 1:
-        raise UsageError(f"--workers {workers}: must be >= 1")
-
-    body = _section(C.BodyConfig, C.BodyConfig(), file.get("body", {}), "[body]")
-    max_modules = pick("max_modules", None)
-    if max_modules is not None:
-        if not body.initial_modules_max <= int(max_modules) <= 200:
-            raise UsageError(f"--max-modules {max_modules}: allowed {body.initial_modules_max}..200")
-        body = dataclasses.replace(body, max_modules=int(max_modules))
-    terrain = _section(C.TerrainConfig, C.TerrainConfig(), {**file.get("terrain", {}), "name": env}, "[terrain]")
-    hill = pick("hill_height", None)
-    if hill is not None:
-        if not 0 <= float(hill) <= 2:
-            raise UsageError(f"--hill-height {hill}: allowed 0..2 m")
-        try:
-            terrain = dataclasses.replace(terrain, hill_height=float(hill))
-        except ValueError as e:  # e.g. too steep for box-built hills
-            raise UsageError(f"--hill-height {hill}: {e}") from None
-    control = _section(C.ControlConfig, C.ControlConfig(), file.get("control", {}), "[control]")
-    duration = pick("duration", None)
-    if duration is not None:
-        if not 0 < float(duration) <= 600:
-            raise UsageError(f"--duration {duration}: allowed (0, 600] s")
-        control = dataclasses.replace(control, duration=float(duration))
-    lamarckian = bool(pick("lamarckian", False))
-    learn = _section(C.LearnConfig, C.LearnConfig(), {**file.get("learn", {}), "budget": budget, "learner": learner, "lamarckian": lamarckian}, "[learn]")
-    evolve = _section(C.EvolveConfig, C.EvolveConfig(), {**file.get("evolve", {}), "population": population, "offspring": offspring, "generations": generations}, "[evolve]")
-    fitness = _section(C.FitnessConfig, C.FitnessConfig(), file.get("fitness", {}), "[fitness]")
-    try:
-        C.physics_preset(physics).substeps(control.control_dt)
-    except ValueError as e:
-        raise UsageError(f"--physics {physics}: {e}") from None
-
-    runs = [
-        RunConfig(
-            seed=s, backend=backend, physics=physics, generations=generations, body=body, terrain=terrain,
-            control=dataclasses.replace(control, n_controllers=c), learn=learn, evolve=evolve, fitness=fitness,
-        )
-        for c in controllers
-        for s in seeds
-    ]
-    devices = pick("devices", None)
-    if devices is not None and int(devices) < 1:
-        raise UsageError(f"--devices {devices}: must be >= 1")
-    return runs, {"workers": None if workers is None else int(workers), "devices": None if devices is None else int(devices)}
+    """All new runs this invocation asks for, validated; plus host-only options."""
+    req = read_request(a)
+    values = _with_values(dataclasses.asdict(RunConfig()), req)
+    if values["evolve"]["generations"] is None:
+        values["evolve"]["generations"] = default_generations(values["learn"]["budget"])
+    controllers = req.controllers.value if req.controllers else [1]
+    seeds = req.seeds.value if req.seeds else [0]
+    runs = [_build(values, req, c, s) for c in controllers for s in seeds]
+    return runs, req.host
 
 
 # ---- one run's state and persistence ----------------------------------------------------------
@@ -253,7 +415,7 @@ class Member:
 class RunState:
     """One run: its database, its population, and where it is."""
 
-    def __init__(self, cfg: RunConfig, folder: Path, resume: bool, resolved_backend: str):
+    def __init__(self, cfg: RunConfig, folder: Path, resume: bool, resolved_backend: str, quiet: bool = True):
         from mjxevo.store import RunDatabase
 
         self.cfg = cfg
@@ -262,9 +424,16 @@ class RunState:
         self.checkpoint_dir = folder / "checkpoint"
         stored = dict(cfg.deterministic_dict(), backend=resolved_backend)
         exists = self.db_path.exists()
+        if exists and stored_run(folder).generations == 0:
+            # Nothing of it was completed (e.g. a config that failed in its first generation):
+            # starting it again loses nothing, and must not need the folder deleted by hand.
+            if not quiet:
+                print(f"note: {folder} holds a run that completed no generation; starting it again", file=sys.stderr)
+            _remove_run_files(folder)
+            exists = False
         if exists and not resume:
             raise UsageError(f"--out: {folder} already holds a run; pass --resume to continue it, or choose another --out")
-        folder.mkdir(parents=True, exist_ok=True)
+        make_folder(folder, "--out")
         try:
             self.db = RunDatabase(self.db_path)
         except ValueError as e:
@@ -284,9 +453,9 @@ class RunState:
         old = json.loads(previous) if isinstance(previous, str) else previous
         if old.get("config_version") != C.CONFIG_VERSION:
             raise UsageError(f"--resume: {folder} was written by config version {old.get('config_version')}, this mjxevo reads version {C.CONFIG_VERSION}")
-        diff = _first_difference(old, stored)
+        diff = config_differences(old, stored)
         if diff:
-            raise UsageError(f"--resume: {folder} was run with a different config ({diff}); use the same flags or another --out")
+            raise UsageError(f"--resume: {folder} was run with a different config ({'; '.join(diff)}); use the same flags or another --out")
         self._restore()
 
     def _restore(self) -> None:
@@ -317,18 +486,68 @@ class RunState:
 RESUMABLE_CHANGES = {"generations"}  # a resumed run may be extended
 
 
-def _first_difference(a, b, path="") -> str | None:
-    if isinstance(a, dict) and isinstance(b, dict):
-        for k in sorted(set(a) | set(b)):
-            if k in RESUMABLE_CHANGES:
-                continue
-            d = _first_difference(a.get(k), b.get(k), f"{path}.{k}" if path else k)
-            if d:
-                return d
-        return None
-    if isinstance(a, (list, tuple)) and isinstance(b, (list, tuple)):
-        a, b = list(a), list(b)
-    return None if a == b else f"{path}: stored {a!r}, asked {b!r}"
+def config_differences(stored, asked, path: str = "") -> list[str]:
+    """Every difference between two stored-config dicts ('path: stored X, asked Y'), except
+    the ones a resumed run may change."""
+    if isinstance(stored, dict) and isinstance(asked, dict):
+        out = []
+        for k in sorted(set(stored) | set(asked)):
+            if k not in RESUMABLE_CHANGES:
+                out += config_differences(stored.get(k), asked.get(k), f"{path}.{k}" if path else k)
+        return out
+    if isinstance(stored, (list, tuple)) and isinstance(asked, (list, tuple)):
+        stored, asked = list(stored), list(asked)
+    return [] if stored == asked else [f"{path}: stored {stored!r}, asked {asked!r}"]
+
+
+def check_folder(folder: Path, flag: str) -> None:
+    """A one-line UsageError when a file stands where ``folder`` or one of its parents would be."""
+    for p in (folder, *folder.parents):
+        if p.exists() and not p.is_dir():
+            raise UsageError(f"{flag} {folder}: {'it' if p == folder else p} is a file, not a folder")
+
+
+def make_folder(folder: Path, flag: str) -> None:
+    """mkdir -p, with a one-line UsageError when a file (or no permission) is in the way."""
+    check_folder(folder, flag)
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise UsageError(f"{flag} {folder}: cannot create the folder ({e.strerror or e})") from None
+
+
+@dataclass(frozen=True)
+class StoredRun:
+    folder: Path
+    config: dict | None  # meta 'config' (None: never written)
+    generations: int  # completed generations
+
+
+def stored_run(folder: Path) -> StoredRun:
+    """A run folder's stored config and completed generations; UsageError when its database
+    cannot be read.  Opened read-write (never created) so that SQLite can roll back the hot
+    journal a kill -9 during a commit leaves, as RunDatabase would."""
+    import sqlite3
+
+    db = folder / "run.sqlite"
+    try:
+        conn = sqlite3.connect(f"file:{db.absolute()}?mode=rw", uri=True, timeout=30)
+        try:
+            tables = {r[0] for r in conn.execute("SELECT name FROM sqlite_master WHERE type = 'table'")}
+            meta = conn.execute("SELECT value FROM meta WHERE key = 'config'").fetchone() if "meta" in tables else None
+            done = conn.execute("SELECT COUNT(*) FROM generations").fetchone()[0] if "generations" in tables else 0
+        finally:
+            conn.close()
+        config = json.loads(meta[0]) if meta is not None else None
+    except (sqlite3.Error, json.JSONDecodeError) as e:
+        raise UsageError(f"{db} is not a readable run database ({e})") from None
+    return StoredRun(folder, config, int(done))
+
+
+def _remove_run_files(folder: Path) -> None:
+    for name in ("run.sqlite", "run.sqlite-journal", "run.sqlite-wal", "run.sqlite-shm"):
+        (folder / name).unlink(missing_ok=True)
+    shutil.rmtree(folder / "checkpoint", ignore_errors=True)
 
 
 def save_checkpoint(folder: Path, generation: int, state: dict) -> None:
@@ -359,22 +578,60 @@ def latest_checkpoint(folder: Path) -> tuple[int, dict] | None:
 # ---- the evolutionary loop ---------------------------------------------------------------------
 
 
-class Progress:
-    def __init__(self, label: str, total_generations: int, quiet: bool):
-        self.label, self.total, self.quiet = label, total_generations, quiet
-        self.start = time.perf_counter()
-        self.done_gens = 0
+PROGRESS_EVERY_S = 10.0  # longest silence inside a generation
+ETA_WINDOW = 5  # recent generations the ETA is measured over
 
-    def update(self, generation: int, evaluations: int, best: float, mean: float, evals_per_s: float) -> None:
-        self.done_gens += 1
+
+class Progress:
+    """Progress lines on stderr: one per generation, and inside a long generation one every
+    PROGRESS_EVERY_S seconds with the evaluations done of its total (generation 0 of the
+    paper's main job takes minutes).  The ETA comes from the time per body of the last
+    ETA_WINDOW generations, leaving out generation 0 once a later one is measured (it has
+    the whole initial population and the compiles), not from the average since the start."""
+
+    def __init__(self, label: str, total_generations: int, quiet: bool, bodies_per_generation: int = 1, clock=time.perf_counter):
+        self.label, self.total, self.quiet = label, total_generations, quiet
+        self.bodies_per_generation = bodies_per_generation
+        self.clock = clock
+        self.recent: deque = deque(maxlen=ETA_WINDOW)  # (generation, wall_s, bodies)
+        self.generation, self.planned, self.evaluated_now = 0, 0, 0
+        self.started = self.last_line = clock()
+
+    def start_generation(self, generation: int, planned_evaluations: int) -> None:
+        self.generation, self.planned, self.evaluated_now = generation, planned_evaluations, 0
+        self.started = self.last_line = self.clock()
+
+    def evaluated(self, n: int) -> None:
+        """``n`` more evaluations of the current generation are done."""
+        self.evaluated_now += n
+        now = self.clock()
+        if self.quiet or now - self.last_line < PROGRESS_EVERY_S:
+            return
+        self.last_line = now
+        pct = 100 * self.evaluated_now / max(1, self.planned)
+        print(f"[{self.label}] gen {self.generation}/{self.total}: {self.evaluated_now:,}/{self.planned:,} evaluations ({pct:.0f}%) "
+              f"in {_hms(now - self.started)}", file=sys.stderr, flush=True)
+
+    def eta(self, generation: int) -> float | None:
+        """Seconds left after ``generation``, from recent generations' seconds per body."""
+        later = [r for r in self.recent if r[0] > 0]
+        window = later or list(self.recent)
+        if not window:
+            return None
+        per_body = sum(w for _, w, _ in window) / max(1, sum(b for _, _, b in window))
+        return per_body * self.bodies_per_generation * max(0, self.total - generation)
+
+    def update(self, generation: int, evaluations: int, best: float, mean: float, evals_per_s: float,
+               wall_s: float | None = None, bodies: int | None = None) -> None:
+        if wall_s is None:
+            wall_s = self.clock() - self.started
+        self.recent.append((generation, wall_s, bodies or self.bodies_per_generation))
         if self.quiet:
             return
-        elapsed = time.perf_counter() - self.start
-        remaining = max(0, self.total - generation)
-        eta = elapsed / self.done_gens * remaining
+        eta = self.eta(generation)
         print(
-            f"[{self.label}] gen {generation}/{self.total} | evals {evaluations:,} | best {best:.3f} mean {mean:.3f} "
-            f"| {evals_per_s:.1f} evals/s | ETA {_hms(eta)}",
+            f"[{self.label}] gen {generation}/{self.total} | evals {evaluations:,} | best {best:.3f} m mean {mean:.3f} m "
+            f"| {evals_per_s:.1f} evals/s | {wall_s:.1f} s | ETA {_hms(eta) if eta is not None else '?'}",
             file=sys.stderr,
             flush=True,
         )
@@ -389,7 +646,11 @@ def generation_rng(seed: int, generation: int) -> np.random.Generator:
     return np.random.default_rng([seed, generation, 0x45A])
 
 
-def evaluate_group(backend, runs: list[RunState], bodies_per_run: list[list[Body]], generation: int) -> list[list]:
+def evaluations_per_body(learn: C.LearnConfig) -> int:
+    return 1 if learn.learner == "evosearch" else learn.budget
+
+
+def evaluate_group(backend, runs: list[RunState], bodies_per_run: list[list[Body]], generation: int, on_evaluated=None) -> list[list]:
     """Learn every new body of every run in one batched pass; outcomes per run."""
     from mjxevo.lifetime import body_keys, learn_bodies
 
@@ -398,7 +659,7 @@ def evaluate_group(backend, runs: list[RunState], bodies_per_run: list[list[Body
         bodies.extend(bodies_of_run)
         keys.extend(body_keys(run.cfg.seed, generation, len(bodies_of_run)))
     context = [m.body for run in runs for m in run.population]
-    outcomes = learn_bodies(backend, bodies, np.stack(keys), runs[0].cfg.learn, context)
+    outcomes = learn_bodies(backend, bodies, np.stack(keys), runs[0].cfg.learn, context, on_evaluated=on_evaluated)
     out, start = [], 0
     for bodies_of_run in bodies_per_run:
         out.append(outcomes[start : start + len(bodies_of_run)])
@@ -429,7 +690,9 @@ def step_generation(backend, runs: list[RunState], progress: Progress | None) ->
             )
             meta = [(run.population[o.parents[0]].id, run.population[o.parents[1]].id, o.mutation, o.bound_hit) for o in offspring]
             plans.append((rng, [o.body for o in offspring], meta))
-    outcomes = evaluate_group(backend, runs, [p[1] for p in plans], generation)
+    if progress is not None:
+        progress.start_generation(generation, sum(len(p[1]) for p in plans) * evaluations_per_body(runs[0].cfg.learn))
+    outcomes = evaluate_group(backend, runs, [p[1] for p in plans], generation, None if progress is None else progress.evaluated)
     wall = time.perf_counter() - t0
     n_evals_all = sum(len(o.samples_y) for outs in outcomes for o in outs)
     for run, (rng, bodies, meta), outs in zip(runs, plans, outcomes):
@@ -470,7 +733,8 @@ def step_generation(backend, runs: list[RunState], progress: Progress | None) ->
     if progress is not None:
         best = max(max(m.fitness for m in r.population) for r in runs)
         mean = float(np.mean([np.mean([m.fitness for m in r.population]) for r in runs]))
-        progress.update(generation, sum(r.evaluations for r in runs), best, mean, n_evals_all / max(wall, 1e-9))
+        progress.update(generation, sum(r.evaluations for r in runs), best, mean, n_evals_all / max(wall, 1e-9),
+                        time.perf_counter() - t0, sum(len(p[1]) for p in plans))
 
 
 def backend_state(backend, generation: int) -> dict:
@@ -518,19 +782,31 @@ def run_group(runs_cfg: list[RunConfig], out: Path, resume: bool, workers: int |
 
     first = runs_cfg[0]
     resolved = resolve_backend(first.backend)
-    folders = [out / cfg.name for cfg in runs_cfg]
-    runs = [RunState(cfg, folder, resume, resolved) for cfg, folder in zip(runs_cfg, folders)]
-    settings = SimSettings(first.body, first.terrain, C.physics_preset(first.physics), first.control, first.fitness)
+    runs: list[RunState] = []
     try:
-        backend = make_backend(resolved, settings, batch_size=first.evolve.offspring * len(runs), workers=workers, devices=devices)
-    except ValueError as e:
-        raise UsageError(str(e)) from None
+        for cfg in runs_cfg:
+            runs.append(RunState(cfg, out / cfg.name, resume, resolved, quiet))
+        settings = SimSettings(first.body, first.terrain, C.physics_preset(first.physics), first.control, first.fitness)
+        try:
+            backend = make_backend(resolved, settings, batch_size=first.evolve.offspring * len(runs), workers=workers, devices=devices)
+        except ValueError as e:
+            raise UsageError(str(e)) from None
+    except BaseException:
+        for r in runs:
+            r.db.close()
+        raise
+    if not quiet:
+        for r in runs:
+            if r.done:
+                print(f"{r.cfg.name}: complete ({r.next_generation} generations); a larger --generations extends it", file=sys.stderr)
+            elif r.next_generation > 0:
+                print(f"resuming {r.folder} from generation {r.next_generation} (of {r.cfg.generations})", file=sys.stderr)
     restore_backend(backend, next((r.checkpoint for r in runs if r.checkpoint is not None), None))
     hint = backend_hint(first.backend, resolved, backend.batch_size)
     if hint and not quiet:
         print(hint, file=sys.stderr)
     label = f"{first.terrain.name} B{first.learn.budget} {len(runs)} run{'s' if len(runs) > 1 else ''}"
-    progress = Progress(label, first.generations, quiet)
+    progress = Progress(label, first.generations, quiet, first.evolve.offspring * len(runs))
     try:
         while not all(r.done for r in runs):
             g = min(r.next_generation for r in runs if not r.done)
@@ -542,23 +818,121 @@ def run_group(runs_cfg: list[RunConfig], out: Path, resume: bool, workers: int |
     return runs
 
 
+# ---- --resume: the runs a folder holds, with their stored configs ------------------------------
+
+
+def resume_configs(a: argparse.Namespace) -> tuple[list[RunConfig], dict]:
+    """The runs in --out to continue, each with its stored config and the values the command
+    line gives (which must agree with it, except a larger --generations), and host options.
+    Never a new run."""
+    req = read_request(a)
+    out = a.out
+    folders = sorted(p.parent for p in out.glob("*/run.sqlite")) if out.is_dir() else []
+    if not folders:
+        deeper = sorted(p.parent.parent for p in out.glob("*/*/run.sqlite")) if out.is_dir() else []
+        hint = (f"; it is a study folder: `python -m mjxevo.study {out / 'study.toml'} --out {out}` resumes it" if (out / "study.toml").exists()
+                else f"; give a folder of runs such as --out {deeper[0]}" if deeper else "")
+        raise UsageError(f"--resume: nothing to resume in {out} (no run folder with a run.sqlite){hint}; "
+                         "--resume never starts a run: run without it to start one")
+    stored = [stored_run(f) for f in folders]
+    for st in stored:
+        if st.config is None:
+            raise UsageError(f"--resume: {st.folder} holds no stored config (it was killed before its first generation): run its command again without --resume")
+        if st.config.get("config_version") != C.CONFIG_VERSION:
+            raise UsageError(f"--resume: {st.folder} was written by config version {st.config.get('config_version')}, this mjxevo reads version {C.CONFIG_VERSION}")
+    pick_c = req.controllers.value if req.controllers else None
+    pick_s = req.seeds.value if req.seeds else None
+    chosen = [st for st in stored if (pick_c is None or st.config["control"]["n_controllers"] in pick_c)
+              and (pick_s is None or st.config["seed"] in pick_s)]
+    have = {(st.config["control"]["n_controllers"], st.config["seed"]) for st in stored}
+    wanted = [(c, s) for c in (pick_c or sorted({c for c, _ in have})) for s in (pick_s or sorted({s for _, s in have}))]
+    absent = [f"c{c}-s{s}" for c, s in wanted if (c, s) not in have] if (pick_c or pick_s) else []
+    if absent or not chosen:
+        raise UsageError(f"--resume: {out} holds no run {', '.join(absent) or 'of the asked ones'} (it holds {', '.join(st.folder.name for st in stored)}); "
+                         "--resume never starts a run: start new ones with another --out")
+    from mjxevo.sim import resolve_backend
+
+    configs, differences = [], {}
+    for st in chosen:
+        base = {k: v for k, v in st.config.items() if k != "config_version"}
+        values = _with_values(base, req)
+        cfg = _build(values, req, st.config["control"]["n_controllers"], st.config["seed"])
+        asked = dict(cfg.deterministic_dict(), backend=resolve_backend(cfg.backend))
+        if st.generations > 0:  # a run with no completed generation may start again with anything
+            for d in config_differences(st.config, asked):
+                path = tuple(d.split(":")[0].split("."))
+                differences.setdefault(f"{d} ({req.label(path)})" if path in req.values else d, []).append(st.folder.name)
+        configs.append(cfg)
+    if differences:
+        listed = "; ".join(f"{d}" + (f" [{', '.join(names)}]" if len(names) < len(chosen) else "") for d, names in differences.items())
+        raise UsageError(f"--resume: {out} holds runs with a different config: {listed}; "
+                         "leave these flags out (--resume --out DIR alone continues with the stored config) or choose another --out")
+    return configs, req.host
+
+
+def _shared_settings(cfg: RunConfig) -> str:
+    """What runs of one lockstep group must share (all but seed, controller count and length)."""
+    d = cfg.deterministic_dict()
+    d.pop("seed"), d.pop("generations"), d["evolve"].pop("generations"), d["control"].pop("n_controllers")
+    return json.dumps(d, sort_keys=True)
+
+
+def resume_groups(configs: list[RunConfig]) -> list[list[RunConfig]]:
+    groups: dict[str, list[RunConfig]] = {}
+    for cfg in configs:
+        groups.setdefault(_shared_settings(cfg), []).append(cfg)
+    return list(groups.values())
+
+
+# ---- the end of a run ------------------------------------------------------------------------------
+
+
+def summary_lines(runs: list[RunState], out: Path) -> list[str]:
+    """What a run leaves: per run its best body (in m) and database; then the next commands."""
+    from mjxevo.analysis.data import best_individual, load_run
+
+    lines, best_run, best_fit = [], None, -np.inf
+    for r in runs:
+        data = load_run(r.folder)
+        best = best_individual(data) if data is not None else None
+        if best is None:
+            lines.append(f"{r.cfg.name}: no generation completed; database {r.db_path}")
+            continue
+        final_mean = float(data.gens["mean_fitness"][-1])
+        lines.append(f"{r.cfg.name}: {r.next_generation} generations, {r.bodies:,} bodies, {r.evaluations:,} evaluations; "
+                     f"best body walked {best['fitness']:.3f} m (individual {best['individual_id']}, generation {best['generation']}), "
+                     f"final population mean {final_mean:.3f} m")
+        lines.append(f"  database: {r.db_path}")
+        if best["fitness"] > best_fit:
+            best_run, best_fit = r, best["fitness"]
+    if best_run is not None:
+        lines.append(f"next: python -m mjxevo.report {out} --out {out / 'report'}    # figures, report.md")
+        lines.append(f"      python -m mjxevo.render {best_run.folder} --best --out best.mp4 --png best.png    # video of the best body")
+    return lines
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     a = parser.parse_args(argv)
+    runs: list[RunState] = []
     try:
-        runs_cfg, host = configs_from_args(a)
-        if a.resume and not a.out.exists():
-            raise UsageError(f"--resume: {a.out} does not exist; run without --resume to start")
-        runs = run_group(runs_cfg, a.out, a.resume, host["workers"], a.quiet, host["devices"])
+        check_folder(a.out, "--out")
+        if a.resume:
+            configs, host = resume_configs(a)
+            groups = resume_groups(configs)
+        else:
+            runs_cfg, host = configs_from_args(a)
+            groups = [runs_cfg]
+        for group in groups:
+            runs += run_group(group, a.out, a.resume, host["workers"], a.quiet, host["devices"])
     except UsageError as e:
         print(f"error: {e}", file=sys.stderr)
         return EXIT_USAGE
     except KeyboardInterrupt:
-        print(f"\ninterrupted: every completed generation is saved; continue with --out {a.out} --resume", file=sys.stderr)
+        print(f"\ninterrupted: every completed generation is saved; continue with: python -m mjxevo.run --out {a.out} --resume", file=sys.stderr)
         return 130
-    if not a.quiet:
-        for r in runs:
-            print(f"{r.folder / 'run.sqlite'}: {r.next_generation} generations, {r.bodies} bodies, {r.evaluations} evaluations", file=sys.stderr)
+    for line in summary_lines(runs, a.out):
+        print(line, file=sys.stderr)
     return 0
 
 

@@ -10,9 +10,13 @@ This module deliberately imports no JAX: worker processes start fast and stay sm
 
 from __future__ import annotations
 
+import ctypes
 import hashlib
 import multiprocessing as mp
 import os
+import signal
+import sys
+import threading
 from dataclasses import dataclass
 
 import mujoco
@@ -110,17 +114,56 @@ def _blew_up(d: mujoco.MjData) -> bool:
 # ---- parallel evaluation -------------------------------------------------------------------
 
 _WORKER_SETTINGS: tuple | None = None
+_PARENT_PID: int | None = None
 
 
-def _init_worker(settings: tuple) -> None:
-    global _WORKER_SETTINGS
-    _WORKER_SETTINGS = settings
+def _init_worker(settings: tuple, parent_pid: int | None = None, die_with_parent: bool = False) -> None:
+    """Worker set-up.  A worker must end quietly when its parent ends: after a kill -9 of the
+    main process a worker that was mid-rollout would otherwise fail to send its result and
+    print a BrokenPipeError traceback.  On Linux the kernel kills it with its parent
+    (PR_SET_PDEATHSIG; only when the pool was made by the main thread, since the signal
+    follows the creating thread); elsewhere each job checks the parent before answering."""
+    global _WORKER_SETTINGS, _PARENT_PID
+    _WORKER_SETTINGS, _PARENT_PID = settings, parent_pid
+    if parent_pid is None:
+        return
+    if die_with_parent and sys.platform.startswith("linux"):
+        try:
+            ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG = 1
+        except (OSError, AttributeError):
+            pass
+    _exit_if_orphaned()
+
+
+def _exit_if_orphaned() -> None:
+    if _PARENT_PID is not None and os.getppid() != _PARENT_PID:
+        os._exit(0)
 
 
 def _run_job(job: CpuJob) -> tuple[float, bool]:
     control, fitness_cfg, joint_range = _WORKER_SETTINGS
     r = rollout(job, control, fitness_cfg, joint_range)
+    _exit_if_orphaned()  # nobody left to answer
     return r.fitness, r.nonfinite
+
+
+def _quiet_resource_tracker() -> None:
+    """Start multiprocessing's resource tracker without its leaked-semaphore warning.
+
+    After a kill -9 of the main process the tracker unlinks the pool's semaphores (what it
+    is for) and warns that it did, on the user's terminal; the cleanup is kept, the warning
+    is not (the tracker takes its warning filters from sys.warnoptions when it starts)."""
+    from multiprocessing import resource_tracker
+
+    option = "ignore:resource_tracker:UserWarning"
+    added = option not in sys.warnoptions
+    if added:
+        sys.warnoptions.append(option)
+    try:
+        resource_tracker.ensure_running()
+    finally:
+        if added:
+            sys.warnoptions.remove(option)
 
 
 class CpuPool:
@@ -134,7 +177,9 @@ class CpuPool:
     def _ensure(self):
         if self._pool is None and self.workers > 1:
             ctx = mp.get_context("spawn")
-            self._pool = ctx.Pool(self.workers, initializer=_init_worker, initargs=(self.settings,))
+            _quiet_resource_tracker()
+            main_thread = threading.current_thread() is threading.main_thread()
+            self._pool = ctx.Pool(self.workers, initializer=_init_worker, initargs=(self.settings, os.getpid(), main_thread))
         return self._pool
 
     def map(self, jobs: list[CpuJob]) -> tuple[np.ndarray, np.ndarray]:
