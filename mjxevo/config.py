@@ -249,8 +249,8 @@ class Check:
             return tuple(getattr(importlib.import_module(module), attr))
         return tuple(self.allowed)
 
-    def problem(self, value) -> str | None:
-        """Why ``value`` (already of the right type) is refused, or None."""
+    def problem(self, value, integer: bool = False) -> str | None:
+        """Why ``value`` (already of the right type; ``integer``: of an int field) is refused, or None."""
         if self.allowed is not None:
             choices = self.choices()
             return None if value in choices else f"allowed {', '.join(map(str, choices))}"
@@ -258,15 +258,15 @@ class Check:
         for v in values:
             if (self.lo is not None and (v < self.lo or (self.lo_open and v == self.lo))) or (
                     self.hi is not None and (v > self.hi or (self.hi_open and v == self.hi))):
-                return self.describe()
+                return self.describe(integer)
             if self.even and v % 2:
-                return self.describe()
+                return self.describe(integer)
         return None
 
-    def describe(self) -> str:
+    def describe(self, integer: bool = False) -> str:
         even = "an even number " if self.even else ""
         if self.lo is not None and self.hi is not None:
-            if not (self.lo_open or self.hi_open) and float(self.lo).is_integer() and float(self.hi).is_integer():
+            if integer and not (self.lo_open or self.hi_open):
                 return f"allowed {even}{_num(self.lo)}..{_num(self.hi)}"
             return f"allowed {even}{'(' if self.lo_open else '['}{_num(self.lo)}, {_num(self.hi)}{')' if self.hi_open else ']'}"
         if self.lo is not None:
@@ -302,6 +302,7 @@ RULES: dict[str, dict[str, Check]] = {
         "hill_geometry": Check(allowed=("auto", "hfield", "boxes")),
     },
     "PhysicsConfig": {
+        "name": Check(allowed="mjxevo.config:PHYSICS_PRESETS"),
         "timestep": Check(0, 1, lo_open=True),
         "integrator": Check(allowed=("Euler", "RK4", "implicit", "implicitfast")),
         "solver": Check(allowed=("Newton", "CG", "PGS")),
@@ -429,7 +430,7 @@ def check_value(cls: type, name: str, value: Any) -> Any:
         if not isinstance(value, str):
             raise ConfigValueError((name,), f"must be a string, got {value!r}")
     rule = RULES.get(cls.__name__, {}).get(name)
-    why = rule.problem(value) if rule is not None else None
+    why = rule.problem(value, kind == "int") if rule is not None else None
     if why:
         raise ConfigValueError((name,), why)
     return value

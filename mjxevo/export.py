@@ -5,7 +5,8 @@
     python -m mjxevo.export study/ --out study.csv --individuals individuals.csv
 
 Generations table: one row per (run, generation) with the experiment keys
-``run, group, env, budget, controllers, seed, learner, hill_height, physics`` followed by the
+``run, group, env, budget, controllers, seed, learner, hill_height, physics, duration`` (s per
+evaluation), ``population, offspring`` followed by the
 ``generations`` columns (generation, evaluations, bodies, best/mean/median fitness,
 bound_hits, nonfinite).  ``--individuals`` writes every evaluated body the same way (keys +
 the individuals columns, genotype and learned_params as JSON text).
@@ -19,21 +20,19 @@ import sys
 from pathlib import Path
 
 from mjxevo.analysis.data import GEN_COLUMNS, RunData, connect_ro, find_runs
+from mjxevo.run import UsageError, check_output_file  # one kind of bad-input error for every command
 
 EXIT_USAGE = 2
-KEY_COLUMNS = ("run", "group", "env", "budget", "controllers", "seed", "learner", "hill_height", "physics")
+KEY_COLUMNS = ("run", "group", "env", "budget", "controllers", "seed", "learner", "hill_height", "physics", "duration", "population", "offspring")
 IND_COLUMNS = ("id", "generation", "parent1", "parent2", "mutation", "n_modules", "n_hinges", "learn_dim", "fitness",
                "n_evaluations", "nonfinite", "backend", "genotype", "learned_params")
-
-
-class UsageError(Exception):
-    pass
 
 
 def run_keys(r: RunData) -> list:
     group = str(Path(r.name).parent) if Path(r.name).parent != Path(".") else ""
     return [r.name, group, r.env, r.budget, r.controllers, r.seed, r.config["learn"]["learner"],
-            r.config["terrain"]["hill_height"] if r.env == "hills" else None, r.config["physics"]]
+            r.config["terrain"]["hill_height"] if r.env == "hills" else None, r.config["physics"],
+            float(r.config["control"]["duration"]), int(r.config["evolve"]["population"]), int(r.config["evolve"]["offspring"])]
 
 
 def generation_rows(runs: list[RunData]) -> tuple[list[str], list[list]]:
@@ -80,6 +79,9 @@ def write_table(path: Path, header: list[str], rows: list[list], parquet: bool) 
 def export(study: Path, out: Path, parquet: bool = False, individuals: Path | None = None) -> dict:
     if not Path(study).is_dir():
         raise UsageError(f"{study}: no such study folder")
+    check_output_file(Path(out), "--out")
+    if individuals is not None:
+        check_output_file(Path(individuals), "--individuals")
     runs = find_runs(Path(study))
     if not runs:
         raise UsageError(f"{study}: no run databases (run.sqlite) found")

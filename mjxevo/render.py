@@ -8,7 +8,8 @@ individual's genotype) and its controller (its learned_params, i.e. its best lea
 sample).  The body is simulated with MuJoCo C exactly as `mjxevo.sim.cpu.rollout` does
 (`mjxevo.sim.cpu.rollout` with an observer: each 20 Hz control tick: touch, `control_step`, ctrl, mj_step
 substeps) and one frame is rendered per control tick (20 fps) by `mujoco.Renderer`,
-with a camera tracking the core.
+with a camera tracking the core, on a checker ground of 0.5-m squares (the terrain's
+looks only), each frame captioned with the simulated time and the distance walked.
 
 OpenGL: MUJOCO_GL is used when set; otherwise 'egl' with an NVIDIA GPU, else 'osmesa' when
 libOSMesa is installed (Debian: ``apt-get install -y libosmesa6``), else 'egl' (Mesa's EGL
@@ -52,11 +53,9 @@ import zlib  # noqa: E402
 
 import numpy as np  # noqa: E402
 
+from mjxevo.run import UsageError, check_output_file  # noqa: E402  (one kind of bad-input error for every command)
+
 EXIT_USAGE = 2
-
-
-class UsageError(Exception):
-    pass
 
 
 # ---- from the database ------------------------------------------------------------------------
@@ -107,9 +106,60 @@ def build_scene(config: dict, row: dict):
 # ---- simulate and render ------------------------------------------------------------------------
 
 
+CHECKER_SQUARE = 0.5  # m: edge of one ground square, the scale a viewer reads distances by
+_CHECKER_RGB = ((0.78, 0.80, 0.74), (0.45, 0.55, 0.45))
+
+
+def scenic_model(xml: str):
+    """The body's MjModel with a checker ground (squares of CHECKER_SQUARE m on the plane, the
+    ridges and the heightfield) instead of a uniform one, so that scale and motion show.
+    Only the looks of the world's geoms change: the physics is that of ``xml``."""
+    import mujoco
+
+    spec = mujoco.MjSpec.from_string(xml)
+    tex = spec.add_texture(name="mjxevo_checker", type=mujoco.mjtTexture.mjTEXTURE_2D, builtin=mujoco.mjtBuiltin.mjBUILTIN_CHECKER,
+                           width=64, height=64, rgb1=list(_CHECKER_RGB[0]), rgb2=list(_CHECKER_RGB[1]))
+    mat = spec.add_material(name="mjxevo_ground", texrepeat=[1 / (2 * CHECKER_SQUARE)] * 2, texuniform=True)
+    mat.textures[mujoco.mjtTextureRole.mjTEXROLE_RGB] = tex.name
+    for geom in spec.worldbody.geoms:  # the terrain: every geom of the world body itself
+        geom.material = mat.name
+        geom.rgba = [1, 1, 1, 1]
+    return spec.compile()
+
+
+def caption(t: float, walked: float) -> str:
+    """The text on every frame: simulated time and the distance walked (the fitness: x of
+    the core minus its start)."""
+    return f"t {t:5.2f} s   walked {walked:+.2f} m   squares {CHECKER_SQUARE:g} m"
+
+
+def draw_caption(frame: np.ndarray, text: str) -> np.ndarray:
+    """``frame`` with ``text`` on a dark band at the top (Pillow; unchanged without it)."""
+    try:
+        from PIL import Image, ImageDraw, ImageFont
+    except ImportError:
+        return frame
+    h = frame.shape[0]
+    size = max(9, h // 24)
+    try:
+        font = ImageFont.load_default(size=size)
+    except TypeError:  # Pillow < 10.1: one bitmap size
+        font = ImageFont.load_default()
+    image = Image.fromarray(frame)
+    draw = ImageDraw.Draw(image)
+    band = int(size * 1.6)
+    draw.rectangle([0, 0, frame.shape[1], band], fill=(20, 20, 20))
+    draw.text((max(2, size // 2), (band - size) // 2), text, fill=(255, 255, 255), font=font)
+    return np.asarray(image)
+
+
 def simulate_frames(xml: str, genes, neighbours, control, fitness_cfg, joint_range: float, duration: float | None = None,
-                    width: int = 640, height: int = 480, every: int = 1, distance: float = 1.6):
-    """Frames [n, H, W, 3] uint8 (one per ``every`` control ticks, the first before any step) and the replayed fitness."""
+                    width: int = 640, height: int = 480, every: int = 1, distance: float = 1.6, captions: bool = True):
+    """Frames [n, H, W, 3] uint8 (one per ``every`` control ticks, the first before any step),
+    the replayed fitness and the frames' captions.
+
+    The camera tracks the core (body b0); the ground is a checker of CHECKER_SQUARE m; each
+    frame carries `caption` (time, distance walked) unless ``captions`` is off."""
     import dataclasses
 
     import mujoco
@@ -118,7 +168,7 @@ def simulate_frames(xml: str, genes, neighbours, control, fitness_cfg, joint_ran
 
     if duration is not None:
         control = dataclasses.replace(control, duration=float(duration))
-    m = mujoco.MjModel.from_xml_string(xml)
+    m = scenic_model(xml)
     m.vis.global_.offwidth = max(m.vis.global_.offwidth, width)
     m.vis.global_.offheight = max(m.vis.global_.offheight, height)
     cam = mujoco.MjvCamera()
@@ -133,20 +183,25 @@ def simulate_frames(xml: str, genes, neighbours, control, fitness_cfg, joint_ran
         renderer.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = False  # software GL draws shadow acne
         renderer.scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = False
 
+        start_x, texts = [], []
+
         def grab(tick, d):
+            if tick < 0:
+                start_x.append(float(d.qpos[0]))
             if (tick + 1) % every:
                 return
             renderer.update_scene(d, camera=cam, scene_option=opt)
             renderer.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = False
             renderer.scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = False
-            frames.append(renderer.render().copy())
+            frame = renderer.render().copy()
+            texts.append(caption((tick + 1) * control.control_dt, float(d.qpos[0]) - start_x[0]))
+            frames.append(draw_caption(frame, texts[-1]) if captions else frame)
 
         # The same closed loop the MuJoCo C backend evaluates, with a frame every `every` ticks.
         result = rollout(CpuJob(xml, np.asarray(genes, float), np.asarray(neighbours, bool)), control, fitness_cfg, joint_range, model=m, observer=grab)
     finally:
         renderer.close()  # explicitly: OSMesa's context must not be freed at interpreter exit
-    fit = result.fitness
-    return np.stack(frames), fit
+    return np.stack(frames), result.fitness, texts
 
 
 # ---- writing images -----------------------------------------------------------------------------
@@ -200,11 +255,11 @@ def render(run_dir: Path, out: Path | None = None, png: Path | None = None, indi
            duration: float | None = None, width: int = 640, height: int = 480, still_time: float | None = None) -> dict:
     config, row = load_individual(run_dir, individual)
     xml, genes, neighbours, control, fitness_cfg, joint_range = build_scene(config, row)
-    frames, fit = simulate_frames(xml, genes, neighbours, control, fitness_cfg, joint_range, duration, width, height)
+    frames, fit, texts = simulate_frames(xml, genes, neighbours, control, fitness_cfg, joint_range, duration, width, height)
     fps = 1.0 / control.control_dt
     info = {"run": str(run_dir), "individual_id": int(row["id"]), "generation": int(row["generation"]),
             "stored_fitness": row["fitness"], "replayed_fitness": fit, "stored_backend": row["backend"],
-            "frames": int(len(frames)), "fps": fps, "mujoco_gl": os.environ.get("MUJOCO_GL")}
+            "frames": int(len(frames)), "fps": fps, "mujoco_gl": os.environ.get("MUJOCO_GL"), "last_caption": texts[-1]}
     if out is not None:
         info["video"] = str(write_video(out, frames, fps))
     if png is not None:
@@ -235,6 +290,9 @@ def main(argv: list[str] | None = None) -> int:
             raise UsageError(f"--duration {a.duration}: allowed (0, 600] s")
         if not (16 <= a.width <= 4096 and 16 <= a.height <= 4096):
             raise UsageError("--width/--height: allowed 16..4096")
+        for flag, path in (("--out", a.out), ("--png", a.png)):
+            if path is not None:
+                check_output_file(path, flag)
         info = render(a.run, a.out, a.png, a.individual, a.duration, a.width, a.height, a.still_time)
     except UsageError as e:
         print(f"error: {e}", file=sys.stderr)

@@ -6,7 +6,7 @@ Reads every ``run.sqlite`` under STUDY_DIR (read-only; the study may still be ru
 writes into REPORT_DIR:
 
 - ``fitness_curves.png``: mean population fitness against bodies evaluated and against
-  function evaluations, mean +- std over all runs of a budget (controller counts pooled,
+  function evaluations, mean ± std over all runs of a budget (controller counts pooled,
   as in the paper's figure 2), one column per terrain;
 - ``fitness_curves_by_controllers.png``: the same per (budget, controllers) experiment;
 - ``boxplot_evaluations.png``: each run's population mean fitness at the first generation
@@ -30,13 +30,15 @@ from pathlib import Path
 import numpy as np
 
 from mjxevo import analysis as A
+from mjxevo.run import UsageError, check_folder, make_folder  # one kind of bad-input error for every command
 
 EXIT_USAGE = 2
 _BUDGET_COLOURS = ["tab:blue", "tab:orange", "tab:green", "tab:red", "tab:purple", "tab:brown"]
+CURVES_TITLE = "mean population fitness, mean ± std over the runs of a budget B"
+CURVES_BY_EXPERIMENT_TITLE = "mean population fitness per experiment (budget B, controller sets C), mean ± std over its runs"
+# What the figures' symbols mean, written in every figure (it must read on its own).
+LEGEND_NOTE = "B: learning budget (controller evaluations per body's learning; B=1: one random controller, no learning)   C: controller parameter sets per body"
 
-
-class UsageError(Exception):
-    pass
 
 
 def expected_runs(study_dir: Path) -> list[str] | None:
@@ -68,6 +70,7 @@ def compute(study_dir: Path, target: float = A.PAPER_EVALUATIONS) -> tuple[dict,
         "missing_runs": missing,
         "incomplete_runs": [{"run": r.name, "generations_done": r.done_generations, "generations_expected": r.expected_generations + 1}
                             for r in runs if not r.complete],
+        "experiments": A.experiment_settings(runs),
         "runs": [A.run_summary(r) for r in runs],
         "curves_by_budget": {env: {str(b): c for b, c in d.items()} for env, d in A.curves_by_budget(with_data).items()},
         "curves_by_experiment": {env: {f"b{b}-c{c}": v for (b, c), v in d.items()} for env, d in A.curves_by_experiment(with_data).items()},
@@ -90,7 +93,7 @@ def _plt():
     return plt
 
 
-def plot_curves(curves: dict, path: Path, title: str) -> None:
+def curves_figure(curves: dict, title: str):
     plt = _plt()
     envs = sorted(curves)
     fig, axes = plt.subplots(2, len(envs), figsize=(6 * len(envs), 8), squeeze=False)
@@ -108,12 +111,21 @@ def plot_curves(curves: dict, path: Path, title: str) -> None:
             ax.grid(alpha=0.3)
             ax.legend(fontsize=8)
     fig.suptitle(title)
-    fig.tight_layout()
+    _footnote(fig)
+    return fig
+
+
+def _footnote(fig) -> None:
+    fig.tight_layout(rect=(0, 0.05, 1, 1))
+    fig.text(0.5, 0.01, LEGEND_NOTE, ha="center", va="bottom", fontsize=8, wrap=True)
+
+
+def _save(fig, path: Path) -> None:
     fig.savefig(path, dpi=100)
-    plt.close(fig)
+    _plt().close(fig)
 
 
-def plot_boxes(at: dict, path: Path) -> None:
+def boxes_figure(at: dict):
     plt = _plt()
     envs = sorted(at["values"])
     fig, axes = plt.subplots(1, max(1, len(envs)), figsize=(5 * max(1, len(envs)), 4.5), squeeze=False)
@@ -122,15 +134,15 @@ def plot_boxes(at: dict, path: Path) -> None:
         budgets = sorted(at["values"][env], key=int)
         data = [[v["mean_fitness"] for v in at["values"][env][b]] for b in budgets]
         ax.boxplot(data)
-        ax.set_xticks(range(1, len(budgets) + 1), [f"B={b}" for b in budgets])
+        ax.set_xticks(range(1, len(budgets) + 1), [f"B={b}\nn={len(d)}" for b, d in zip(budgets, data)])
+        ax.set_xlabel("learning budget B (n: runs in the box)")
         ax.set_title(env)
         ax.set_ylabel("population mean fitness (m)")
         ax.grid(alpha=0.3)
     eff = at["effective"]
     fig.suptitle(f"mean fitness of the generation after {eff:,.0f} function evaluations" if eff is not None else "no data")
-    fig.tight_layout()
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
+    _footnote(fig)
+    return fig
 
 
 # ---- markdown --------------------------------------------------------------------------------------
@@ -155,8 +167,14 @@ def markdown(res: dict) -> str:
             f"{r['run']} ({r['generations_done']}/{r['generations_expected']} generations)" for r in res["incomplete_runs"]))
     if not res["missing_runs"] and not res["incomplete_runs"]:
         L.append("\nEvery run is complete." if exp is not None else "\nEvery run found is complete.")
+    L += ["", "## Experiments", "", "B: learning budget (evaluations per body's learning). C: controller parameter sets per body.", "",
+          "| terrain | B | C | ground | physics preset | evaluation (s) | population | offspring | generations | learner | runs |",
+          "|---|---|---|---|---|---|---|---|---|---|---|"]
+    for e in res["experiments"]:
+        L.append(f"| {e['env']} | {e['budget']} | {e['controllers']} | {e['terrain']} | {e['physics']} | {e['duration']:g} | {e['population']} | "
+                 f"{e['offspring']} | {e['generations']} | {e['learner']} | {e['runs']} |")
     L += ["", "## Mean population fitness (figure 2)", "",
-          "Mean +- std (ddof = 1) over all runs of a budget (controller counts and repetitions pooled); "
+          "Mean ± std (ddof = 1) over all runs of a budget (controller counts and repetitions pooled); "
           "where runs differ in length, each generation averages the runs that reached it.", "",
           "![fitness curves](fitness_curves.png)", "", "Per experiment (budget, controllers):", "",
           "![fitness curves per experiment](fitness_curves_by_controllers.png)", "",
@@ -196,16 +214,17 @@ def write_report(study_dir: Path, out: Path, target: float = A.PAPER_EVALUATIONS
     study_dir, out = Path(study_dir), Path(out)
     if not study_dir.is_dir():
         raise UsageError(f"{study_dir}: no such study folder")
+    check_folder(out, "--out")
     res, with_data = compute(study_dir, target)
     if not res["runs"]:
         raise UsageError(f"{study_dir}: no run databases (run.sqlite) found")
-    out.mkdir(parents=True, exist_ok=True)
+    make_folder(out, "--out")
     by_budget = {env: {f"B={b}": c for b, c in d.items()} for env, d in res["curves_by_budget"].items()}
     by_exp = {env: {f"B={k.split('-')[0][1:]} C={k.split('-')[1][1:]}": c for k, c in d.items()} for env, d in res["curves_by_experiment"].items()}
     if with_data:
-        plot_curves(by_budget, out / "fitness_curves.png", "mean population fitness, mean +- std over runs of a budget")
-        plot_curves(by_exp, out / "fitness_curves_by_controllers.png", "mean population fitness per experiment")
-        plot_boxes(res["fitness_at_evaluations"], out / "boxplot_evaluations.png")
+        _save(curves_figure(by_budget, CURVES_TITLE), out / "fitness_curves.png")
+        _save(curves_figure(by_exp, CURVES_BY_EXPERIMENT_TITLE), out / "fitness_curves_by_controllers.png")
+        _save(boxes_figure(res["fitness_at_evaluations"]), out / "boxplot_evaluations.png")
     res["figures"] = sorted(p.name for p in out.glob("*.png"))
     (out / "report.json").write_text(json.dumps(res, indent=1, allow_nan=True))
     (out / "report.md").write_text(markdown(res))

@@ -113,7 +113,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--devices", type=int, help="accelerators the MJX batch is sharded over (default: all local ones)")
     p.add_argument("--out", type=Path, default=Path("runs/default"), help="output folder (default runs/default)")
     p.add_argument("--resume", action="store_true", help="continue the runs in --out from their last complete generation, with their stored config (flags are not needed; any given must agree with it, except a larger --generations)")
-    p.add_argument("--quiet", action="store_true", help="no progress display")
+    p.add_argument("--quiet", action="store_true", help="no progress display and no summary at the end (errors only)")
     return p
 
 
@@ -505,6 +505,15 @@ def check_folder(folder: Path, flag: str) -> None:
     for p in (folder, *folder.parents):
         if p.exists() and not p.is_dir():
             raise UsageError(f"{flag} {folder}: {'it' if p == folder else p} is a file, not a folder")
+
+
+def check_output_file(path: Path, flag: str) -> None:
+    """A one-line UsageError when an output file's name is a folder, or a file stands where
+    one of its folders would be."""
+    path = Path(path)
+    if path.is_dir():
+        raise UsageError(f"{flag} {path}: is a folder; give a file name")
+    check_folder(path.parent, flag)
 
 
 def make_folder(folder: Path, flag: str) -> None:
@@ -931,8 +940,9 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print(f"\ninterrupted: every completed generation is saved; continue with: python -m mjxevo.run --out {a.out} --resume", file=sys.stderr)
         return 130
-    for line in summary_lines(runs, a.out):
-        print(line, file=sys.stderr)
+    if not a.quiet:
+        for line in summary_lines(runs, a.out):
+            print(line, file=sys.stderr)
     return 0
 
 

@@ -168,6 +168,9 @@ def plan_study(data: dict, source: str = "study") -> list[Group]:
         budgets = _as_list(exp.get("budgets", data.get("budgets", [30])), "budgets", where)
         label = str(exp.get("label", ""))
         merged = _merge(shared, {k: v for k, v in exp.items() if k not in EXPERIMENT_KEYS})
+        for table, key, study_key in (("learn", "budget", "budgets"), ("terrain", "name", "envs")):
+            if isinstance(merged.get(table), dict) and key in merged[table]:
+                raise R.UsageError(f"{where}: [{table}] {key}: a study sets it per group; give {study_key} = [...] instead")
         for env in envs:
             for budget in budgets:
                 if isinstance(budget, bool) or not isinstance(budget, int):
@@ -175,11 +178,8 @@ def plan_study(data: dict, source: str = "study") -> list[Group]:
                 settings = {"env": env, "budget": budget, **merged}
                 name = f"{label}{env}-b{budget}"
                 ns = R.build_parser().parse_args([])
-                ns.config = _Text(to_toml(settings), where)
-                try:
-                    runs, host = R.configs_from_args(ns)
-                except R.UsageError as e:
-                    raise R.UsageError(f"{where} (env {env}, budget {budget}): {e}") from None
+                ns.config = _Text(to_toml(settings), f"{where} (env {env}, budget {budget})")
+                runs, host = R.configs_from_args(ns)  # its errors name the study file and the group
                 if name in seen:
                     raise R.UsageError(f"{where}: group {name!r} is already made by {seen[name]}; give the experiment a distinct label")
                 seen[name] = where
@@ -227,7 +227,7 @@ def _run_one_group(group_name: str, runs: list, out: str, workers: int | None, q
 
 
 def _prepare_out(out: Path, study_path: Path, groups: list[Group]) -> None:
-    out.mkdir(parents=True, exist_ok=True)
+    R.make_folder(out, "--out")
     target = out / "study.toml"
     if not target.exists() or target.read_bytes() != Path(study_path).read_bytes():
         shutil.copyfile(study_path, target)
@@ -323,6 +323,38 @@ def _run_with_ray(todo, out: Path, address: str, cpus_per_group: int, quiet: boo
     return results
 
 
+def summary_lines(out: Path, groups: list[Group]) -> list[str]:
+    """The study at its end: per group its runs, generations done and final fitness (the
+    best of the runs' final best bodies, and the mean over runs of the final population
+    mean), then the next commands."""
+    import numpy as np
+
+    from mjxevo.analysis import find_runs
+
+    rows = [f"{'group':<16} {'runs':>5} {'generations':>12} {'best final (m)':>15} {'mean final (m)':>20}"]
+    best_run, best_fit = None, -np.inf
+    for g in groups:
+        runs = [r for r in find_runs(out / g.name) if r.done_generations > 0]
+        if not runs:
+            rows.append(f"{g.name:<16} {0:>5}/{len(g.runs):<3}")
+            continue
+        gens = sorted({r.done_generations - 1 for r in runs})
+        best = [float(r.gens["best_fitness"][-1]) for r in runs]
+        mean = np.array([float(r.gens["mean_fitness"][-1]) for r in runs])
+        spread = f" ± {mean.std(ddof=1):.3f}" if len(mean) > 1 else ""
+        rows.append(f"{g.name:<16} {len(runs):>5} {'-'.join(map(str, (gens[0], gens[-1])[: 1 + (len(gens) > 1)])):>12} "
+                    f"{max(best):>15.3f} {f'{mean.mean():.3f}{spread}':>20}")
+        i = int(np.argmax(best))
+        if best[i] > best_fit:
+            best_run, best_fit = out / g.name / runs[i].name, best[i]
+    lines = [f"[study] summary of {out}: {len(groups)} groups, {sum(len(g.runs) for g in groups)} runs "
+             "(generations: the last one completed; mean final: over runs, ± std)"] + ["  " + r for r in rows]
+    if best_run is not None:
+        lines.append(f"next: python -m mjxevo.report {out} --out {out / 'report'}    # figures, report.md, rank tests")
+        lines.append(f"      python -m mjxevo.render {best_run} --best --out best.mp4 --png best.png    # the best body ({best_fit:.3f} m)")
+    return lines
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m mjxevo.study", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("study", type=Path, help="study TOML file, e.g. experiments/paper.toml")
@@ -340,6 +372,9 @@ def main(argv: list[str] | None = None) -> int:
         if a.cpus_per_group < 1:
             raise R.UsageError(f"--cpus-per-group {a.cpus_per_group}: must be >= 1")
         run_study(a.study, a.out, a.ray_address, a.cpus_per_group, a.quiet, a.dry_run)
+        if not a.dry_run:
+            for line in summary_lines(a.out, plan_study(load_study(a.study), str(a.study))):
+                print(line, file=sys.stderr)
     except R.UsageError as e:
         print(f"error: {e}", file=sys.stderr)
         return EXIT_USAGE

@@ -6,15 +6,17 @@ from mjxevo.analysis.stats import (
     best_per_experiment,
     curves_by_budget,
     curves_by_experiment,
+    experiment_settings,
     fitness_at_evaluations,
     generation_at_evaluations,
     mean_std_curve,
     rank_tests,
     run_summary,
+    terrain_description,
 )
 
 __all__ = [
     "PAPER_EVALUATIONS", "RunData", "best_individual", "best_per_experiment", "connect_ro", "curves_by_budget",
-    "curves_by_experiment", "find_runs", "fitness_at_evaluations", "generation_at_evaluations", "load_run",
-    "mean_std_curve", "rank_tests", "run_summary",
+    "curves_by_experiment", "experiment_settings", "find_runs", "fitness_at_evaluations", "generation_at_evaluations", "load_run",
+    "mean_std_curve", "rank_tests", "run_summary", "terrain_description",
 ]

@@ -1,4 +1,4 @@
-"""The study's numbers: curves (mean +- std over repetitions), the fitness at a fixed
+"""The study's numbers: curves (mean ± std over repetitions), the fitness at a fixed
 number of function evaluations, rank tests between budgets, best bodies.
 
 Pure functions over `RunData` (numpy arrays of the ``generations`` table)."""
@@ -121,6 +121,27 @@ def best_per_experiment(runs: list[RunData]) -> list[dict]:
         if best is not None:
             out.append({"env": env, "budget": budget, "controllers": c, **best})
     return out
+
+
+def terrain_description(terrain: dict) -> str:
+    """A run's ground in words, e.g. 'hills 0.35 m high every 2 m (triangle, base 0.8 m), first crest 1.1 m ahead and behind'."""
+    if terrain["name"] == "flat" or terrain["hill_height"] == 0:
+        return "flat"
+    return (f"{terrain['name']} {terrain['hill_height']:g} m high every {terrain['hill_period']:g} m "
+            f"({terrain['hill_profile']}, base {terrain['hill_base']:g} m), first crest {terrain['first_ridge']:g} m ahead and behind")
+
+
+def experiment_settings(runs: list[RunData]) -> list[dict]:
+    """What each experiment (terrain, budget, controllers) was run with: its ground, physics
+    preset, evaluation duration, EA sizes and learner; one row per distinct combination."""
+    rows: dict = {}
+    for r in runs:
+        c = r.config
+        key = (r.env, r.budget, r.controllers, terrain_description(c["terrain"]), c["physics"], float(c["control"]["duration"]),
+               int(c["evolve"]["population"]), int(c["evolve"]["offspring"]), int(c["generations"]), c["learn"]["learner"])
+        rows.setdefault(key, []).append(r.name)
+    names = ("env", "budget", "controllers", "terrain", "physics", "duration", "population", "offspring", "generations", "learner")
+    return [{**dict(zip(names, k)), "runs": len(v)} for k, v in sorted(rows.items())]
 
 
 def run_summary(r: RunData) -> dict:

@@ -42,8 +42,8 @@ def test_paper_as_run_plan_has_150k_evaluations():
 
 
 @pytest.mark.parametrize("text, message", [
-    ("budgets = [0]\n", "--budget 0"),
-    ("envs = ['moon']\n", "--env 'moon'"),
+    ("budgets = [0]\n", "budget = 0: must be >= 1"),
+    ("envs = ['moon']\n", "env = 'moon': allowed flat, hills"),
     ("bogus = 1\n", "unknown key 'bogus'"),
     ("budget = 3\n", "unknown key 'budget'"),
     ("[[experiment]]\nbudgets = [1]\n[[experiment]]\nbudgets = [1]\n", "already made by"),

@@ -153,6 +153,8 @@ def test_export_csv(smoke, tmp_path):
     assert len(rows) == 16 * 4
     r = next(r for r in rows if r["run"] == "hills-b5/c4-s1" and r["generation"] == "3")
     assert (r["env"], r["budget"], r["controllers"], r["seed"], r["evaluations"]) == ("hills", "5", "4", "1", "90")
+    # the study's duration and EA sizes (experiments/smoke.toml: 2 s, 6, 4) are columns too
+    assert (float(r["duration"]), r["population"], r["offspring"]) == (2.0, "6", "4")
     _, _, mean = _sql_last_mean(out / "hills-b5" / "c4-s1" / "run.sqlite")
     assert float(r["mean_fitness"]) == pytest.approx(mean, abs=1e-12)
     inds = list(csv.DictReader(open(tmp_path / "i.csv")))
@@ -165,3 +167,85 @@ def test_export_parquet(smoke, tmp_path):
     assert export.main([str(out), "--out", str(tmp_path / "s.parquet"), "--parquet"]) == 0
     t = pq.read_table(tmp_path / "s.parquet")
     assert t.num_rows == 64 and t.column("budget").to_pylist()[0] in (1, 5)
+
+
+def _gen0_fitness(db: Path) -> list[float]:
+    with sqlite3.connect(db) as c:
+        return [f for (f,) in c.execute("SELECT fitness FROM individuals WHERE generation = 0 ORDER BY id")]
+
+
+def test_flat_and_hills_give_different_results(smoke, tmp_path):
+    """Catches: a smoke study whose hills never come within reach of its 2-s evaluations
+    (first ridge at the paper's 1.1 m): flat and hills then gave identical numbers.  The
+    initial population is the same on both terrains (it depends on the seed only), so any
+    difference comes from the ground."""
+    out, _ = smoke
+    for flat in sorted(out.glob("flat-b*/*/run.sqlite")):
+        hills = out / flat.relative_to(out).as_posix().replace("flat-", "hills-", 1)
+        a, b = _gen0_fitness(flat), _gen0_fitness(hills)
+        assert len(a) == len(b) == 6
+        assert sum(x != y for x, y in zip(a, b)) >= 3, (flat, a, b)  # most bodies meet a ridge
+    res = report.write_report(out, tmp_path)
+    vals = res["fitness_at_evaluations"]["values"]
+    assert [v["mean_fitness"] for v in vals["flat"]["1"]] != [v["mean_fitness"] for v in vals["hills"]["1"]]
+
+
+def test_report_states_terrain_physics_and_duration(smoke, tmp_path):
+    """Catches: a report.md that does not say on what ground, with which physics preset and
+    how long each experiment's bodies were evaluated."""
+    out, _ = smoke
+    md = report.write_report(out, tmp_path) and (tmp_path / "report.md").read_text()
+    rows = [line for line in md.splitlines() if line.startswith("| hills | 5 | 4 |") or line.startswith("| flat | 1 | 1 |")]
+    assert len(rows) == 2, md[:2000]
+    hills = next(r for r in rows if r.startswith("| hills"))
+    # smoke.toml: first crest 0.6 m, default hills 0.35 m high every 2 m; physics "fast"; 2 s
+    assert "hills 0.35 m high every 2 m" in hills and "first crest 0.6 m" in hills and "| fast | 2 |" in hills
+    assert "| flat | fast | 2 |" in next(r for r in rows if r.startswith("| flat"))
+
+
+def test_study_ends_with_a_summary(smoke):
+    """Catches: a study that ends without an overall summary (per group: runs, generations,
+    best and mean final fitness) or with numbers that are not the databases'."""
+    out, p = smoke
+    lines = p.stderr.splitlines()
+    start = next(i for i, line in enumerate(lines) if line.startswith("[study] summary of"))
+    for group in ("flat-b1", "flat-b5", "hills-b1", "hills-b5"):
+        row = next(line.split() for line in lines[start:] if line.split()[:1] == [group])
+        finals = [sqlite3.connect(db).execute(
+            "SELECT best_fitness, mean_fitness FROM generations ORDER BY generation DESC LIMIT 1").fetchone()
+            for db in sorted(out.glob(f"{group}/*/run.sqlite"))]
+        best = max(b for b, _ in finals)
+        mean = float(np.mean([m for _, m in finals]))
+        assert row[1:5] == ["4", "3", f"{best:.3f}", f"{mean:.3f}"], row
+    assert any(f"python -m mjxevo.report {out}" in line for line in lines[start:])
+    assert any("python -m mjxevo.render" in line and "--best" in line for line in lines[start:])
+
+
+def _texts(fig) -> list[str]:
+    out = [t.get_text() for t in fig.texts]
+    if fig._suptitle is not None:
+        out.append(fig._suptitle.get_text())
+    for ax in fig.axes:
+        out += [ax.get_title(), ax.get_xlabel(), ax.get_ylabel()] + [t.get_text() for t in ax.get_xticklabels()]
+        if ax.get_legend() is not None:
+            out += [t.get_text() for t in ax.get_legend().get_texts()]
+    return out
+
+
+def test_figures_define_their_symbols(smoke):
+    """Catches: figures that use B and C without saying what they are, write '+-' for ±, and
+    box plots without an x-axis label or the number of runs behind each box."""
+    out, _ = smoke
+    res, _ = report.compute(out)
+    curves = report.curves_figure({"flat": {"B=1 C=4": res["curves_by_experiment"]["flat"]["b1-c4"]}}, report.CURVES_BY_EXPERIMENT_TITLE)
+    boxes = report.boxes_figure(res["fitness_at_evaluations"])
+    for fig in (curves, boxes):
+        text = " ".join(_texts(fig))
+        assert "B: learning budget" in text and "C: controller parameter sets per body" in text
+        assert "+-" not in text
+    assert "±" in report.CURVES_TITLE and "±" in report.CURVES_BY_EXPERIMENT_TITLE
+    ax = boxes.axes[0]
+    assert "learning budget B" in ax.get_xlabel()
+    assert [t.get_text() for t in ax.get_xticklabels()] == ["B=1\nn=4", "B=5\nn=4"]
+    md = report.markdown(res)
+    assert "+-" not in md and "Mean ± std" in md
