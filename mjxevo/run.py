@@ -605,10 +605,14 @@ class Progress:
         self.recent: deque = deque(maxlen=ETA_WINDOW)  # (generation, wall_s, bodies)
         self.generation, self.planned, self.evaluated_now = 0, 0, 0
         self.started = self.last_line = clock()
+        self.first = True
 
     def start_generation(self, generation: int, planned_evaluations: int) -> None:
         self.generation, self.planned, self.evaluated_now = generation, planned_evaluations, 0
         self.started = self.last_line = self.clock()
+        if self.first and not self.quiet:  # the slowest one (compiles; generation 0: the whole population)
+            print(f"[{self.label}] gen {generation}/{self.total}: {planned_evaluations:,} evaluations to do ...", file=sys.stderr, flush=True)
+        self.first = False
 
     def evaluated(self, n: int) -> None:
         """``n`` more evaluations of the current generation are done."""

@@ -184,7 +184,7 @@ def test_flat_and_hills_give_different_results(smoke, tmp_path):
         hills = out / flat.relative_to(out).as_posix().replace("flat-", "hills-", 1)
         a, b = _gen0_fitness(flat), _gen0_fitness(hills)
         assert len(a) == len(b) == 6
-        assert sum(x != y for x, y in zip(a, b)) >= 3, (flat, a, b)  # most bodies meet a ridge
+        assert all(x != y for x, y in zip(a, b)), (flat, a, b)  # every body reaches a slope
     res = report.write_report(out, tmp_path)
     vals = res["fitness_at_evaluations"]["values"]
     assert [v["mean_fitness"] for v in vals["flat"]["1"]] != [v["mean_fitness"] for v in vals["hills"]["1"]]
@@ -194,12 +194,15 @@ def test_report_states_terrain_physics_and_duration(smoke, tmp_path):
     """Catches: a report.md that does not say on what ground, with which physics preset and
     how long each experiment's bodies were evaluated."""
     out, _ = smoke
-    md = report.write_report(out, tmp_path) and (tmp_path / "report.md").read_text()
-    rows = [line for line in md.splitlines() if line.startswith("| hills | 5 | 4 |") or line.startswith("| flat | 1 | 1 |")]
-    assert len(rows) == 2, md[:2000]
+    report.write_report(out, tmp_path)
+    section = (tmp_path / "report.md").read_text().split("## Experiments", 1)[1].split("\n## ", 1)[0]
+    assert "| terrain | B | C | ground | physics preset | evaluation (s) |" in section
+    assert len([line for line in section.splitlines() if line.startswith("| flat |") or line.startswith("| hills |")]) == 8
+    rows = [line for line in section.splitlines() if line.startswith("| hills | 5 | 4 |") or line.startswith("| flat | 1 | 1 |")]
+    assert len(rows) == 2, section
     hills = next(r for r in rows if r.startswith("| hills"))
-    # smoke.toml: first crest 0.6 m, default hills 0.35 m high every 2 m; physics "fast"; 2 s
-    assert "hills 0.35 m high every 2 m" in hills and "first crest 0.6 m" in hills and "| fast | 2 |" in hills
+    # smoke.toml: first crest 0.45 m, default hills 0.35 m high every 2 m; physics "fast"; 2 s
+    assert "hills 0.35 m high every 2 m" in hills and "first crest 0.45 m" in hills and "| fast | 2 |" in hills
     assert "| flat | fast | 2 |" in next(r for r in rows if r.startswith("| flat"))
 
 
