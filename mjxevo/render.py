@@ -288,6 +288,8 @@ def main(argv: list[str] | None = None) -> int:
             raise UsageError("give --out VIDEO and/or --png STILL")
         if a.duration is not None and not 0 < a.duration <= 600:
             raise UsageError(f"--duration {a.duration}: allowed (0, 600] s")
+        if a.still_time is not None and not 0 <= a.still_time <= 600:
+            raise UsageError(f"--still-time {a.still_time}: allowed [0, 600] s")
         if not (16 <= a.width <= 4096 and 16 <= a.height <= 4096):
             raise UsageError("--width/--height: allowed 16..4096")
         for flag, path in (("--out", a.out), ("--png", a.png)):

@@ -22,6 +22,7 @@ import shutil
 import sys
 import time
 import tomllib
+import typing
 from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -221,8 +222,6 @@ def _flag(key: str) -> str:
 def _check_leaf(path: tuple, given: Given) -> Given:
     """Type and range of one value at ``path`` of a RunConfig; a UsageError names it."""
     cls = RunConfig
-    import typing
-
     for key in path[:-1]:
         hint = typing.get_type_hints(cls).get(key)
         if hint is None or not dataclasses.is_dataclass(hint):

@@ -47,17 +47,18 @@ def test_config_table_values_are_used(tmp_path):
     """Catches: top-level defaults (population 50, budget 30, learner, lamarckian, env, the
     controller count) written over the values of [evolve] [learn] [terrain] [control] tables."""
     cfg = tmp_path / "c.toml"
-    cfg.write_text('[evolve]\npopulation = 7\noffspring = 4\ngenerations = 1\n[learn]\nbudget = 2\nlearner = "bo"\nlamarckian = true\n'
+    cfg.write_text('[evolve]\npopulation = 7\noffspring = 4\ngenerations = 1\n[learn]\nbudget = 2\nlearner = "evosearch"\nlamarckian = true\n'
                    '[terrain]\nname = "hills"\nhill_height = 0.2\n[control]\nduration = 1.0\nn_controllers = 2\n')
     assert main(["--config", str(cfg), "--out", str(tmp_path / "o"), *FAST]) == 0
     run = tmp_path / "o" / "c2-s0"  # [control] n_controllers = 2 names the run
     stored = _stored(run)
     assert (stored["evolve"]["population"], stored["evolve"]["offspring"], stored["generations"]) == (7, 4, 1)
-    assert (stored["learn"]["budget"], stored["learn"]["lamarckian"], stored["terrain"]["name"]) == (2, True, "hills")
+    assert (stored["learn"]["budget"], stored["learn"]["learner"], stored["learn"]["lamarckian"]) == (2, "evosearch", True)
+    assert stored["terrain"]["name"] == "hills"
     assert (stored["terrain"]["hill_height"], stored["control"]["duration"]) == (0.2, 1.0)
     stats = _stats(run)
     assert [s["bodies"] for s in stats] == [7, 11]  # generation 0 evaluated 7 bodies, not 50
-    assert stats[-1]["evaluations"] == 2 * 11
+    assert stats[-1]["evaluations"] == 11  # evosearch: one evaluation per body (bo would spend the budget, 2)
 
 
 def test_flag_overrides_file_with_a_note_and_file_keys_must_agree(tmp_path, capsys):
@@ -198,6 +199,8 @@ def test_out_naming_a_file_is_one_line_exit_2(tmp_path, capsys):
     assert "is a folder" in _one_error_line(capsys)
     assert render.main([str(tmp_path), "--png", str(tmp_path)]) == 2
     assert "is a folder" in _one_error_line(capsys)
+    assert render.main([str(tmp_path), "--png", str(tmp_path / "x.png"), "--still-time", "-1"]) == 2  # was frames[-20]
+    assert "--still-time -1.0: allowed [0, 600] s" in _one_error_line(capsys)
 
 
 # ---- 4. --resume with the stored config; never a new run ---------------------------------------------
