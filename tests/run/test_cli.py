@@ -75,7 +75,7 @@ def test_kill9_and_resume_equals_uninterrupted(tmp_path):
     proc.wait()
     done_before = _generations(db_path)
     assert 3 <= done_before < 7
-    assert main([*args, "--out", str(killed), "--resume"]) == 0
+    assert main(["--out", str(killed), "--resume", "--workers", "2", "--quiet"]) == 0  # the stored config, no flags repeated
     whole = tmp_path / "whole"
     assert main([*args, "--out", str(whole)]) == 0
     with RunDatabase(db_path) as a, RunDatabase(whole / "c1-s0" / "run.sqlite") as b:
