@@ -17,7 +17,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import os
 import shutil
 import sys
 import time
@@ -101,7 +100,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--offspring", type=int, help="offspring per generation, even (default 10)")
     p.add_argument("--learner", help=f"lifetime learner: {', '.join(LEARNERS)} (default bo)")
     p.add_argument("--lamarckian", action="store_true", default=None, help="write learned controllers back into the genotype")
-    p.add_argument("--backend", help=f"simulator: {', '.join(BACKENDS)} (default auto: mjx with a GPU/TPU, else mujoco)")
+    p.add_argument("--backend", help=f"simulator: {', '.join(BACKENDS)} (default auto: the one measured fastest for the batch; mujoco without a GPU)")
     p.add_argument("--physics", help=f"physics preset: {', '.join(C.PHYSICS_PRESETS)} (default {C.DEFAULT_PHYSICS})")
     p.add_argument("--hill-height", type=float, help="override the hills' height in m (paper 0.35; the authors' run simulated 0.1225)")
     p.add_argument("--max-modules", type=int, help="maximum body size, core included (default 30)")
@@ -497,38 +496,23 @@ def restore_backend(backend, state: dict | None) -> None:
     sim.template_growths = int(state["template_growths"])
 
 
-# Below this many bodies per BO step, MuJoCo C on a GPU host's CPU cores beat MJX on its GPU
-# in every measurement (bench/RESULTS.md, 16 cores vs an H200: 7-10x at 50 bodies, ~1.4x at
-# 900 from the step latency; MJX ahead only from ~8192 bodies, and only on flat ground).
-MJX_PAYS_FROM_BATCH = 4096
-
-
-def backend_hint(asked: str, resolved: str, batch_size: int) -> str | None:
-    """One line for the user when `auto` chose MJX for a batch where the CPU is faster."""
-    if asked != "auto" or resolved != "mjx" or batch_size >= MJX_PAYS_FROM_BATCH:
-        return None
-    return (f"note: --backend auto chose MJX for {batch_size} bodies per BO step; on a 16-core GPU host MuJoCo C "
-            f"was 7-10x faster than MJX at 50 bodies and ~1.4x at 900 (bench/RESULTS.md); "
-            f"this machine has {os.cpu_count()} CPU cores: try --backend mujoco")
-
-
 def run_group(runs_cfg: list[RunConfig], out: Path, resume: bool, workers: int | None = None, quiet: bool = False, devices: int | None = None) -> list[RunState]:
     """Run (or resume) several runs that share the same learning budget and terrain."""
     from mjxevo.sim import SimSettings, make_backend, resolve_backend
 
     first = runs_cfg[0]
-    resolved = resolve_backend(first.backend)
+    batch_size = first.evolve.offspring * len(runs_cfg)
+    resolved, reason = resolve_backend(first.backend, batch_size)
+    if reason and not quiet:
+        print(f"--backend {first.backend}: {reason}", file=sys.stderr)
     folders = [out / cfg.name for cfg in runs_cfg]
     runs = [RunState(cfg, folder, resume, resolved) for cfg, folder in zip(runs_cfg, folders)]
     settings = SimSettings(first.body, first.terrain, C.physics_preset(first.physics), first.control, first.fitness)
     try:
-        backend = make_backend(resolved, settings, batch_size=first.evolve.offspring * len(runs), workers=workers, devices=devices)
+        backend = make_backend(resolved, settings, batch_size=batch_size, workers=workers, devices=devices)
     except ValueError as e:
         raise UsageError(str(e)) from None
     restore_backend(backend, next((r.checkpoint for r in runs if r.checkpoint is not None), None))
-    hint = backend_hint(first.backend, resolved, backend.batch_size)
-    if hint and not quiet:
-        print(hint, file=sys.stderr)
     label = f"{first.terrain.name} B{first.learn.budget} {len(runs)} run{'s' if len(runs) > 1 else ''}"
     progress = Progress(label, first.generations, quiet)
     try:

@@ -69,7 +69,12 @@ def _unify_static(m: mujoco.MjModel) -> None:
     m.dof_simplenum[:] = 0
 
 
-class MjxSimulator:
+class TemplateHost:
+    """Host side of a template backend (MJX-JAX and MuJoCo Warp share it): the growing
+    template, and each body written into it and compiled by MuJoCo C on the host.
+    Subclasses move the compiled bodies onto their device (``_template_changed`` drops
+    whatever they built for the previous template)."""
+
     def __init__(
         self,
         body_cfg: BodyConfig,
@@ -83,8 +88,6 @@ class MjxSimulator:
         geom_headroom_factor: float = 1.0,
         lookahead_adds: int = 2,
         max_templates: int = 8,
-        unroll: int = 1,
-        devices: int | None = None,
     ):
         self.body_cfg, self.terrain, self.physics = body_cfg, terrain, physics
         self.control, self.fitness = control, fitness
@@ -94,22 +97,12 @@ class MjxSimulator:
         self.geom_headroom_factor = geom_headroom_factor
         self.lookahead_adds = lookahead_adds
         self.max_templates = max_templates
-        self.unroll = unroll  # physics substeps unrolled per loop iteration (fewer device loop trips)
-        self.devices = sharding.local_devices(devices)
-        self.sharding = sharding.batch_sharding(self.devices)
-        if batch_size % len(self.devices):
-            raise ValueError(f"batch size {batch_size} must be a multiple of the {len(self.devices)} devices")
         self._tight: tmpl.Template | None = None
-        self._reference = None
-        self._reference_leaves = None
         self.template: tmpl.Template | None = None
         self.template_growths = 0
-        self._data0 = None
-        g = body_cfg.geometry
-        # Half-diagonals: the core, and the largest box any other geom slot can hold.
-        half_diagonal = lambda size: float(np.linalg.norm(np.asarray(size) / 2))  # noqa: E731
-        self.core_rbound = half_diagonal((g.core_size,) * 3)
-        self.hfield_rbound = max(half_diagonal(v) for v in ((g.brick_size,) * 3, g.servo1_size, g.servo2_size, g.hinge_frame_size))
+
+    def _template_changed(self) -> None:
+        """The template grew: device state built for the old one is stale."""
 
     # ---- host side: templates and stacking --------------------------------------------
     def fits(self, body: Body) -> bool:
@@ -144,8 +137,7 @@ class MjxSimulator:
         slots = tuple(int(np.ceil(g * self.geom_headroom_factor)) + self.geom_headroom for g in self._tight.geom_slots)
         self.template = tmpl.Template(self._tight.parents, slots)
         self.template_growths += 1
-        self._data0 = None
-        self._reference = None
+        self._template_changed()
         return [i for i, lay in enumerate(own) if not self._hosts(lay)]
 
     def body_model(self, body: Body) -> tuple[mujoco.MjModel, np.ndarray, np.ndarray, np.ndarray]:
@@ -169,13 +161,9 @@ class MjxSimulator:
         neighbours[np.ix_(slots, slots)] = own
         return m, set_slot, active, neighbours
 
-    def stack(self, bodies: list[Body], context: list[Body] = (), verify: bool = False) -> Batch:
-        """Stack bodies (repeats allowed) into one batch of ``batch_size`` (padded with body 0).
-
-        MuJoCo compiles every distinct body on the host; its dynamic MJX fields are read
-        straight from the MjModel (put_model runs once per template, for the structure).
-        ``verify`` also runs put_model per body and checks the MJX structure is shared.
-        """
+    def distinct_models(self, bodies: list[Body], context: list[Body] = ()) -> tuple[list, list[int]]:
+        """``body_model`` of each distinct body (repeats share one), and each body's index
+        into that list; grows the template first (see ``fit``)."""
         if not bodies or len(bodies) > self.batch_size:
             raise ValueError(f"batch of {len(bodies)} bodies: allowed 1..{self.batch_size}")
         if self.fit(bodies, context):
@@ -185,7 +173,38 @@ class MjxSimulator:
         distinct = [None] * len(unique)
         for b in bodies:
             distinct[unique[id(b)]] = b
-        built = [self.body_model(b) for b in distinct]
+        return [self.body_model(b) for b in distinct], order
+
+
+class MjxSimulator(TemplateHost):
+    def __init__(self, *args, unroll: int = 1, devices: int | None = None, **kwargs):
+        super().__init__(*args, **kwargs)  # the template parameters: see TemplateHost
+        self.unroll = unroll  # physics substeps unrolled per loop iteration (fewer device loop trips)
+        self.devices = sharding.local_devices(devices)
+        self.sharding = sharding.batch_sharding(self.devices)
+        if self.batch_size % len(self.devices):
+            raise ValueError(f"batch size {self.batch_size} must be a multiple of the {len(self.devices)} devices")
+        self._reference = None
+        self._reference_leaves = None
+        self._data0 = None
+        g = self.body_cfg.geometry
+        # Half-diagonals: the core, and the largest box any other geom slot can hold.
+        half_diagonal = lambda size: float(np.linalg.norm(np.asarray(size) / 2))  # noqa: E731
+        self.core_rbound = half_diagonal((g.core_size,) * 3)
+        self.hfield_rbound = max(half_diagonal(v) for v in ((g.brick_size,) * 3, g.servo1_size, g.servo2_size, g.hinge_frame_size))
+
+    def _template_changed(self) -> None:
+        self._data0 = None
+        self._reference = None
+
+    def stack(self, bodies: list[Body], context: list[Body] = (), verify: bool = False) -> Batch:
+        """Stack bodies (repeats allowed) into one batch of ``batch_size`` (padded with body 0).
+
+        MuJoCo compiles every distinct body on the host; its dynamic MJX fields are read
+        straight from the MjModel (put_model runs once per template, for the structure).
+        ``verify`` also runs put_model per body and checks the MJX structure is shared.
+        """
+        built, order = self.distinct_models(bodies, context)
         if self._reference is None:
             self._reference = self._make_reference(built[0][0])
             self._data0 = sharding.put_replicated(mjx.make_data(self._reference), self.sharding)

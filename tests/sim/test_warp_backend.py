@@ -1,0 +1,202 @@
+"""MuJoCo Warp backend on Warp's CPU device (the graphs are captured and replayed there too).
+
+Padded Warp template == MJX-JAX on the same template == MuJoCo C of each unpadded body,
+within tolerances that the same bodies with dead actuators fail; each body of a
+heterogeneous batch behaves as alone; new bodies of a template neither recompile nor
+re-capture; NaN -> 0 + flag; buffer overflows are reported; `--backend warp` end to end.
+Physics is converged (50 solver iterations, as in test_mjx_backend) and horizons are short:
+the first Warp use in a process compiles its kernels (~30 s here, cached on disk).
+"""
+
+import dataclasses
+import warnings
+
+import mujoco
+import numpy as np
+import pytest
+
+pytest.importorskip("warp")
+
+from mjxevo.body import random_body  # noqa: E402
+from mjxevo.body.mjcf import body_to_mjcf  # noqa: E402
+from mjxevo.config import BodyConfig, ControlConfig, FitnessConfig, PhysicsConfig, TerrainConfig  # noqa: E402
+from mjxevo.control import hinge_genes  # noqa: E402
+from mjxevo.sim import SimSettings, WarpBackend  # noqa: E402
+from mjxevo.sim.cpu import CpuJob, compiled_model, rollout  # noqa: E402
+from mjxevo.sim.warp_backend import WarpSimulator, compile_count, module_loads  # noqa: E402
+
+CONVERGED = PhysicsConfig("converged", timestep=0.005, integrator="implicitfast", iterations=50, ls_iterations=50, tolerance=1e-10)
+CONTROL = ControlConfig(duration=1.0)
+FIT = FitnessConfig()
+BODY = BodyConfig()
+N = 4
+
+# Stated tolerances (core position, m, max over the 1-s trajectory), measured on these bodies:
+# Warp vs MuJoCo C <= 1.4e-4 (flat and hills; Warp float32, C float64, box-box pairs by the
+# same primitive); the same bodies with dead actuators part from C by >= 8e-3.
+C_TOL = {"flat": 1e-3, "hills": 1e-3}
+# Warp vs MJX-JAX on the same padded template: equal while airborne (<= 3e-8 before the first
+# contact; dead actuators >= 4e-5); with contacts they differ as MJX differs from C (MJX's
+# box-plane contact generation, up to 4.8 cm here), so there only MJX's own C tolerance holds.
+AIRBORNE_TOL = 2e-6
+MJX_C_TOL = {"flat": 0.05, "hills": 0.15}  # tests/sim/test_mjx_backend.py
+
+
+def _terrain(env):
+    # Hills with the first ridge under the robots, so that slopes are touched within 1 s.
+    return TerrainConfig(env, first_ridge=0.3) if env == "hills" else TerrainConfig(env)
+
+
+def _bodies(seed, n=N):
+    rng = np.random.default_rng(seed)
+    bodies = [random_body(rng, int(rng.integers(5, 11)), 4) for _ in range(n)]
+    return bodies, rng.random((n, 40)).astype(np.float32)
+
+
+def _dead(batch):
+    """The same batch with every actuator's gain and bias zeroed (limp joints)."""
+    rows = {**batch.rows, "actuator_gainprm": 0 * batch.rows["actuator_gainprm"], "actuator_biasprm": 0 * batch.rows["actuator_biasprm"]}
+    return dataclasses.replace(batch, rows=rows, token=-1)
+
+
+def _c_trajectory(env, body, learned, dead=False):
+    xml = body_to_mjcf(body, BODY, _terrain(env), CONVERGED)
+    model = compiled_model(xml)
+    if dead:
+        model = mujoco.MjModel.from_xml_string(xml)
+        model.actuator_gainprm[:] = 0
+        model.actuator_biasprm[:] = 0
+    job = CpuJob(xml, hinge_genes(body, learned), body.neighbour_matrix())
+    r = rollout(job, CONTROL, FIT, BODY.geometry.joint_range, record=True, model=model)
+    return r.trajectory[1:], r.fitness
+
+
+@pytest.fixture(scope="module", params=["flat", "hills"])
+def warp_run(request):
+    env = request.param
+    bodies, learned = _bodies(3 if env == "flat" else 5)
+    sim = WarpSimulator(BODY, _terrain(env), CONVERGED, CONTROL, FIT, batch_size=N, device="cpu")
+    batch = sim.stack(bodies, verify=True)
+    fit, bad, traj, contacts = sim.rollout(batch, learned, record=True)
+    overflow = sim.last_overflow.copy()
+    _, _, traj_dead, _ = sim.rollout(_dead(batch), learned, record=True)
+    c = [_c_trajectory(env, b, learned[i]) for i, b in enumerate(bodies)]
+    c_dead = [_c_trajectory(env, b, learned[i], dead=True)[0] for i, b in enumerate(bodies)]
+    # Bodies whose actuation moves them clearly more than the tolerance: the null test's premise.
+    moving = np.array([np.abs(cd - ca).max() > 2 * C_TOL[env] for cd, (ca, _) in zip(c_dead, c)])
+    return dict(env=env, sim=sim, bodies=bodies, learned=learned, batch=batch, fit=fit, bad=bad, traj=traj,
+                contacts=contacts, overflow=overflow, traj_dead=traj_dead, c=c, moving=moving)
+
+
+def test_padded_warp_equals_mujoco_c_and_dead_actuators_fail(warp_run):
+    """Catches: a controller that does not drive the joints, per-body fields not reaching the
+    physics (e.g. actuator gains or masses of body 0 used for all), a wrong fitness."""
+    r = warp_run
+    env = r["env"]
+    assert not r["bad"].any() and not r["overflow"].any()
+    assert r["contacts"].max() > 0  # the robots touch the ground (and on hills, the ridge)
+    assert r["moving"].sum() >= N // 2, "premise: actuation must move most test bodies"
+    for i in range(N):
+        c_traj, c_fit = r["c"][i]
+        assert np.abs(c_traj - r["traj"][i]).max() < C_TOL[env]
+        assert abs(c_fit - r["fit"][i]) < C_TOL[env]
+        if r["moving"][i]:  # the null test: dead actuators must fail the same tolerance
+            assert np.abs(c_traj - r["traj_dead"][i]).max() > C_TOL[env]
+
+
+def test_padded_warp_equals_mjx_jax_on_the_same_template(warp_run):
+    """Catches: Warp reading the template differently from MJX (per-world rows, masses,
+    joint axes, another control law): airborne the two agree to float32 rounding, and the
+    dead-actuator run fails that.  With contacts only MJX's own deviation from C is asserted."""
+    from mjxevo.sim.mjx_backend import MjxSimulator
+
+    r = warp_run
+    env = r["env"]
+    jsim = MjxSimulator(BODY, _terrain(env), CONVERGED, CONTROL, FIT, batch_size=N)
+    _, jbad, jtraj, jcontacts = jsim.rollout(jsim.stack(r["bodies"]), r["learned"], record=True)
+    jtraj, jcontacts = np.asarray(jtraj), np.asarray(jcontacts)
+    assert jsim.template == r["sim"].template
+    assert not np.asarray(jbad).any()
+    for i in range(N):
+        touched = (r["contacts"][i] > 0) | (jcontacts[i] > 0)
+        airborne = int(np.argmax(touched))  # ticks before the first contact in either
+        assert airborne >= 2  # premise: the robots spawn above the ground
+        assert np.abs(jtraj[i, :airborne] - r["traj"][i, :airborne]).max() < AIRBORNE_TOL
+        assert np.abs(jtraj[i, :airborne] - r["traj_dead"][i, :airborne]).max() > AIRBORNE_TOL
+        assert np.abs(jtraj[i] - r["traj"][i]).max() < MJX_C_TOL[env]
+
+
+def test_each_body_of_a_heterogeneous_batch_behaves_as_alone(warp_run):
+    """Each body alone (the reference of its own program: every shared field is its own)
+    equals its row of the mixed batch.  Catches a derived field left shared across worlds
+    (e.g. geom_aabb, body_invweight0), rows written to the wrong world, worlds that interact."""
+    r = warp_run
+    for i in (1, 2):  # body 0 is the batch's reference already
+        alone = WarpSimulator(BODY, _terrain(r["env"]), CONVERGED, CONTROL, FIT, batch_size=2, device="cpu")
+        alone.fit(r["bodies"])
+        assert alone.template == r["sim"].template
+        f, bad, traj, _ = alone.rollout(alone.stack([r["bodies"][i]]), r["learned"][[i, i]], record=True)
+        assert np.abs(traj[0] - r["traj"][i]).max() < 1e-5
+        assert abs(f[0] - r["fit"][i]) < 1e-5
+
+
+def test_new_bodies_of_the_template_neither_recompile_nor_recapture(warp_run):
+    """Catches: a program rebuilt (graphs re-captured) or kernels reloaded per batch, and a
+    stale program that keeps the previous batch's bodies (results must follow the bodies)."""
+    r = warp_run
+    sim, bodies, learned = r["sim"], r["bodies"], r["learned"]
+    f0, _ = sim.rollout(sim.stack(bodies), learned)  # the production program: built here (or before)
+    builds, loads, growths = compile_count(), module_loads(), sim.template_growths
+    rng = np.random.default_rng(11)
+    fresh = next(b for b in (random_body(rng, int(rng.integers(3, 7)), 4) for _ in range(200)) if sim.fits(b))
+    f1, _ = sim.rollout(sim.stack([fresh] + bodies[1:]), learned)
+    f2, _ = sim.rollout(sim.stack(bodies[::-1]), learned[::-1])
+    assert (compile_count(), module_loads(), sim.template_growths) == (builds, loads, growths)
+    assert np.allclose(f2[::-1], f0, atol=1e-6) and np.allclose(f0, r["fit"], atol=1e-6)
+    assert np.allclose(f1[1:], f0[1:], atol=1e-6) and abs(f1[0] - f0[0]) > 1e-6
+
+
+def test_nonfinite_gives_zero_and_flag(warp_run):
+    """Catches: NaN controls clamped into range by the actuator (silently finite), NaN fitness."""
+    r = warp_run
+    sim = r["sim"]
+    bad_learned = r["learned"].copy()
+    bad_learned[1] = np.nan
+    f, bad = sim.rollout(sim.stack(r["bodies"]), bad_learned)
+    assert bad[1] and f[1] == 0.0
+    assert not bad[[0, 2, 3]].any() and np.allclose(f[[0, 2, 3]], r["fit"][[0, 2, 3]], atol=1e-6)
+
+
+def test_backend_reports_overflow_evaluates_many_and_falls_back_to_mujoco_c():
+    """WarpBackend: evaluate_many == evaluate per request (catches rows of one request read
+    from another's worlds); a body that no longer fits the spent template budget runs on
+    MuJoCo C (catches dropped bodies); a contact buffer too small warns and is counted
+    (catches contacts dropped silently)."""
+    bodies, learned = _bodies(3, 6)
+    small = sorted(bodies, key=lambda b: b.n_hinges)
+    assert small[-1].n_hinges > small[1].n_hinges  # premise: the last body cannot fit a template of the first two
+    settings = SimSettings(BODY, TerrainConfig("flat"), CONVERGED, ControlConfig(duration=0.5), FIT)
+    backend = WarpBackend(settings, batch_size=2, max_templates=1, workers=1)
+    try:
+        a = backend.prepare(small[:2])
+        b = backend.prepare([small[1], small[-1]])  # the largest body does not fit the first template
+        assert backend.fallback_bodies == 1 and b[3] == [1]
+        xa, xb = learned[:2], learned[[1, 3]]  # small[1] with the same controller in both requests
+        many = backend.evaluate_many([(a, xa), (b, xb)])
+        for (f, bad), (f1, bad1) in zip(many, [backend.evaluate(a, xa), backend.evaluate(b, xb)]):
+            assert np.allclose(f, f1, atol=1e-6) and (bad == bad1).all()
+        assert abs(many[1][0][0] - many[0][0][1]) < 1e-6
+        c_fit = rollout(CpuJob(body_to_mjcf(small[-1], BODY, TerrainConfig("flat"), CONVERGED), hinge_genes(small[-1], xb[1]), small[-1].neighbour_matrix()),
+                        settings.control, FIT, BODY.geometry.joint_range).fitness
+        assert many[1][0][1] == pytest.approx(c_fit)
+        assert backend.overflow_evaluations == 0
+    finally:
+        backend.close()
+    tight = dataclasses.replace(settings, physics=dataclasses.replace(CONVERGED, max_contacts=1))
+    cramped = WarpBackend(tight, batch_size=2, workers=1)
+    try:
+        with pytest.warns(RuntimeWarning, match="max_contacts"):
+            cramped.evaluate(cramped.prepare(small[:2]), learned[:2])
+        assert cramped.overflow_evaluations == 2
+    finally:
+        cramped.close()
