@@ -504,7 +504,7 @@ def run_group(runs_cfg: list[RunConfig], out: Path, resume: bool, workers: int |
     batch_size = first.evolve.offspring * len(runs_cfg)
     resolved, reason = resolve_backend(first.backend, batch_size)
     if reason and not quiet:
-        print(f"--backend {first.backend}: {reason}", file=sys.stderr)
+        print(f"--backend {first.backend} -> {resolved}: {reason}", file=sys.stderr)
     folders = [out / cfg.name for cfg in runs_cfg]
     runs = [RunState(cfg, folder, resume, resolved) for cfg, folder in zip(runs_cfg, folders)]
     settings = SimSettings(first.body, first.terrain, C.physics_preset(first.physics), first.control, first.fitness)

@@ -51,14 +51,15 @@ def warp_installed() -> bool:
 
 
 def _interpolate(table: dict[int, float], batch: int) -> float:
-    """Throughput at ``batch`` from measured points (log-log; flat beyond the ends' slope)."""
-    xs = np.log(np.array(sorted(table), float))
-    ys = np.log(np.array([table[k] for k in sorted(table)], float))
-    x = np.log(max(batch, 1))
-    if x <= xs[0] or x >= xs[-1]:  # extrapolate along the nearest segment
-        i = 0 if x <= xs[0] else len(xs) - 2
-        return float(np.exp(ys[i] + (ys[i + 1] - ys[i]) / (xs[i + 1] - xs[i]) * (x - xs[i])))
-    return float(np.exp(np.interp(x, xs, ys)))
+    """Throughput at ``batch`` from measured points: log-log between them; below the smallest
+    proportional to the batch (a step costs the same), above the largest flat (saturated)."""
+    sizes = sorted(table)
+    if batch <= sizes[0]:
+        return table[sizes[0]] * batch / sizes[0]
+    if batch >= sizes[-1]:
+        return table[sizes[-1]]
+    xs, ys = np.log(np.array(sizes, float)), np.log(np.array([table[k] for k in sizes], float))
+    return float(np.exp(np.interp(np.log(batch), xs, ys)))
 
 
 def choose_backend(batch_size: int, accelerator: bool, cpu_cores: int, warp: bool,
@@ -79,7 +80,7 @@ def choose_backend(batch_size: int, accelerator: bool, cpu_cores: int, warp: boo
     best = max(estimate, key=estimate.get)
     others = ", ".join(f"{n} {v:.0f}" for n, v in sorted(estimate.items(), key=lambda kv: -kv[1]) if n != best)
     missing = "" if warp else "; warp-lang not installed"
-    return best, (f"{best}: ~{estimate[best]:.0f} 30-s evaluations/s measured for {batch_size} bodies per BO step "
+    return best, (f"~{estimate[best]:.0f} 30-s evaluations/s measured for {batch_size} bodies per BO step "
                   f"(vs {others}; mujoco on {cpu_cores} cores{missing}; bench/RESULTS.md)")
 
 

@@ -1,5 +1,6 @@
 """The main job on CPU: short runs per budget, kill -9 and resume == uninterrupted, bad input."""
 
+import json
 import os
 import signal
 import sqlite3
@@ -204,11 +205,12 @@ def test_config_from_another_version_is_refused(tmp_path, capsys):
     assert db_path.read_bytes() == before
 
 
-def test_backend_hint_only_when_auto_picked_mjx_for_a_small_batch():
-    from mjxevo.run import MJX_PAYS_FROM_BATCH, backend_hint
-
-    hint = backend_hint("auto", "mjx", 50)
-    assert hint is not None and "--backend mujoco" in hint and "50 bodies" in hint
-    assert backend_hint("mjx", "mjx", 50) is None  # asked for explicitly
-    assert backend_hint("auto", "mujoco", 50) is None
-    assert backend_hint("auto", "mjx", MJX_PAYS_FROM_BATCH) is None
+def test_auto_backend_says_in_one_line_what_it_picked_and_why(tmp_path, capsys):
+    """Catches: auto resolving silently, or to another backend than the one it names."""
+    argv = ["--env", "flat", "--budget", "1", "--generations", "0", "--population", "2", "--offspring", "2",
+            "--duration", "0.2", "--workers", "1", "--backend", "auto", "--out", str(tmp_path)]
+    assert main(argv) == 0
+    lines = [ln for ln in capsys.readouterr().err.splitlines() if ln.startswith("--backend auto")]
+    assert lines == ["--backend auto -> mujoco: no GPU/TPU: MuJoCo C on the CPU cores"]  # this machine has none
+    with RunDatabase(tmp_path / "c1-s0" / "run.sqlite") as db:
+        assert json.loads(db.get_meta("config"))["backend"] == "mujoco"

@@ -200,3 +200,25 @@ def test_backend_reports_overflow_evaluates_many_and_falls_back_to_mujoco_c():
         assert cramped.overflow_evaluations == 2
     finally:
         cramped.close()
+
+
+def test_backend_warp_end_to_end(tmp_path):
+    """`python -m mjxevo.run --backend warp`: a tiny run completes and records its backend and
+    one compile per template.  Catches a backend the orchestrator cannot drive (interface,
+    resume state, timing) and per-generation recompiles."""
+    import json
+    import sqlite3
+
+    from mjxevo.run import main
+    from mjxevo.store import RunDatabase
+
+    argv = ["--env", "flat", "--budget", "2", "--generations", "2", "--population", "4", "--offspring", "2",
+            "--duration", "0.5", "--workers", "1", "--backend", "warp", "--quiet", "--out", str(tmp_path)]
+    assert main(argv) == 0
+    with RunDatabase(tmp_path / "c1-s0" / "run.sqlite") as db:
+        assert json.loads(db.get_meta("config"))["backend"] == "warp"
+        stats = db.generation_stats()
+        assert [s["generation"] for s in stats] == [0, 1, 2] and stats[-1]["evaluations"] == 2 * (4 + 2 * 2)
+    with sqlite3.connect(tmp_path / "c1-s0" / "run.sqlite") as conn:
+        compiles = [c for (c,) in conn.execute("SELECT compiles FROM timing ORDER BY generation")]
+    assert compiles == [1, 0, 0]  # one template (grown for generation 0 and its look-ahead), no re-capture
