@@ -283,6 +283,7 @@ class _Program:
             self.neighbours = wp.zeros((nworld, h, h), dtype=wp.int32)
             self.phase = wp.zeros((nworld, h), dtype=wp.float32)
             self.bad = wp.zeros(nworld, dtype=wp.int32)
+            self.every_world = wp.ones(nworld, dtype=wp.bool)  # reset mask, allocated outside any capture
             self.tick = wp.zeros(1, dtype=wp.int32)
             self.fitness = wp.zeros(nworld, dtype=wp.float32)
             self.nonfinite = wp.zeros(nworld, dtype=wp.int32)
@@ -297,7 +298,7 @@ class _Program:
 
     # The three pieces of an evaluation, as plain launches (captured by _build).
     def _reset(self):
-        mjw.reset_data(self.model, self.data)
+        mjw.reset_data(self.model, self.data, reset=self.every_world)
         wp.launch(_start, dim=(self.nworld, self.phase.shape[1]), inputs=[self.phase, self.bad, self.tick])
         if self.record:
             self.contacts.zero_()
