@@ -26,6 +26,7 @@ Prints a table and writes JSON (rewritten after every process).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import os
@@ -57,7 +58,7 @@ def _setup(a):
     learned = rng.random((a.distinct, 40)).astype(np.float32)
     fixed = sorted(bodies, key=lambda b: b.n_modules)[len(bodies) // 2]
     physics = PHYSICS_PRESETS[a.physics]
-    return dict(np=np, bodies=bodies, learned=learned, fixed=fixed, physics=physics, body=BodyConfig(), fit=FitnessConfig(),
+    return dict(np=np, batches=a.batches.split(","), bodies=bodies, learned=learned, fixed=fixed, physics=physics, body=BodyConfig(), fit=FitnessConfig(),
                 control=ControlConfig(duration=a.duration), terrain=lambda env: TerrainConfig(env))
 
 
@@ -148,7 +149,7 @@ def _mjx_warp_rows(s, impl, model, env, batch):
     from mjxevo.sim.warp_backend import WarpSimulator, contact_capacity
 
     np = s["np"]
-    host = WarpSimulator(s["body"], s["terrain"](env), s["physics"], s["control"], s["fit"], batch_size=batch, device="cpu", **_template_kwargs(model))
+    host = WarpSimulator(s["body"], s["terrain"](env), s["physics"], s["control"], s["fit"], batch_size=batch, **_template_kwargs(model))
     bodies, learned, context = _batch_bodies(s, model, batch)
     host.fit(context)
     stacked = host.stack(bodies)
@@ -156,9 +157,10 @@ def _mjx_warp_rows(s, impl, model, env, batch):
     ref = layout.reference  # the template's structure (its per-body fields are replaced below)
     ref.opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_NATIVECCD)  # box-box by the primitive, as the warp backend
     mx = mjx.put_model(ref, impl="warp", batch_sizes={f: batch for f in layout.fields})
+    public = {field.name for field in dataclasses.fields(mx)}
     for f in layout.fields:  # public mjx.Model fields, or MuJoCo Warp's own in _impl
         value = jnp.asarray(stacked.rows[f])
-        if hasattr(mx, f) and np.shape(getattr(mx, f)) == value.shape:
+        if f in public and np.shape(getattr(mx, f)) == value.shape:
             mx = mx.replace(**{f: value})
         elif hasattr(mx._impl, f) and np.shape(getattr(mx._impl, f)) == value.shape:
             mx = mx.replace(_impl=mx._impl.replace(**{f: value}))
@@ -187,8 +189,12 @@ def _mjx_warp_rows(s, impl, model, env, batch):
 
     args = (mx, d0, jnp.asarray(stacked.rows["qpos0"]), jnp.asarray(learned), jnp.asarray(stacked.set_slot),
             jnp.asarray(stacked.hinge_active), jnp.asarray(stacked.neighbours.astype(bool)))
-    first, run_s = _timed(lambda: jax.block_until_ready(rollout(*args)))
-    return dict(first_s=first, run_s=run_s, nodes=host.template.n_nodes, geoms=host.template.n_geoms, device=str(jax.devices()[0].device_kind))
+    out = {}
+    first, run_s = _timed(lambda: out.update(x=jax.block_until_ready(rollout(*args))))
+    row = dict(first_s=first, run_s=run_s, nodes=host.template.n_nodes, geoms=host.template.n_geoms, device=str(jax.devices()[0].device_kind))
+    if batch == min(int(b) for b in s["batches"]):  # the same bodies on the warp backend: both are MuJoCo Warp
+        row["max_x_diff_vs_warp_m"] = float(np.abs(np.asarray(out["x"]) - host.rollout(stacked, learned)[0]).max())
+    return row
 
 
 def _mujoco_rows(s, a, deadline):
