@@ -15,7 +15,6 @@ Prints a table and writes JSON.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import sys
 import time
@@ -62,8 +61,8 @@ def main() -> int:
             batch = sim.stack(bodies, verify=physics is converged)
             f, bad, traj, _ = sim.rollout(batch, learned, record=True)
             overflow = int((sim.last_overflow != 0).sum())
-            rows = {**batch.rows, "actuator_gainprm": 0 * batch.rows["actuator_gainprm"], "actuator_biasprm": 0 * batch.rows["actuator_biasprm"]}
-            _, _, dead, _ = sim.rollout(dataclasses.replace(batch, rows=rows, token=-1), learned, record=True)
+            limp = batch.with_rows(actuator_gainprm=0 * batch.rows["actuator_gainprm"], actuator_biasprm=0 * batch.rows["actuator_biasprm"])
+            _, _, dead, _ = sim.rollout(limp, learned, record=True)
             warp_s = time.perf_counter() - t0
             for i, b in enumerate(bodies):
                 c = rollout(CpuJob(body_to_mjcf(b, body_cfg, terrain, physics), hinge_genes(b, learned[i]), b.neighbour_matrix()), control, fit,

@@ -123,6 +123,13 @@ class WarpBatch:
     n_bodies: int  # real bodies; the rest of the batch repeats body 0
     token: int  # identifies the batch in a program's cache of what is loaded
 
+    def with_rows(self, **rows: np.ndarray) -> "WarpBatch":
+        """The same bodies with some per-body fields replaced (e.g. actuators switched off)."""
+        unknown = set(rows) - set(self.rows)
+        if unknown:
+            raise ValueError(f"not per-body fields: {', '.join(sorted(unknown))}")
+        return dataclasses.replace(self, rows={**self.rows, **rows}, token=next(_TOKENS))
+
 
 _TOKENS = itertools.count()
 

@@ -9,7 +9,6 @@ the first Warp use in a process compiles its kernels (~30 s here, cached on disk
 """
 
 import dataclasses
-import warnings
 
 import mujoco
 import numpy as np
@@ -19,17 +18,15 @@ pytest.importorskip("warp")
 
 from mjxevo.body import random_body  # noqa: E402
 from mjxevo.body.mjcf import body_to_mjcf  # noqa: E402
-from mjxevo.config import BodyConfig, ControlConfig, FitnessConfig, PhysicsConfig, TerrainConfig  # noqa: E402
+from mjxevo.config import ControlConfig, TerrainConfig  # noqa: E402
 from mjxevo.control import hinge_genes  # noqa: E402
 from mjxevo.sim import SimSettings, WarpBackend  # noqa: E402
 from mjxevo.sim.cpu import CpuJob, compiled_model, rollout  # noqa: E402
 from mjxevo.sim.warp_backend import WarpSimulator, compile_count, module_loads  # noqa: E402
-
-CONVERGED = PhysicsConfig("converged", timestep=0.005, integrator="implicitfast", iterations=50, ls_iterations=50, tolerance=1e-10)
-CONTROL = ControlConfig(duration=1.0)
-FIT = FitnessConfig()
-BODY = BodyConfig()
-N = 4
+# The converged physics, 1-s control and terrains of the MJX backend's tests (hills with the
+# first ridge under the robots, so that slopes are touched within 1 s).
+from test_mjx_backend import BODY, CONTROL, CONVERGED, FIT, N, _terrain  # noqa: E402
+from test_mjx_backend import C_TOL as MJX_C_TOL  # noqa: E402  (MJX-JAX vs MuJoCo C)
 
 # Stated tolerances (core position, m, max over the 1-s trajectory), measured on these bodies:
 # Warp vs MuJoCo C <= 1.4e-4 (flat and hills; Warp float32, C float64, box-box pairs by the
@@ -39,12 +36,6 @@ C_TOL = {"flat": 1e-3, "hills": 1e-3}
 # contact; dead actuators >= 4e-5); with contacts they differ as MJX differs from C (MJX's
 # box-plane contact generation, up to 4.8 cm here), so there only MJX's own C tolerance holds.
 AIRBORNE_TOL = 2e-6
-MJX_C_TOL = {"flat": 0.05, "hills": 0.15}  # tests/sim/test_mjx_backend.py
-
-
-def _terrain(env):
-    # Hills with the first ridge under the robots, so that slopes are touched within 1 s.
-    return TerrainConfig(env, first_ridge=0.3) if env == "hills" else TerrainConfig(env)
 
 
 def _bodies(seed, n=N):
@@ -55,8 +46,7 @@ def _bodies(seed, n=N):
 
 def _dead(batch):
     """The same batch with every actuator's gain and bias zeroed (limp joints)."""
-    rows = {**batch.rows, "actuator_gainprm": 0 * batch.rows["actuator_gainprm"], "actuator_biasprm": 0 * batch.rows["actuator_biasprm"]}
-    return dataclasses.replace(batch, rows=rows, token=-1)
+    return batch.with_rows(actuator_gainprm=0 * batch.rows["actuator_gainprm"], actuator_biasprm=0 * batch.rows["actuator_biasprm"])
 
 
 def _c_trajectory(env, body, learned, dead=False):
