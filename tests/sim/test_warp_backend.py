@@ -25,23 +25,19 @@ from mjxevo.sim.cpu import CpuJob, compiled_model, rollout  # noqa: E402
 from mjxevo.sim.warp_backend import WarpSimulator, compile_count, module_loads  # noqa: E402
 # The converged physics, 1-s control and terrains of the MJX backend's tests (hills with the
 # first ridge under the robots, so that slopes are touched within 1 s).
-from test_mjx_backend import BODY, CONTROL, CONVERGED, FIT, N, _terrain  # noqa: E402
+# The same bodies too: in one pytest process MJX-JAX's rollout of their template is then
+# compiled once for both files (~40 s per terrain on 2 cores).
+from test_mjx_backend import BODY, CONTROL, CONVERGED, FIT, N, _bodies, _terrain  # noqa: E402
 from test_mjx_backend import C_TOL as MJX_C_TOL  # noqa: E402  (MJX-JAX vs MuJoCo C)
 
 # Stated tolerances (core position, m, max over the 1-s trajectory), measured on these bodies:
-# Warp vs MuJoCo C <= 1.4e-4 (flat and hills; Warp float32, C float64, box-box pairs by the
+# Warp vs MuJoCo C <= 1.9e-4 (flat and hills; Warp float32, C float64, box-box pairs by the
 # same primitive); the same bodies with dead actuators part from C by >= 8e-3.
 C_TOL = {"flat": 1e-3, "hills": 1e-3}
 # Warp vs MJX-JAX on the same padded template: equal while airborne (<= 3e-8 before the first
-# contact; dead actuators >= 4e-5); with contacts they differ as MJX differs from C (MJX's
-# box-plane contact generation, up to 4.8 cm here), so there only MJX's own C tolerance holds.
+# contact; dead actuators >= 1.4e-4); with contacts they differ as MJX differs from C (MJX's
+# box-plane contact generation, up to 6 cm here), so there only MJX's own C tolerance holds.
 AIRBORNE_TOL = 2e-6
-
-
-def _bodies(seed, n=N):
-    rng = np.random.default_rng(seed)
-    bodies = [random_body(rng, int(rng.integers(5, 11)), 4) for _ in range(n)]
-    return bodies, rng.random((n, 40)).astype(np.float32)
 
 
 def _dead(batch):
@@ -64,7 +60,7 @@ def _c_trajectory(env, body, learned, dead=False):
 @pytest.fixture(scope="module", params=["flat", "hills"])
 def warp_run(request):
     env = request.param
-    bodies, learned = _bodies(3 if env == "flat" else 5)
+    bodies, learned = _bodies(3 if env == "flat" else 4)  # as test_mjx_backend's fixture
     sim = WarpSimulator(BODY, _terrain(env), CONVERGED, CONTROL, FIT, batch_size=N, device="cpu")
     batch = sim.stack(bodies, verify=True)
     fit, bad, traj, contacts = sim.rollout(batch, learned, record=True)
@@ -162,7 +158,9 @@ def test_backend_reports_overflow_evaluates_many_and_falls_back_to_mujoco_c():
     from another's worlds); a body that no longer fits the spent template budget runs on
     MuJoCo C (catches dropped bodies); a contact buffer too small warns and is counted
     (catches contacts dropped silently)."""
-    bodies, learned = _bodies(3, 6)
+    rng = np.random.default_rng(3)
+    bodies = [random_body(rng, int(rng.integers(5, 11)), 4) for _ in range(6)]
+    learned = rng.random((6, 40)).astype(np.float32)
     small = sorted(bodies, key=lambda b: b.n_hinges)
     assert small[-1].n_hinges > small[1].n_hinges  # premise: the last body cannot fit a template of the first two
     settings = SimSettings(BODY, TerrainConfig("flat"), CONVERGED, ControlConfig(duration=0.5), FIT)
