@@ -61,6 +61,8 @@ def main() -> int:
             batch = sim.stack(bodies, verify=physics is converged)
             f, bad, traj, _ = sim.rollout(batch, learned, record=True)
             overflow = int((sim.last_overflow != 0).sum())
+            again = sim.rollout(batch, learned, record=True)[2]  # atomics on a GPU may reorder contacts
+            rerun = float(np.abs(again - traj).max())
             limp = batch.with_rows(actuator_gainprm=0 * batch.rows["actuator_gainprm"], actuator_biasprm=0 * batch.rows["actuator_biasprm"])
             _, _, dead, _ = sim.rollout(limp, learned, record=True)
             warp_s = time.perf_counter() - t0
@@ -75,7 +77,9 @@ def main() -> int:
                 result["rows"].append(dict(env=env, physics=physics.name, body=i, err_m=err, dead_err_m=err_dead, fitness=float(f[i]),
                                            c_fitness=c.fitness, nonfinite=bool(bad[i]), overflow_worlds=overflow, verdict=verdict))
                 print(f"{env:5} {physics.name:9} {i:4d} {err:10.2e} {err_dead:10.2e} {f[i]:9.4f} {c.fitness:9.4f}  {verdict}", flush=True)
-            print(f"  ({sim.device.name}: {warp_s:.1f} s for the two Warp rollouts incl. compile/capture; overflowing worlds {overflow})")
+            print(f"  ({sim.device.name}: {warp_s:.1f} s for three Warp rollouts incl. compile/capture; overflowing worlds {overflow}; "
+                  f"the same rollout again differs by {rerun:.2e} m{' (bit-exact)' if rerun == 0 else ''})")
+            result["rows"][-1]["rerun_diff_m"] = rerun
     strict_rows = [r for r in result["rows"] if r["verdict"] != "info"]
     separated = sum(r["dead_err_m"] > TOL for r in strict_rows)
     print(f"dead actuators fail the tolerance on {separated} of {len(strict_rows)} converged rows (the tolerance means something)")

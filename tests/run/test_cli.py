@@ -95,7 +95,7 @@ def test_kill9_and_resume_equals_uninterrupted(tmp_path):
         (["--controllers", "9"], "--controllers 9: allowed 1..8"),
         (["--seeds", "a-b"], "--seeds"),
         (["--offspring", "3"], "--offspring 3"),
-        (["--backend", "cuda"], "--backend 'cuda': allowed auto, mjx, mujoco"),
+        (["--backend", "cuda"], "--backend 'cuda': allowed auto, mjx, warp, mujoco"),
         (["--physics", "turbo"], "--physics 'turbo': allowed"),
         (["--learner", "sgd"], "--learner 'sgd': allowed"),
         (["--seed", "1", "--seeds", "0-2"], "--seed and --seeds"),
