@@ -4,7 +4,8 @@ Rows are (impl, model, env, batch):
   impl    warp        mjxevo.sim.warp_backend: MuJoCo Warp, one control tick (controller +
                       physics substeps) per captured CUDA graph
           warp-t10    the same with 10 ticks per graph          } padded hills, two batches:
-          warp-eager  every kernel launched from Python         } what the graphs buy
+          warp-sap    sweep-and-prune broadphase (not NXN)      } what graphs and
+          warp-eager  every kernel launched from Python         } broadphase buy
           mjx-warp    mjx.put_model(m, impl="warp"): one FFI call per physics step in lax.scan
           mjx-jax     MJX's JAX implementation (mjxevo.sim.mjx_backend), as shipped
           mujoco      MuJoCo C on all host cores (mjxevo.sim.cpu pool), full 30-s evaluations;
@@ -40,7 +41,7 @@ ROOT = Path(__file__).resolve().parents[1]
 IMPLS = ("warp", "mujoco", "mjx-warp", "mjx-jax")
 # Share of the time box per process, in the order they run (unused time carries over).
 SHARES = {"warp": 0.40, "mujoco": 0.06, "mjx-warp": 0.27, "mjx-jax": 0.27}
-WARP_VARIANTS = {"warp-t10": dict(ticks_per_graph=10), "warp-eager": dict(capture=False)}
+WARP_VARIANTS = {"warp-t10": dict(ticks_per_graph=10), "warp-sap": dict(broadphase="sap_tile"), "warp-eager": dict(capture=False)}
 
 
 # ---- shared setup ------------------------------------------------------------------------
@@ -120,7 +121,7 @@ def _warp_rows(s, impl, model, env, batch):
     program = next(iter(sim._programs.values()))
     return dict(first_s=first, run_s=run_s, nodes=sim.template.n_nodes, geoms=sim.template.n_geoms, device=sim.device.name,
                 nonfinite=int(out["bad"].sum()), overflow_worlds=int((sim.last_overflow != 0).sum()),
-                naconmax=program.naconmax, njmax=program.njmax, max_nefc=int(program.data.nefc.numpy().max()))
+                naconmax=program.naconmax, njmax=program.njmax)
 
 
 def _mjx_jax_rows(s, impl, model, env, batch):
@@ -193,7 +194,7 @@ def _mjx_warp_rows(s, impl, model, env, batch):
     first, run_s = _timed(lambda: out.update(x=jax.block_until_ready(rollout(*args))))
     row = dict(first_s=first, run_s=run_s, nodes=host.template.n_nodes, geoms=host.template.n_geoms, device=str(jax.devices()[0].device_kind))
     if batch == min(int(b) for b in s["batches"]):  # the same bodies on the warp backend: both are MuJoCo Warp
-        row["max_x_diff_vs_warp_m"] = float(np.abs(np.asarray(out["x"]) - host.rollout(stacked, learned)[0]).max())
+        row["x_diff_vs_warp_m"] = np.abs(np.asarray(out["x"]) - host.rollout(stacked, learned)[0]).tolist()
     return row
 
 

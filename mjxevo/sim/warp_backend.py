@@ -275,6 +275,8 @@ class _Program:
             # primitive, as MuJoCo C collides them, instead of its default GJK/EPA multi-contact:
             # this matches C to 1e-4 m where the default parted by centimetres (docs/design.md).
             self.model.opt.disableflags |= int(mjw.DisableBit.NATIVECCD)
+            if sim.broadphase is not None:  # MuJoCo Warp picks NXN (every filtered pair) for models this small
+                self.model.opt.broadphase = int(mjw.BroadphaseType[sim.broadphase.upper()])
             # CUDA graph conditional nodes (the solver's early exit) need CUDA 12.4+.
             self.model.opt.graph_conditional = bool(not wp.get_device().is_cuda or wp.is_conditional_graph_supported())
             robot_geoms = int((ref.geom_bodyid > 0).sum())
@@ -393,15 +395,19 @@ class WarpSimulator(TemplateHost):
     """The template backend on MuJoCo Warp (see the module docstring).
 
     ``ticks_per_graph`` control ticks are captured in one graph (1: a graph per tick);
-    ``capture=False`` launches every kernel from Python instead (for comparison).
+    ``capture=False`` launches every kernel from Python instead, and ``broadphase``
+    (``nxn``, ``sap_tile``, ``sap_segmented``) overrides MuJoCo Warp's choice (for measuring).
     """
 
-    def __init__(self, *args, device: str | None = None, ticks_per_graph: int = 1, capture: bool = True, **kwargs):
+    def __init__(self, *args, device: str | None = None, ticks_per_graph: int = 1, capture: bool = True, broadphase: str | None = None, **kwargs):
         super().__init__(*args, **kwargs)  # the template parameters: see TemplateHost
         wp.init()
         self.device = wp.get_device(device) if device is not None else wp.get_preferred_device()
         self.ticks_per_graph = ticks_per_graph
         self.capture = capture
+        if broadphase is not None and broadphase.upper() not in mjw.BroadphaseType.__members__:
+            raise ValueError(f"broadphase {broadphase!r}: allowed {', '.join(n.lower() for n in mjw.BroadphaseType.__members__)}")
+        self.broadphase = broadphase
         self._layouts: dict[Template, _Layout] = {}
         self._programs: dict[tuple, _Program] = {}  # least recently used first
         self.max_programs = 4  # device memory: older templates' programs are rebuilt if needed
