@@ -3,13 +3,16 @@
 Glue between `mjxevo.learn` (pure batched BO state) and `mjxevo.sim` (backends): the
 bodies of a generation (of every run batched in this process) are cut into chunks of
 the backend's fixed batch size, padded so shapes never change (no recompiles), and every
-BO step evaluates one candidate per body in a single batched rollout.
+BO step evaluates one candidate per body in a single batched rollout.  A chunk's learning
+is a generator (`chunk_learning`), so one driver can run it alone (`drive`, the lockstep
+path) and `mjxevo.stream` can keep the chunks of many runs in flight at once.
 """
 
 from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass
+from typing import Generator
 
 import jax
 import jax.numpy as jnp
@@ -60,6 +63,11 @@ def bo_config(cfg: LearnConfig) -> bo.BOConfig:
     )
 
 
+def chunk_slices(n_bodies: int, size: int) -> list[slice]:
+    """Consecutive chunks of at most ``size`` bodies (the last one may be short)."""
+    return [slice(start, min(start + size, n_bodies)) for start in range(0, n_bodies, size)]
+
+
 def learn_bodies(backend, bodies: list[Body], keys: np.ndarray, cfg: LearnConfig, context: list[Body] = ()) -> list[BodyOutcome]:
     """Learn a controller for every body; chunks of ``backend.batch_size`` bodies.
 
@@ -70,23 +78,51 @@ def learn_bodies(backend, bodies: list[Body], keys: np.ndarray, cfg: LearnConfig
     compile (4 of them in the first generation of the paper's B=1 group on a GPU).
     """
     out: list[BodyOutcome] = []
-    n = backend.batch_size
     context = list(context) if len(context) else list(bodies)
-    for start in range(0, len(bodies), n):
-        out.extend(_learn_chunk(backend, bodies[start : start + n], keys[start : start + n], cfg, context))
+    for part in chunk_slices(len(bodies), backend.batch_size):
+        handle = backend.prepare(bodies[part], context)
+        learning = chunk_learning(bodies[part], keys[part], cfg, backend.batch_size)
+        out.extend(drive(learning, lambda x: backend.evaluate(handle, x)))
     return out
 
 
-def _learn_chunk(backend, bodies, keys, cfg: LearnConfig, context) -> list[BodyOutcome]:
-    n_real, size = len(bodies), backend.batch_size
-    handle = backend.prepare(bodies, context)
+# A chunk's learning as a resumable computation: it yields the controller vectors it wants
+# evaluated ([n_bodies, D_MAX] float32, one per body) and is sent (fitness [n_bodies],
+# nonfinite [n_bodies]) back; its return value is the chunk's outcomes.  `drive` runs one
+# to the end against one backend handle (the lockstep path); mjxevo.stream keeps many in
+# flight and merges their requests into one rollout per step.
+ChunkLearning = Generator[np.ndarray, "tuple[np.ndarray, np.ndarray]", "list[BodyOutcome]"]
+
+
+def drive(learning: ChunkLearning, evaluate) -> list[BodyOutcome]:
+    """Run a chunk's learning to the end with ``evaluate(x) -> (fitness, nonfinite)``."""
+    try:
+        x = next(learning)
+        while True:
+            x = learning.send(evaluate(x))
+    except StopIteration as done:
+        return done.value
+
+
+def chunk_learning(bodies: list[Body], keys: np.ndarray, cfg: LearnConfig, size: int) -> ChunkLearning:
+    """Learn one chunk of bodies in a learner state of ``size`` rows (padding rows repeat
+    body 0's key and dimension; they are never evaluated).
+
+    The learner's arrays are shaped by ``size`` alone, never by what else shares a
+    rollout: batched BO is not bit-for-bit batch-size invariant (matmul rounding differs
+    with the batch shape and 27 UCB steps amplify it), so a chunk gives the same results
+    only in a state of the same size.
+    """
+    n_real = len(bodies)
+    if not 1 <= n_real <= size:
+        raise ValueError(f"chunk of {n_real} bodies: allowed 1..{size}")
     dims = np.array([b.learn_dimension(GENES_PER_SET) for b in bodies] + [0] * (size - n_real))
     dims[n_real:] = dims[0]
     dim_mask = np.arange(D_MAX)[None, :] < dims[:, None]
     nonfinite = np.zeros(size, int)
 
-    def objective(x: np.ndarray) -> np.ndarray:
-        f, bad = backend.evaluate(handle, np.asarray(x, np.float32)[:n_real])
+    def objective(x: np.ndarray):
+        f, bad = yield np.asarray(x, np.float32)[:n_real]
         nonfinite[:n_real] += bad
         full = np.zeros(size)
         full[:n_real] = f
@@ -94,7 +130,7 @@ def _learn_chunk(backend, bodies, keys, cfg: LearnConfig, context) -> list[BodyO
 
     if cfg.learner == "evosearch":
         genes = _inherited_batch(bodies, dims, size)
-        f = objective(genes)
+        f = yield from objective(genes)
         xs, ys, best_x, best_y = genes[:, None, :], f[:, None], genes, f
     else:
         config = bo_config(cfg)
@@ -107,7 +143,8 @@ def _learn_chunk(backend, bodies, keys, cfg: LearnConfig, context) -> list[BodyO
             state = dataclasses.replace(state, initial_design=design)
         for _ in range(config.budget):
             x = bo.propose_jit(state, config)
-            state = bo.tell_jit(state, x, jnp.asarray(objective(np.asarray(x)), state.y.dtype))
+            f = yield from objective(np.asarray(x))
+            state = bo.tell_jit(state, x, jnp.asarray(f, state.y.dtype))
         xs, ys = np.asarray(state.X, float), np.asarray(state.y, float)
         best_x, best_y = np.asarray(state.best_x, float), np.asarray(state.best_y, float)
     outcomes = []

@@ -389,84 +389,111 @@ def generation_rng(seed: int, generation: int) -> np.random.Generator:
     return np.random.default_rng([seed, generation, 0x45A])
 
 
-def evaluate_group(backend, runs: list[RunState], bodies_per_run: list[list[Body]], generation: int) -> list[list]:
-    """Learn every new body of every run in one batched pass; outcomes per run."""
-    from mjxevo.lifetime import body_keys, learn_bodies
+@dataclass
+class GenerationPlan:
+    """A run's next generation before learning: its new bodies and where they came from."""
 
-    bodies, keys = [], []
-    for run, bodies_of_run in zip(runs, bodies_per_run):
-        bodies.extend(bodies_of_run)
-        keys.extend(body_keys(run.cfg.seed, generation, len(bodies_of_run)))
+    generation: int
+    rng: np.random.Generator  # the generation's EA stream; survivor selection draws from it next
+    bodies: list[Body]
+    meta: list[tuple]  # per body: (parent1 id, parent2 id, mutation, bound_hit)
+    keys: np.ndarray  # per body learning key, [n, 2]
+
+
+def plan_generation(run: RunState) -> GenerationPlan:
+    """The initial population (generation 0) or the offspring of the current population."""
+    from mjxevo.evolve import initial_population, make_offspring
+    from mjxevo.lifetime import body_keys
+
+    cfg, generation = run.cfg, run.next_generation
+    rng = generation_rng(cfg.seed, generation)
+    if generation == 0:
+        bodies = initial_population(rng, cfg.evolve.population, cfg.body, cfg.control.n_controllers)
+        meta = [(None, None, "initial", False)] * len(bodies)
+    else:
+        fitness = np.array([m.fitness for m in run.population])
+        offspring = make_offspring(
+            rng, [m.body for m in run.population], fitness, cfg.body, cfg.evolve,
+            mutate_genes=cfg.learn.learner == "evosearch",
+        )
+        meta = [(run.population[o.parents[0]].id, run.population[o.parents[1]].id, o.mutation, o.bound_hit) for o in offspring]
+        bodies = [o.body for o in offspring]
+    return GenerationPlan(generation, rng, bodies, meta, body_keys(cfg.seed, generation, len(bodies)))
+
+
+def evaluate_group(backend, runs: list[RunState], plans: list[GenerationPlan]) -> list[list]:
+    """Learn every new body of every run in one batched pass; outcomes per run."""
+    from mjxevo.lifetime import learn_bodies
+
+    bodies = [b for plan in plans for b in plan.bodies]
+    keys = np.concatenate([plan.keys for plan in plans])
     context = [m.body for run in runs for m in run.population]
-    outcomes = learn_bodies(backend, bodies, np.stack(keys), runs[0].cfg.learn, context)
+    outcomes = learn_bodies(backend, bodies, keys, runs[0].cfg.learn, context)
     out, start = [], 0
-    for bodies_of_run in bodies_per_run:
-        out.append(outcomes[start : start + len(bodies_of_run)])
-        start += len(bodies_of_run)
+    for plan in plans:
+        out.append(outcomes[start : start + len(plan.bodies)])
+        start += len(plan.bodies)
     return out
+
+
+def commit_generation(run: RunState, plan: GenerationPlan, outcomes: list, backend_name: str, timing: dict, checkpoint) -> None:
+    """Select survivors, write the generation in one transaction, then checkpoint.
+
+    ``checkpoint(folder, generation)`` writes the array state a resumed run needs (see
+    `backend_state`); it runs after the commit, so a kill in between only costs the
+    generation, which a resume recomputes.
+    """
+    from mjxevo.evolve import select_survivors
+    from mjxevo.lifetime import write_back
+
+    cfg, generation = run.cfg, plan.generation
+    new_members, rows = [], []
+    for body, (p1, p2, mutation, bound_hit), o in zip(plan.bodies, plan.meta, outcomes):
+        stored_body = write_back(body, o.params) if cfg.learn.lamarckian else body
+        member = Member(run.next_id, stored_body, o.fitness)
+        run.next_id += 1
+        new_members.append(member)
+        rows.append({
+            "id": member.id, "generation": generation, "parent1": p1, "parent2": p2, "mutation": mutation,
+            "genotype": stored_body.to_json(), "n_modules": body.n_modules, "n_hinges": body.n_hinges,
+            "learn_dim": int(len(o.params)), "fitness": o.fitness, "n_evaluations": int(len(o.samples_y)),
+            "learned_params": [float(v) for v in o.params], "nonfinite": o.nonfinite,
+            "backend": backend_name,
+            "samples": [(float(y), [float(v) for v in x]) for x, y in zip(o.samples_x, o.samples_y)],
+        })
+    if generation == 0:
+        population = new_members
+    else:
+        pool = run.population + new_members
+        chosen = select_survivors(plan.rng, np.array([m.fitness for m in pool]), cfg.evolve.population, cfg.evolve.survivor_tournament)
+        population = [pool[i] for i in chosen]
+    run.population = population
+    run.evaluations += sum(r["n_evaluations"] for r in rows)
+    run.bodies += len(rows)
+    fit = np.array([m.fitness for m in population])
+    stats = {
+        "evaluations": run.evaluations, "bodies": run.bodies,
+        "best_fitness": float(fit.max()), "mean_fitness": float(fit.mean()), "median_fitness": float(np.median(fit)),
+        "bound_hits": int(sum(m[3] for m in plan.meta)), "nonfinite": int(sum(r["nonfinite"] for r in rows)),
+    }
+    run.db.commit_generation(generation, rows, [m.id for m in population], stats, timing)
+    checkpoint(run.checkpoint_dir, generation)
+    run.next_generation = generation + 1
 
 
 def step_generation(backend, runs: list[RunState], progress: Progress | None) -> None:
     """Advance every run (all at the same generation) by one generation and commit it."""
-    from mjxevo.evolve import initial_population, make_offspring, select_survivors
-    from mjxevo.lifetime import write_back
-
     generation = runs[0].next_generation
     t0 = time.perf_counter()
     compiles0 = backend.compiles
-    plans = []
-    for run in runs:
-        cfg = run.cfg
-        rng = generation_rng(cfg.seed, generation)
-        if generation == 0:
-            bodies = initial_population(rng, cfg.evolve.population, cfg.body, cfg.control.n_controllers)
-            plans.append((rng, bodies, [(None, None, "initial", False)] * len(bodies)))
-        else:
-            fitness = np.array([m.fitness for m in run.population])
-            offspring = make_offspring(
-                rng, [m.body for m in run.population], fitness, cfg.body, cfg.evolve,
-                mutate_genes=cfg.learn.learner == "evosearch",
-            )
-            meta = [(run.population[o.parents[0]].id, run.population[o.parents[1]].id, o.mutation, o.bound_hit) for o in offspring]
-            plans.append((rng, [o.body for o in offspring], meta))
-    outcomes = evaluate_group(backend, runs, [p[1] for p in plans], generation)
+    plans = [plan_generation(run) for run in runs]
+    outcomes = evaluate_group(backend, runs, plans)
     wall = time.perf_counter() - t0
     n_evals_all = sum(len(o.samples_y) for outs in outcomes for o in outs)
-    for run, (rng, bodies, meta), outs in zip(runs, plans, outcomes):
-        cfg = run.cfg
-        new_members, rows = [], []
-        for body, (p1, p2, mutation, bound_hit), o in zip(bodies, meta, outs):
-            stored_body = write_back(body, o.params) if cfg.learn.lamarckian else body
-            member = Member(run.next_id, stored_body, o.fitness)
-            run.next_id += 1
-            new_members.append(member)
-            rows.append({
-                "id": member.id, "generation": generation, "parent1": p1, "parent2": p2, "mutation": mutation,
-                "genotype": stored_body.to_json(), "n_modules": body.n_modules, "n_hinges": body.n_hinges,
-                "learn_dim": int(len(o.params)), "fitness": o.fitness, "n_evaluations": int(len(o.samples_y)),
-                "learned_params": [float(v) for v in o.params], "nonfinite": o.nonfinite,
-                "backend": backend.name,
-                "samples": [(float(y), [float(v) for v in x]) for x, y in zip(o.samples_x, o.samples_y)],
-            })
-        if generation == 0:
-            population = new_members
-        else:
-            pool = run.population + new_members
-            chosen = select_survivors(rng, np.array([m.fitness for m in pool]), cfg.evolve.population, cfg.evolve.survivor_tournament)
-            population = [pool[i] for i in chosen]
-        run.population = population
-        run.evaluations += sum(r["n_evaluations"] for r in rows)
-        run.bodies += len(rows)
-        fit = np.array([m.fitness for m in population])
-        stats = {
-            "evaluations": run.evaluations, "bodies": run.bodies,
-            "best_fitness": float(fit.max()), "mean_fitness": float(fit.mean()), "median_fitness": float(np.median(fit)),
-            "bound_hits": int(sum(m[3] for m in meta)), "nonfinite": int(sum(r["nonfinite"] for r in rows)),
-        }
-        timing = {"wall_s": wall, "evals_per_s": n_evals_all / max(wall, 1e-9), "compiles": backend.compiles - compiles0}
-        run.db.commit_generation(generation, rows, [m.id for m in population], stats, timing)
-        save_checkpoint(run.checkpoint_dir, generation, backend_state(backend, generation))
-        run.next_generation = generation + 1
+    timing = {"wall_s": wall, "evals_per_s": n_evals_all / max(wall, 1e-9), "compiles": backend.compiles - compiles0}
+    for run, plan, outs in zip(runs, plans, outcomes):
+        commit_generation(run, plan, outs, backend.name, timing,
+                          lambda folder, g: save_checkpoint(folder, g, backend_state(backend, g)))
     if progress is not None:
         best = max(max(m.fitness for m in r.population) for r in runs)
         mean = float(np.mean([np.mean([m.fitness for m in r.population]) for r in runs]))
