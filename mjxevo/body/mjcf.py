@@ -82,7 +82,9 @@ def build_xml(
     body_cfg: BodyConfig,
     terrain: TerrainConfig,
     physics: PhysicsConfig,
+    parked_ridges: TerrainConfig | None = None,
 ) -> str:
+    """MJCF of the nodes on the terrain; ``parked_ridges``: see `terrain_xml`."""
     g = body_cfg.geometry
     robot_contact = 'contype="1" conaffinity="1"' if body_cfg.self_collision else 'contype="1" conaffinity="0"'
     children: dict[int, list[int]] = {i: [] for i in range(-1, len(nodes))}
@@ -115,7 +117,7 @@ def build_xml(
         lines.append(f"{indent}</body>")
         return lines
 
-    asset, ground = terrain_xml(terrain)
+    asset, ground = terrain_xml(terrain, parked_ridges)
     actuators, sensors = [], []
     for i in range(1, len(nodes)):
         kp = g.kp if nodes[i].active else 0.0

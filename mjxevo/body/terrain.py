@@ -16,6 +16,10 @@ import numpy as np
 from mjxevo.config import TerrainConfig
 
 
+def is_flat(cfg: TerrainConfig) -> bool:
+    return cfg.name == "flat" or cfg.hill_height == 0
+
+
 def ridge_centres(cfg: TerrainConfig) -> np.ndarray:
     half = cfg.length / 2
     n = int(np.ceil((half - cfg.first_ridge) / cfg.hill_period)) + 1
@@ -27,7 +31,7 @@ def ridge_centres(cfg: TerrainConfig) -> np.ndarray:
 def height_at(cfg: TerrainConfig, x: np.ndarray) -> np.ndarray:
     """Terrain height (m) at positions x along the walking direction."""
     x = np.asarray(x, dtype=float)
-    if cfg.name == "flat" or cfg.hill_height == 0:
+    if is_flat(cfg):
         return np.zeros_like(x)
     d = np.min(np.abs(x[..., None] - ridge_centres(cfg)), axis=-1)
     u = np.clip(1.0 - d / (cfg.hill_base / 2), 0.0, 1.0)
@@ -48,13 +52,18 @@ def max_height_between(cfg: TerrainConfig, x0: float, x1: float) -> float:
 
 
 RIDGE_BOX_THICKNESS = 0.4  # m: deep enough that every slope box's underside stays underground
+# A flat world that shares an MJX template with hills carries the hills' ridge boxes
+# *parked*: transparent (the mark MJX's leaf getters switch off, as for parked robot geoms)
+# and this far below the ground, where no robot ever comes (fall_z is -1 m, and a body
+# that low scores 0 anyway), so their pairs are culled last and never touch.
+PARKED_RIDGE_DEPTH = 100.0
 
 
 def _plane(cfg: TerrainConfig, contact: str) -> str:
     return f'<geom name="terrain" type="plane" size="{cfg.length / 2} {cfg.width / 2} 0.1" {contact} rgba="0.6 0.7 0.6 1"/>'
 
 
-def _ridge_boxes(cfg: TerrainConfig, contact: str) -> list[str]:
+def _ridge_boxes(cfg: TerrainConfig, contact: str, parked: bool = False) -> list[str]:
     """Two boxes per triangular ridge whose top faces are its two slopes.
 
     A slope box's top face runs exactly from the ridge foot to its crest; the box extends
@@ -63,6 +72,7 @@ def _ridge_boxes(cfg: TerrainConfig, contact: str) -> list[str]:
     surface is the triangle profile, nothing else.
     """
     half_base, h, t = cfg.hill_base / 2, cfg.hill_height, RIDGE_BOX_THICKNESS
+    depth, rgba = (PARKED_RIDGE_DEPTH, "0 0 0 0") if parked else (0.0, "0.6 0.7 0.6 1")
     slope = float(np.hypot(half_base, h))
     angle = float(np.arctan2(h, half_base))
     out = []
@@ -71,22 +81,35 @@ def _ridge_boxes(cfg: TerrainConfig, contact: str) -> list[str]:
             # Centre: the slope's midpoint moved t/2 into the ridge along the slope's inward normal.
             mid = np.array([c + sign * half_base / 2, h / 2])
             inward = np.array([-sign * np.sin(angle), -np.cos(angle)])
-            centre = mid + inward * t / 2
+            centre = mid + inward * t / 2 - np.array([0.0, depth])
             # Rotation about +y by -sign*angle tilts the box's top face onto the slope.
             a = -sign * angle
             quat = f"{np.cos(-a / 2):.12g} 0 {np.sin(-a / 2):.12g} 0"
             out.append(
                 f'<geom name="ridge{k}_{side}" type="box" size="{slope / 2:.12g} {cfg.width / 2} {t / 2}" '
-                f'pos="{centre[0]:.12g} 0 {centre[1]:.12g}" quat="{quat}" {contact} rgba="0.6 0.7 0.6 1"/>'
+                f'pos="{centre[0]:.12g} 0 {centre[1]:.12g}" quat="{quat}" {contact} rgba="{rgba}"/>'
             )
     return out
 
 
-def terrain_xml(cfg: TerrainConfig) -> tuple[str, str]:
-    """(asset xml, worldbody xml) of the terrain. Terrain geoms collide with robots only."""
+def has_ridges(cfg: TerrainConfig) -> bool:
+    """Whether the terrain is hills built from ridge boxes."""
+    return not is_flat(cfg) and cfg.ridge_boxes
+
+
+def terrain_xml(cfg: TerrainConfig, parked_ridges: TerrainConfig | None = None) -> tuple[str, str]:
+    """(asset xml, worldbody xml) of the terrain. Terrain geoms collide with robots only.
+
+    ``parked_ridges`` (box-built hills): a flat terrain also carries these hills' ridge
+    boxes, parked, so that flat and hilly worlds have one MJX structure.
+    """
     contact = 'contype="0" conaffinity="1"'
-    if cfg.name == "flat" or cfg.hill_height == 0:
-        return "", _plane(cfg, contact)
+    if is_flat(cfg):
+        if parked_ridges is None:
+            return "", _plane(cfg, contact)
+        if not has_ridges(parked_ridges):
+            raise ValueError("parked_ridges: expected box-built hills")
+        return "", "\n    ".join([_plane(cfg, contact)] + _ridge_boxes(parked_ridges, contact, parked=True))
     if cfg.ridge_boxes:
         return "", "\n    ".join([_plane(cfg, contact)] + _ridge_boxes(cfg, contact))
     xs = heightfield_columns(cfg)

@@ -12,6 +12,7 @@ holds one controller vector per body (the learner's flat [0, 1]^(5k) vector, pad
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
@@ -48,7 +49,33 @@ class SimSettings:
     fitness: FitnessConfig
 
 
-class MujocoBackend:
+class Backend:
+    """The contract above, with the generic `evaluate_many` (one `evaluate` per request)."""
+
+    name = "backend"
+    batch_size: int
+    compiles = 0
+
+    def prepare(self, bodies: list[Body], context: list[Body] = (), terrain: TerrainConfig | None = None):
+        raise NotImplementedError
+
+    def evaluate(self, handle, learned: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        raise NotImplementedError
+
+    def evaluate_many(self, requests: list[tuple[object, np.ndarray]]) -> list[tuple[np.ndarray, np.ndarray]]:
+        return [self.evaluate(handle, learned) for handle, learned in requests]
+
+    def close(self) -> None:
+        pass
+
+
+def split_results(fitness: np.ndarray, nonfinite: np.ndarray, sizes: list[int]) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Cut the concatenated results of several requests back into one pair per request."""
+    ends = np.cumsum(sizes)
+    return [(fitness[e - n : e], nonfinite[e - n : e]) for n, e in zip(sizes, ends)]
+
+
+class MujocoBackend(Backend):
     name = "mujoco"
 
     def __init__(self, settings: SimSettings, batch_size: int, workers: int | None = None):
@@ -56,38 +83,70 @@ class MujocoBackend:
         self.batch_size = batch_size
         self.pool = CpuPool(settings.control, settings.fitness, settings.body.geometry.joint_range, workers)
 
-    @property
-    def compiles(self) -> int:
-        return 0
-
-    def prepare(self, bodies: list[Body], context: list[Body] = ()):
+    def prepare(self, bodies: list[Body], context: list[Body] = (), terrain: TerrainConfig | None = None):
         s = self.s
-        return [(b, body_to_mjcf(b, s.body, s.terrain, s.physics, s.fitness.spawn_clearance), b.neighbour_matrix(s.control.neighbour_distance)) for b in bodies]
+        terrain = s.terrain if terrain is None else terrain
+        return [(b, body_to_mjcf(b, s.body, terrain, s.physics, s.fitness.spawn_clearance), b.neighbour_matrix(s.control.neighbour_distance)) for b in bodies]
+
+    def _jobs(self, handle, learned: np.ndarray) -> list[CpuJob]:
+        genes_per_set = self.s.control.genes_per_set
+        return [CpuJob(xml, hinge_genes(b, learned[i], genes_per_set), nb) for i, (b, xml, nb) in enumerate(handle)]
 
     def evaluate(self, handle, learned: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        genes_per_set = self.s.control.genes_per_set
-        jobs = [CpuJob(xml, hinge_genes(b, learned[i], genes_per_set), nb) for i, (b, xml, nb) in enumerate(handle)]
-        return self.pool.map(jobs)
+        return self.pool.map(self._jobs(handle, learned))
+
+    def evaluate_many(self, requests):
+        """Every body of every request in one map over the pool (load-balanced)."""
+        jobs = [job for handle, learned in requests for job in self._jobs(handle, learned)]
+        return split_results(*self.pool.map(jobs), [len(handle) for handle, _ in requests])
 
     def close(self) -> None:
         self.pool.close()
 
 
-class MjxBackend:
+class _MjxHandle:
+    """Bodies prepared for MJX: template rows (rewritten when the template grows) and the
+    rare bodies that did not fit, prepared for the MuJoCo C fallback."""
+
+    def __init__(self, bodies, terrain, on_mjx, host, on_cpu, cpu):
+        self.bodies, self.terrain = bodies, terrain
+        self.on_mjx, self.host = on_mjx, host
+        self.on_cpu, self.cpu = on_cpu, cpu
+        self.device = None  # the lockstep path's Batch, built on first use
+
+    def __len__(self) -> int:
+        return len(self.bodies)
+
+
+def bucket_sizes(capacity: int, n_devices: int, count: int = 4) -> tuple[int, ...]:
+    """Batch sizes of `MjxBackend.evaluate_many`'s rollouts: ``capacity`` and up to
+    ``count - 1`` halvings, each a multiple of the devices.  A step is padded up to the
+    smallest that holds it, so compiles stay bounded (at most ``count`` per template)."""
+    return tuple(sorted({-(-max(1, -(-capacity // 2**k)) // n_devices) * n_devices for k in range(count)}))
+
+
+class MjxBackend(Backend):
     """MJX for every body that fits the template; once the template budget is spent, the
-    rare body that does not fit is simulated by MuJoCo C on the host (counted)."""
+    rare body that does not fit is simulated by MuJoCo C on the host (counted).
+
+    ``world`` (box-built hills): the template carries its ridge boxes in every world, parked
+    for flat ones, so runs on flat ground and on these hills share rollouts."""
 
     name = "mjx"
 
-    def __init__(self, settings: SimSettings, batch_size: int, max_templates: int = 8, workers: int | None = None, devices: int | None = None):
+    def __init__(self, settings: SimSettings, batch_size: int, max_templates: int = 8, workers: int | None = None,
+                 devices: int | None = None, world: TerrainConfig | None = None):
         from mjxevo.sim import sharding
         from mjxevo.sim.mjx_backend import MjxSimulator
 
         s = settings
         self.s = settings
         # Every device gets an equal share of the batch (padding repeats body 0).
-        self.batch_size = sharding.round_up_batch(batch_size, sharding.local_devices(devices))
-        self.sim = MjxSimulator(s.body, s.terrain, s.physics, s.control, s.fitness, self.batch_size, max_templates=max_templates, devices=devices)
+        local = sharding.local_devices(devices)
+        self.batch_size = sharding.round_up_batch(batch_size, local)
+        self.buckets = bucket_sizes(self.batch_size, len(local))
+        self.sim = MjxSimulator(s.body, s.terrain, s.physics, s.control, s.fitness, self.batch_size, max_templates=max_templates,
+                                devices=devices, world=world)
         self.fallback = MujocoBackend(settings, batch_size, workers)
         self.fallback_bodies = 0
 
@@ -97,36 +156,130 @@ class MjxBackend:
 
         return compile_count()
 
-    def prepare(self, bodies: list[Body], context: list[Body] = ()):
+    def prepare(self, bodies: list[Body], context: list[Body] = (), terrain: TerrainConfig | None = None):
+        terrain = self.s.terrain if terrain is None else terrain
         missing = set(self.sim.fit(bodies, list(context)))
         self.fallback_bodies += len(missing)
         on_mjx = [i for i in range(len(bodies)) if i not in missing]
-        batch = self.sim.stack([bodies[i] for i in on_mjx]) if on_mjx else None
         on_cpu = sorted(missing)
-        cpu = self.fallback.prepare([bodies[i] for i in on_cpu]) if on_cpu else None
-        return (batch, on_mjx, cpu, on_cpu)
+        host = self.sim.host_batch([bodies[i] for i in on_mjx], terrain) if on_mjx else None
+        cpu = self.fallback.prepare([bodies[i] for i in on_cpu], terrain=terrain) if on_cpu else None
+        return _MjxHandle(bodies, terrain, on_mjx, host, on_cpu, cpu)
 
-    def evaluate(self, handle, learned: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        batch, on_mjx, cpu, on_cpu = handle
-        fitness = np.zeros(len(on_mjx) + len(on_cpu))
+    def _current(self, handle: _MjxHandle) -> None:
+        """Rewrite the handle's rows if the template grew since they were written."""
+        if handle.host is not None and handle.host.growth != self.sim.template_growths:
+            handle.host = self.sim.host_batch([handle.bodies[i] for i in handle.on_mjx], handle.terrain)
+            handle.device = None
+
+    def evaluate(self, handle: _MjxHandle, learned: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        self._current(handle)
+        fitness = np.zeros(len(handle))
         bad = np.zeros(len(fitness), bool)
-        if batch is not None:
+        if handle.host is not None:
+            if handle.device is None:
+                handle.device = self.sim.device_batch([handle.host], self.batch_size)
+            n = len(handle.on_mjx)
             x = np.zeros((self.batch_size, learned.shape[1]), np.float32)
-            x[: len(on_mjx)] = learned[on_mjx]
-            f, nf = self.sim.rollout(batch, x)
-            fitness[on_mjx] = np.asarray(f, dtype=float)[: len(on_mjx)]
-            bad[on_mjx] = np.asarray(nf)[: len(on_mjx)]
-        if cpu is not None:
-            f, nf = self.fallback.evaluate(cpu, learned[on_cpu])
-            fitness[on_cpu], bad[on_cpu] = f, nf
+            x[:n] = learned[handle.on_mjx]
+            f, nf = self.sim.rollout(handle.device, x)
+            fitness[handle.on_mjx] = np.asarray(f, dtype=float)[:n]
+            bad[handle.on_mjx] = np.asarray(nf)[:n]
+        if handle.cpu is not None:
+            fitness[handle.on_cpu], bad[handle.on_cpu] = self.fallback.evaluate(handle.cpu, learned[handle.on_cpu])
         return fitness, bad
+
+    def evaluate_many(self, requests):
+        """The template rows of all requests in rollouts of the largest bucket (padded up to
+        the smallest bucket that holds the last one); fallback bodies in one CPU map while
+        the device runs."""
+        groups, rows = [[]], 0  # requests packed whole into rollouts of <= buckets[-1] rows
+        for k, (handle, _) in enumerate(requests):
+            self._current(handle)
+            n = 0 if handle.host is None else len(handle.host)
+            if n > self.buckets[-1]:
+                raise ValueError(f"a handle of {n} bodies exceeds the largest batch {self.buckets[-1]}")
+            if n and rows + n > self.buckets[-1]:
+                groups.append([])
+                rows = 0
+            if n:
+                groups[-1].append(k)
+                rows += n
+        launched = []
+        for group in groups:
+            if not group:
+                continue
+            n = sum(len(requests[k][0].host) for k in group)
+            size = next(b for b in self.buckets if b >= n)
+            batch = self.sim.device_batch([requests[k][0].host for k in group], size)
+            x = np.zeros((size, requests[group[0]][1].shape[1]), np.float32)
+            x[:n] = np.concatenate([requests[k][1][requests[k][0].on_mjx] for k in group])
+            launched.append((group, self.sim.rollout(batch, x)))  # asynchronous: the device runs while the host goes on
+        cpu = [k for k, (handle, _) in enumerate(requests) if handle.cpu is not None]
+        cpu_out = self.fallback.evaluate_many([(requests[k][0].cpu, requests[k][1][requests[k][0].on_cpu]) for k in cpu]) if cpu else []
+        out = [(np.zeros(len(h)), np.zeros(len(h), bool)) for h, _ in requests]
+        for group, (f, nf) in launched:
+            f, nf = np.asarray(f, dtype=float), np.asarray(nf)
+            start = 0
+            for k in group:
+                handle = requests[k][0]
+                n = len(handle.on_mjx)
+                out[k][0][handle.on_mjx], out[k][1][handle.on_mjx] = f[start : start + n], nf[start : start + n]
+                start += n
+        for k, (f, nf) in zip(cpu, cpu_out):
+            handle = requests[k][0]
+            out[k][0][handle.on_cpu], out[k][1][handle.on_cpu] = f, nf
+        return out
 
     def close(self) -> None:
         self.fallback.close()
 
 
-def make_backend(name: str, settings: SimSettings, batch_size: int, workers: int | None = None, devices: int | None = None):
+def make_backend(name: str, settings: SimSettings, batch_size: int, workers: int | None = None, devices: int | None = None,
+                 world: TerrainConfig | None = None):
     resolved = resolve_backend(name)
     if resolved == "mjx":
-        return MjxBackend(settings, batch_size, workers=workers, devices=devices)
+        return MjxBackend(settings, batch_size, workers=workers, devices=devices, world=world)
     return MujocoBackend(settings, batch_size, workers)
+
+
+def _world_family(resolved: str, terrain: TerrainConfig):
+    """Which terrains one backend can hold: MuJoCo C any (a model per body); MJX one world
+    structure: flat ground, box hills with a given ridge count, or one heightfield."""
+    from mjxevo.body.terrain import has_ridges, is_flat, ridge_centres
+
+    if resolved != "mjx":
+        return None
+    if is_flat(terrain):
+        return "flat"
+    return ("ridges", len(ridge_centres(terrain))) if has_ridges(terrain) else ("terrain", terrain)
+
+
+def shared_backends(resolved: list[str], settings: list[SimSettings]) -> list[tuple[list[int], SimSettings, TerrainConfig | None]]:
+    """Partition runs into sets that can share one backend, and so every rollout.
+
+    Runs share when they differ at most in terrain and controller count (a body's learned
+    vector is always D_MAX long): MuJoCo C builds each body on its own terrain; MJX puts
+    flat runs into the template world of box hills (ridges parked, `MjxSimulator.world`)
+    when the study has such hills.  Returns (run indices, settings of the backend, world).
+    """
+    families: dict[tuple, list[int]] = {}
+    for i, (r, s) in enumerate(zip(resolved, settings)):
+        common = (r, s.body, s.physics, dataclasses.replace(s.control, n_controllers=1), s.fitness)
+        families.setdefault((common, _world_family(r, s.terrain)), []).append(i)
+
+    def ridges(family) -> bool:
+        return isinstance(family, tuple) and family[0] == "ridges"
+
+    merged: dict[tuple, list[int]] = {}
+    for (common, family), members in families.items():
+        if family == "flat":  # flat MJX runs join the first box-hills world of the same settings
+            family = next((f for c, f in families if c == common and ridges(f)), family)
+        merged.setdefault((common, family), []).extend(members)
+    out = []
+    for (_, family), members in merged.items():
+        members = sorted(members)
+        hilly = [i for i in members if _world_family(resolved[i], settings[i].terrain) == family]
+        world = settings[hilly[0]].terrain if ridges(family) and len(hilly) < len(members) else None
+        out.append((members, settings[hilly[0] if hilly else members[0]], world))
+    return sorted(out, key=lambda t: t[0][0])

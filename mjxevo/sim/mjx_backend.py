@@ -21,6 +21,7 @@ from mujoco import mjx
 from mjxevo.body.genotype import Body, add_random_module
 from mjxevo.body.layout import layout
 from mjxevo.body.mjcf import build_xml, spawn_height
+from mjxevo.body.terrain import has_ridges, is_flat, ridge_centres
 from mjxevo.config import BodyConfig, ControlConfig, FitnessConfig, PhysicsConfig, TerrainConfig
 from mjxevo.control import control_step, decode_genes
 from mjxevo.linalg import plain_cholesky_in_jax_scipy
@@ -60,6 +61,21 @@ class Batch:
     n_bodies: int  # real bodies; the rest of the batch repeats body 0
 
 
+@dataclass(frozen=True)
+class HostBatch:
+    """Bodies written into the template, on the host: rows that `MjxSimulator.device_batch`
+    concatenates (with other HostBatches) into one device Batch."""
+
+    leaves: list  # per MJX model leaf: [n, ...] per-body values, or None (template-wide)
+    set_slot: np.ndarray  # [n, H]
+    hinge_active: np.ndarray  # [n, H]
+    neighbours: np.ndarray  # [n, H, H]
+    growth: int  # the template (`template_growths`) the rows were written for
+
+    def __len__(self) -> int:
+        return len(self.set_slot)
+
+
 def _unify_static(m: mujoco.MjModel) -> None:
     """Clear flags MuJoCo derives from values, which MJX would treat as structure."""
     m.body_sameframe[:] = 0
@@ -85,8 +101,14 @@ class MjxSimulator:
         max_templates: int = 8,
         unroll: int = 1,
         devices: int | None = None,
+        world: TerrainConfig | None = None,
     ):
         self.body_cfg, self.terrain, self.physics = body_cfg, terrain, physics
+        # Box-built hills whose ridges every flat world in this template carries parked, so
+        # that bodies on both terrains share one structure (one compile); None: one terrain.
+        if world is not None and not has_ridges(world):
+            raise ValueError("world: expected box-built hills (terrain hills with hill_geometry boxes)")
+        self.world = world
         self.control, self.fitness = control, fitness
         self.batch_size = batch_size
         self.max_sets = max_sets
@@ -148,14 +170,21 @@ class MjxSimulator:
         self._reference = None
         return [i for i, lay in enumerate(own) if not self._hosts(lay)]
 
-    def body_model(self, body: Body) -> tuple[mujoco.MjModel, np.ndarray, np.ndarray, np.ndarray]:
-        """The body written into the template: (MjModel, set_slot[H], active[H], neighbours[H,H])."""
+    def body_model(self, body: Body, terrain: TerrainConfig | None = None) -> tuple[mujoco.MjModel, np.ndarray, np.ndarray, np.ndarray]:
+        """The body written into the template on ``terrain`` (default: the simulator's):
+        (MjModel, set_slot[H], active[H], neighbours[H,H])."""
+        terrain = self.terrain if terrain is None else terrain
         lay = layout(body, self.body_cfg.geometry)
         mapping = tmpl.embed(self.template, lay)
         if mapping is None:
             raise ValueError("body does not fit the current template; call fit() first")
         nodes = tmpl.template_nodes(self.template, lay, mapping)
-        xml = build_xml(nodes, spawn_height(lay, self.terrain, self.fitness.spawn_clearance), self.body_cfg, self.terrain, self.physics)
+        parked = None
+        if self.world is not None and is_flat(terrain):
+            parked = self.world
+        elif self.world is not None and not (has_ridges(terrain) and len(ridge_centres(terrain)) == len(ridge_centres(self.world))):
+            raise ValueError("terrain: a template world with ridge boxes hosts flat worlds and box hills with as many ridges only")
+        xml = build_xml(nodes, spawn_height(lay, terrain, self.fitness.spawn_clearance), self.body_cfg, terrain, self.physics, parked)
         m = mujoco.MjModel.from_xml_string(xml)
         _unify_static(m)
         n_h = self.template.n_hinges
@@ -180,12 +209,16 @@ class MjxSimulator:
             raise ValueError(f"batch of {len(bodies)} bodies: allowed 1..{self.batch_size}")
         if self.fit(bodies, context):
             raise ValueError("some bodies do not fit the template and the template budget is spent")
+        return self.device_batch([self.host_batch(bodies, verify=verify)], self.batch_size)
+
+    def host_batch(self, bodies: list[Body], terrain: TerrainConfig | None = None, verify: bool = False) -> HostBatch:
+        """The bodies (repeats allowed; all must fit the template) on ``terrain``, as host rows."""
         unique: dict[int, int] = {}
         order = [unique.setdefault(id(b), len(unique)) for b in bodies]
         distinct = [None] * len(unique)
         for b in bodies:
             distinct[unique[id(b)]] = b
-        built = [self.body_model(b) for b in distinct]
+        built = [self.body_model(b, terrain) for b in distinct]
         if self._reference is None:
             self._reference = self._make_reference(built[0][0])
             self._data0 = sharding.put_replicated(mjx.make_data(self._reference), self.sharding)
@@ -195,21 +228,40 @@ class MjxSimulator:
             for i, (m, *_) in enumerate(built):
                 if jax.tree.structure(self._put(m)) != treedef:
                     raise RuntimeError(f"body {i} has a different MJX structure than the template's reference")
-        order = order + [0] * (self.batch_size - len(order))
         idx = np.asarray(order)
-        stacked = []
+        leaves = []
         for k, ref in enumerate(ref_leaves):
             if per_body[0][k] is None:  # not a per-body quantity: broadcast the reference
-                stacked.append(np.broadcast_to(np.asarray(ref), (self.batch_size,) + np.shape(ref)))
+                leaves.append(None)
             else:
                 values = np.stack([np.asarray(v[k], dtype=np.asarray(ref).dtype).reshape(np.shape(ref)) for v in per_body])
-                stacked.append(values[idx])
+                leaves.append(values[idx])
+        return HostBatch(leaves, *(np.stack([b[j] for b in built])[idx] for j in (1, 2, 3)), growth=self.template_growths)
+
+    def device_batch(self, parts: list[HostBatch], size: int) -> Batch:
+        """One device Batch of ``size`` rows: the parts' rows in order, padded with the first row."""
+        n = sum(len(p) for p in parts)
+        if not 1 <= n <= size:
+            raise ValueError(f"batch of {n} bodies: allowed 1..{size}")
+        if any(p.growth != self.template_growths for p in parts):
+            raise ValueError("host rows were written for an older template; write them again")
+        pad = np.zeros(size - n, int)
+
+        def rows(arrays: list[np.ndarray]) -> np.ndarray:
+            out = arrays[0] if len(arrays) == 1 else np.concatenate(arrays)
+            return np.concatenate([out, out[pad]]) if len(pad) else out
+
+        ref_leaves, treedef, _ = self._reference_leaves
+        stacked = [
+            np.broadcast_to(np.asarray(ref), (size,) + np.shape(ref)) if parts[0].leaves[k] is None else rows([p.leaves[k] for p in parts])
+            for k, ref in enumerate(ref_leaves)
+        ]
         model = jax.tree.unflatten(treedef, stacked)
         arrays = sharding.put_batched(
-            (model, np.stack([built[i][1] for i in order]), np.stack([built[i][2] for i in order]), np.stack([built[i][3] for i in order])),
+            (model, rows([p.set_slot for p in parts]), rows([p.hinge_active for p in parts]), rows([p.neighbours for p in parts])),
             self.sharding,
         )
-        return Batch(*arrays, n_bodies=len(bodies))
+        return Batch(*arrays, n_bodies=n)
 
     def _put(self, m: mujoco.MjModel) -> mjx.Model:
         mx = mjx.put_model(m)

@@ -1,0 +1,353 @@
+"""One stream for a whole study: every run in flight shares each rollout.
+
+`mjxevo.run.run_group` advances runs of one terrain and budget in lockstep, and a study
+used to run its groups one after another, so its wall time was the sum of the groups'
+sequential BO steps.  A `Stream` keeps every run of a study in flight in one process.
+At every *step* it collects each run's pending evaluations (the next BO step of each chunk
+of each run's current generation: a B=1 run's whole generation, a B=30 run's 17th BO
+step, a chunk of an initial population) and hands them to the backend in ONE
+`evaluate_many` call, i.e. one rollout of up to hundreds of bodies.  Runs with fewer
+sequential steps per generation advance more generations meanwhile; nothing waits for
+the slowest run but the end of the study.
+
+What a run computes does not depend on what else is in the stream:
+- each run learns in chunks of its own ``offspring`` bodies (the batch it has when run
+  alone on one device), in a learner state of that size (`lifetime.chunk_learning`), so
+  its BO arithmetic is the one it has alone;
+- the EA's random numbers and the learning keys come from (seed, generation, index);
+- MuJoCo C simulates each body on its own model and terrain.
+So with MuJoCo C a run in a stream writes the same database, row for row, as the same run
+alone (`python -m mjxevo.run --seed S --controllers C ...`), and a killed stream resumed
+(`mjxevo.study --resume`) writes the same databases as an uninterrupted one.  With MJX
+every body is written into a template shared by the stream's runs; its physics depends on
+the template's padding within the padding tolerance (docs/design.md), so MJX results
+depend on the stream's composition and schedule in the last digits, as they depend on a
+lockstep group's composition.
+
+The schedule is deterministic (no timing decides anything): runs are visited in a fixed
+order, a generation is planned as soon as the previous one is committed, and a step
+evaluates everything pending.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from collections import deque
+from concurrent.futures import Future, ThreadPoolExecutor
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from mjxevo import config as C
+from mjxevo import run as R
+
+
+@dataclass
+class _Chunk:
+    bodies: list
+    handle: object
+    learning: object  # lifetime.ChunkLearning
+    request: np.ndarray | None = None  # the vectors it waits to have evaluated
+    outcomes: list | None = None
+    steps: int = 0  # evaluations done per body
+
+
+@dataclass
+class _Flight:
+    """A run's generation in flight."""
+
+    plan: R.GenerationPlan
+    chunks: list[_Chunk]
+    started: float
+    evaluations0: int  # the stream's evaluation count when it started
+    compiles0: int
+
+
+@dataclass
+class StreamRun:
+    """A run of the stream: its state on disk and in memory, and its backend."""
+
+    state: R.RunState
+    backend: object
+    flight: _Flight | None = None
+
+    @property
+    def evals_per_body(self) -> int:
+        return 1 if self.state.cfg.learn.learner == "evosearch" else self.state.cfg.learn.budget
+
+    def remaining_steps(self) -> int:
+        """Sequential steps this run still needs (its generations one after another; the
+        chunks of one generation run side by side)."""
+        cfg = self.state.cfg
+        left = max(0, cfg.generations + 1 - self.state.next_generation) * self.evals_per_body
+        if self.flight is not None:
+            left -= min(self.evals_per_body, self.flight_steps_done())
+        return left
+
+    def flight_steps_done(self) -> int:
+        return max((c.steps for c in self.flight.chunks), default=0) if self.flight else 0
+
+    def remaining_evaluations(self) -> int:
+        cfg = self.state.cfg
+        planned = cfg.evolve.population + cfg.evolve.offspring * cfg.generations
+        return max(0, planned * self.evals_per_body - self.state.evaluations - self.flight_evaluations())
+
+    def flight_evaluations(self) -> int:
+        return sum(c.steps * len(c.bodies) for c in self.flight.chunks) if self.flight else 0
+
+
+class CheckpointWriter:
+    """Writes run checkpoints on one background thread, in order.
+
+    An orbax save costs ~40-130 ms (measured, bench/RESULTS.md) and a stream commits dozens
+    of generations per step (every B=1 run, every step), so in the main thread the saves
+    alone would add seconds to each step; here they overlap the next rollout.  A kill loses
+    only checkpoints not yet written: the resumed run truncates its database back to its
+    newest checkpoint and recomputes the rest, which gives the same rows.
+    """
+
+    def __init__(self):
+        self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="checkpoint")
+        self._pending: deque[Future] = deque()
+
+    def submit(self, folder: Path, generation: int, state: dict) -> None:
+        self._raise_finished()
+        self._pending.append(self._pool.submit(R.save_checkpoint, folder, generation, state))
+
+    def _raise_finished(self) -> None:
+        while self._pending and self._pending[0].done():
+            self._pending.popleft().result()  # re-raises a failed save here, in the main thread
+
+    def close(self) -> None:
+        try:
+            while self._pending:
+                self._pending.popleft().result()
+        finally:
+            self._pool.shutdown(wait=True)
+
+
+class StreamProgress:
+    """One line for the whole study every ``interval`` seconds (and when a run finishes):
+    runs done / in flight, steps, evaluations per second and an ETA from the recent rate.
+
+    ETA: the larger of (evaluations left / recent evaluations per second) and (the longest
+    run's sequential steps left x recent seconds per step).  The first bounds a
+    throughput-bound backend (MuJoCo C: a step's time grows with its bodies), the second a
+    latency-bound one (a GPU: a step costs about the same whatever its batch).
+    """
+
+    def __init__(self, quiet: bool, interval: float = 10.0, window: float = 120.0):
+        self.quiet, self.interval, self.window = quiet, interval, window
+        self.start = time.perf_counter()
+        self.last_print = -np.inf
+        self.history: deque[tuple[float, int, int]] = deque()  # (time, steps, evaluations)
+
+    def rates(self) -> tuple[float, float]:
+        """(evaluations per second, seconds per step) over the recent window."""
+        if len(self.history) < 2:
+            return 0.0, 0.0
+        (t0, s0, e0), (t1, s1, e1) = self.history[0], self.history[-1]
+        dt = max(t1 - t0, 1e-9)
+        return (e1 - e0) / dt, dt / max(s1 - s0, 1)
+
+    def update(self, stream: "Stream", force: bool = False) -> str | None:
+        now = time.perf_counter()
+        self.history.append((now, stream.steps, stream.evaluations))
+        while len(self.history) > 2 and now - self.history[1][0] > self.window:
+            self.history.popleft()
+        if self.quiet or (not force and now - self.last_print < self.interval):
+            return None
+        self.last_print = now
+        line = self.line(stream, now)
+        print(line, file=sys.stderr, flush=True)
+        return line
+
+    def line(self, stream: "Stream", now: float) -> str:
+        evals_per_s, s_per_step = self.rates()
+        live = [r for r in stream.runs if not r.state.done]
+        evals_left = sum(r.remaining_evaluations() for r in live)
+        steps_left = max((r.remaining_steps() for r in live), default=0)
+        eta = max(evals_left / evals_per_s if evals_per_s > 0 else 0.0, steps_left * s_per_step)
+        done = len(stream.runs) - len(live)
+        return (
+            f"[stream] runs {done}/{len(stream.runs)} done, {len(live)} in flight | step {stream.steps:,} "
+            f"({s_per_step:.2f} s/step, {stream.last_rows} bodies) | evals {stream.evaluations:,} ({evals_per_s:,.1f}/s) "
+            f"| elapsed {R._hms(now - self.start)} | ETA {R._hms(eta) if evals_per_s > 0 else '?'}"
+        )
+
+
+class Stream:
+    """Every run of a study in flight; one `evaluate_many` per backend per step."""
+
+    def __init__(self, runs: list[StreamRun], progress: StreamProgress | None = None, checkpoints: CheckpointWriter | None = None):
+        self.runs = runs
+        self.backends = list({id(r.backend): r.backend for r in runs}.values())
+        self.progress = progress
+        self.checkpoints = checkpoints
+        self.steps = 0
+        self.evaluations = 0
+        self.last_rows = 0
+        # Host seconds by kind (for bench/bench_stream.py): planning (EA), preparing bodies,
+        # learning (BO propose/tell), evaluating (the backend call), committing (database).
+        self.seconds = dict.fromkeys(("plan", "prepare", "learn", "evaluate", "commit"), 0.0)
+
+    # ---- one step ---------------------------------------------------------------------------
+    def step(self) -> bool:
+        """Start what can start, evaluate everything pending once, commit what finished.
+        Returns False when every run is done."""
+        self._start_generations()
+        live = [r for r in self.runs if r.flight is not None]
+        if not live:
+            return False
+        rows = 0
+        for backend in self.backends:
+            pending = [c for r in live if r.backend is backend for c in r.flight.chunks if c.request is not None]
+            if not pending:
+                continue
+            t0 = time.perf_counter()
+            results = backend.evaluate_many([(c.handle, c.request) for c in pending])
+            t1 = time.perf_counter()
+            self.seconds["evaluate"] += t1 - t0
+            for c, result in zip(pending, results):
+                rows += len(c.request)
+                self._advance(c, result)
+            self.seconds["learn"] += time.perf_counter() - t1
+        self.steps += 1
+        self.evaluations += rows
+        self.last_rows = rows
+        for r in live:
+            if all(c.outcomes is not None for c in r.flight.chunks):
+                self._commit(r)
+        if self.progress is not None:
+            self.progress.update(self)
+        return True
+
+    def run(self) -> None:
+        while self.step():
+            pass
+
+    # ---- pieces -----------------------------------------------------------------------------
+    def _start_generations(self) -> None:
+        from mjxevo.lifetime import chunk_learning, chunk_slices
+
+        starting = [r for r in self.runs if r.flight is None and not r.state.done]
+        if not starting:
+            return
+        t0 = time.perf_counter()
+        plans = [R.plan_generation(r.state) for r in starting]
+        t1 = time.perf_counter()
+        self.seconds["plan"] += t1 - t0
+        # What a template backend grows for: every population it serves, and the initial
+        # populations starting now (so that all generation-0 chunks grow it once).
+        context = {id(b): [m.body for r in self.runs if r.backend is b for m in r.state.population] for b in self.backends}
+        for r, plan in zip(starting, plans):
+            if plan.generation == 0:
+                context[id(r.backend)].extend(plan.bodies)
+        for r, plan in zip(starting, plans):
+            size = r.state.cfg.evolve.offspring  # the chunk a run has alone: see the module docstring
+            chunks = []
+            for part in chunk_slices(len(plan.bodies), size):
+                bodies = plan.bodies[part]
+                handle = r.backend.prepare(bodies, context[id(r.backend)], r.state.cfg.terrain)
+                chunks.append(_Chunk(bodies, handle, chunk_learning(bodies, plan.keys[part], r.state.cfg.learn, size)))
+            r.flight = _Flight(plan, chunks, time.perf_counter(), self.evaluations, _compiles(r.backend))
+        t2 = time.perf_counter()
+        for r in starting:
+            for c in r.flight.chunks:
+                self._advance(c, None)
+        self.seconds["prepare"] += t2 - t1
+        self.seconds["learn"] += time.perf_counter() - t2
+
+    @staticmethod
+    def _advance(chunk: _Chunk, result) -> None:
+        """Send a chunk its results (None: start it); keep its next request or its outcomes."""
+        try:
+            chunk.request = next(chunk.learning) if result is None else chunk.learning.send(result)
+        except StopIteration as done:
+            chunk.request, chunk.outcomes = None, done.value
+        if result is not None:
+            chunk.steps += 1
+
+    def _commit(self, r: StreamRun) -> None:
+        t0 = time.perf_counter()
+        f = r.flight
+        wall = time.perf_counter() - f.started
+        timing = {"wall_s": wall, "evals_per_s": (self.evaluations - f.evaluations0) / max(wall, 1e-9),
+                  "compiles": _compiles(r.backend) - f.compiles0}
+        outcomes = [o for c in f.chunks for o in c.outcomes]
+        R.commit_generation(r.state, f.plan, outcomes, r.backend.name, timing, self._checkpoint(r.backend))
+        r.flight = None
+        self.seconds["commit"] += time.perf_counter() - t0
+        if r.state.done and self.progress is not None:
+            self.progress.update(self, force=True)
+
+    def _checkpoint(self, backend):
+        def save(folder: Path, generation: int) -> None:
+            state = R.backend_state(backend, generation)  # a snapshot now, written later
+            if self.checkpoints is None:
+                R.save_checkpoint(folder, generation, state)
+            else:
+                self.checkpoints.submit(folder, generation, state)
+
+        return save
+
+
+def _compiles(backend) -> int:
+    return int(getattr(backend, "compiles", 0))
+
+
+# ---- building a stream from run configs ------------------------------------------------------------
+
+
+def make_stream_backends(configs: list[R.RunConfig], workers: int | None = None, devices: int | None = None,
+                         quiet: bool = False) -> list:
+    """One backend per set of runs that can share rollouts (`mjxevo.sim.shared_backends`);
+    returns the backend of each run.  A backend's batch is the sum of its runs' offspring,
+    i.e. one generation of every run at once."""
+    from mjxevo.sim import SimSettings, make_backend, resolve_backend, shared_backends
+
+    resolved = [resolve_backend(cfg.backend) for cfg in configs]
+    settings = [SimSettings(c.body, c.terrain, C.physics_preset(c.physics), c.control, c.fitness) for c in configs]
+    of_run = [None] * len(configs)
+    for members, shared, world in shared_backends(resolved, settings):
+        capacity = sum(configs[i].evolve.offspring for i in members)
+        try:
+            backend = make_backend(resolved[members[0]], shared, batch_size=capacity, workers=workers, devices=devices, world=world)
+        except ValueError as e:
+            raise R.UsageError(str(e)) from None
+        hint = R.backend_hint(configs[members[0]].backend, resolved[members[0]], backend.batch_size)
+        if hint and not quiet:
+            print(hint, file=sys.stderr)
+        for i in members:
+            of_run[i] = backend
+    return of_run
+
+
+def run_stream(entries: list[tuple[R.RunConfig, Path]], resume: bool = True, workers: int | None = None, quiet: bool = False,
+               devices: int | None = None, progress_interval: float = 10.0) -> list[R.RunState]:
+    """Run (or resume) every run in ``entries`` (config, run folder) in one stream."""
+    from mjxevo.sim import resolve_backend
+
+    states: list[R.RunState] = []
+    backends: list = []
+    try:
+        for cfg, folder in entries:
+            states.append(R.RunState(cfg, folder, resume, resolve_backend(cfg.backend)))
+        backends = make_stream_backends([s.cfg for s in states], workers, devices, quiet)
+        for backend in {id(b): b for b in backends}.values():
+            # A template only grows: the newest of its runs' checkpoints holds every earlier one.
+            saved = [s.checkpoint for s, b in zip(states, backends) if b is backend and s.checkpoint is not None]
+            R.restore_backend(backend, max(saved, key=lambda c: int(c.get("template_growths", 0)), default=None))
+        writer = CheckpointWriter()
+        try:
+            Stream([StreamRun(s, b) for s, b in zip(states, backends)], StreamProgress(quiet, progress_interval), writer).run()
+        finally:
+            writer.close()
+    finally:
+        for backend in {id(b): b for b in backends}.values():
+            backend.close()
+        for s in states:
+            s.db.close()
+    return states
