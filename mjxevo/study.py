@@ -21,18 +21,29 @@ Top level: any key or table that ``python -m mjxevo.run --config`` reads (``popu
 and an optional array of ``[[experiment]]`` tables.  Each one takes the same keys (its
 tables are merged key by key over the top-level ones) and one more, ``label``: a prefix of
 its group folders.  Without ``[[experiment]]`` the top level is the only experiment.
-Every experiment expands into one *group* per (env, budget): the runs of a group (its
-controllers x seeds) share every batched rollout in one ``mjxevo.run.run_group``.
+Every experiment expands into one *group* per (env, budget) of runs (its controllers x
+seeds).
+
+Schedules (``--schedule``)
+--------------------------
+``stream`` (default): every unfinished run of the study in flight in one process
+(``mjxevo.stream``); each step evaluates every run's pending evaluations, whatever its
+budget, terrain or controller count, in one batched rollout.  A run's results are those
+it has alone (``python -m mjxevo.run`` with its seed; with MuJoCo C row for row).
+``groups``: one group after another, the runs of a group in lockstep
+(``mjxevo.run.run_group``), as before the stream; kept for comparison.
 
 Output: ``DIR/<label><env>-b<budget>/c<C>-s<seed>/run.sqlite`` (and ``checkpoint/``) and
 ``DIR/<group>/group.toml``: the group's settings as a ``--config`` file, so that
 ``python -m mjxevo.run --config DIR/<group>/group.toml --out DIR/<group> --resume`` continues
 a group by hand.  ``DIR/study.toml`` is a copy of the study file.
 
-Running again skips finished runs (a database with every generation) and resumes
-interrupted ones.  ``--ray-address`` runs one Ray task per group (``num_gpus=1`` when the
-cluster has GPUs, else ``--cpus-per-group`` CPUs); DIR must then be on a file system that
-every Ray node sees.
+Running again (or with ``--resume``, which also insists that DIR holds a study) skips
+finished runs (a database with every generation) and resumes interrupted ones from their
+last complete generation.  ``--ray-address`` splits the unfinished runs into one stream
+per GPU of the cluster (``num_gpus=1`` each; on a CPU cluster one per ``--cpus-per-group``
+CPUs), or with ``--schedule groups`` runs one Ray task per group; DIR must then be on a
+file system that every Ray node sees.
 """
 
 from __future__ import annotations
@@ -47,6 +58,8 @@ import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
+
 from mjxevo import run as R
 
 EXIT_USAGE = 2
@@ -57,8 +70,11 @@ EXPERIMENT_KEYS = {"envs", "budgets", "label"}
 _PER_GROUP = {"env", "budget", "seed"}
 
 
+SCHEDULES = ("stream", "groups")
+
+
 class GroupsFailed(Exception):
-    """Some groups of a Ray run failed (the others finished); exit status 1."""
+    """Some Ray tasks (groups or streams) failed (the others finished); exit status 1."""
 
 
 class _Text:
@@ -226,6 +242,37 @@ def _run_one_group(group_name: str, runs: list, out: str, workers: int | None, q
     }
 
 
+def _run_one_stream(label: str, entries: list, out: str, workers: int | None, quiet: bool) -> dict:
+    """Run (or resume) runs of several groups in one stream; ``entries`` are (group name,
+    RunConfig).  Also the Ray task of a stream."""
+    from mjxevo.stream import run_stream
+
+    t0 = time.perf_counter()
+    states = run_stream([(cfg, Path(out) / group / cfg.name) for group, cfg in entries], resume=True, workers=workers, quiet=quiet)
+    return {
+        "stream": label,
+        "runs": [f"{group}/{s.cfg.name}" for (group, _), s in zip(entries, states)],
+        "generations": [s.next_generation for s in states],
+        "wall_s": time.perf_counter() - t0,
+    }
+
+
+def split_runs(entries: list, parts: int) -> list[list]:
+    """Deal runs to ``parts`` streams, largest first, each to the stream with the fewest
+    evaluations so far (balanced load; every stream gets some of the longest runs)."""
+    def evaluations(cfg) -> int:
+        return cfg.learn.budget * (cfg.evolve.population + cfg.evolve.offspring * cfg.generations)
+
+    streams: list[list] = [[] for _ in range(max(1, min(parts, len(entries))))]
+    load = [0] * len(streams)
+    for entry in sorted(entries, key=lambda e: -evaluations(e[1])):
+        k = int(np.argmin(load))
+        streams[k].append(entry)
+        load[k] += evaluations(entry[1])
+    order = {id(e): i for i, e in enumerate(entries)}
+    return [sorted(s, key=lambda e: order[id(e)]) for s in streams]
+
+
 def _prepare_out(out: Path, study_path: Path, groups: list[Group]) -> None:
     out.mkdir(parents=True, exist_ok=True)
     target = out / "study.toml"
@@ -257,11 +304,15 @@ def describe(out: Path, groups: list[Group]) -> str:
 
 
 def run_study(study_path: Path, out: Path, ray_address: str | None = None, cpus_per_group: int = 1,
-              quiet: bool = False, dry_run: bool = False) -> list[dict]:
+              quiet: bool = False, dry_run: bool = False, schedule: str = "stream", resume: bool = False) -> list[dict]:
+    if schedule not in SCHEDULES:
+        raise R.UsageError(f"--schedule {schedule!r}: allowed {', '.join(SCHEDULES)}")
     groups = plan_study(load_study(study_path), str(study_path))
     if dry_run:
         print(describe(out, groups))
         return []
+    if resume and not (out / "study.toml").exists():
+        raise R.UsageError(f"--resume: {out} holds no study (no study.toml); run without --resume to start it")
     _prepare_out(out, study_path, groups)
     todo = []
     for g in groups:
@@ -270,6 +321,17 @@ def run_study(study_path: Path, out: Path, ray_address: str | None = None, cpus_
             print(f"[study] {g.name}: all {len(g.runs)} runs finished, skipped", file=sys.stderr, flush=True)
             continue
         todo.append((g, pending))
+    if schedule == "stream":
+        entries = [(g.name, cfg) for g, pending in todo for cfg in pending]
+        workers = next((g.workers for g, _ in todo if g.workers is not None), None)
+        if not entries:
+            return []
+        if ray_address is not None:
+            return _run_streams_with_ray(entries, out, ray_address, cpus_per_group, quiet)
+        print(f"[study] one stream: {len(entries)} runs of {len(todo)} groups in flight together", file=sys.stderr, flush=True)
+        r = _run_one_stream("stream", entries, str(out), workers, quiet)
+        print(f"[study] stream finished in {r['wall_s']:.1f} s", file=sys.stderr, flush=True)
+        return [r]
     if ray_address is None:
         results = []
         for i, (g, pending) in enumerate(todo):
@@ -289,7 +351,8 @@ def _import_ray():
     return ray
 
 
-def _run_with_ray(todo, out: Path, address: str, cpus_per_group: int, quiet: bool) -> list[dict]:
+def _connect_ray(address: str, quiet: bool) -> tuple:
+    """(ray, cluster resources, GPUs, task options: one GPU each, or cpus_per_group CPUs)."""
     ray = _import_ray()
     if not ray.is_initialized():
         try:
@@ -297,14 +360,38 @@ def _run_with_ray(todo, out: Path, address: str, cpus_per_group: int, quiet: boo
         except Exception as e:  # ConnectionError and friends
             raise R.UsageError(f"--ray-address {address}: cannot connect ({type(e).__name__}: {e})".splitlines()[0]) from None
     resources = ray.cluster_resources()
-    gpus = int(resources.get("GPU", 0))
-    if gpus:
-        options = {"num_gpus": 1, "num_cpus": 1}
-    else:
-        options = {"num_cpus": cpus_per_group}
+    return ray, resources, int(resources.get("GPU", 0))
+
+
+def _task_options(gpus: int, cpus_per_group: int) -> dict:
+    return {"num_gpus": 1, "num_cpus": 1} if gpus else {"num_cpus": cpus_per_group}
+
+
+def _run_streams_with_ray(entries: list, out: Path, address: str, cpus_per_group: int, quiet: bool) -> list[dict]:
+    """One stream per GPU of the cluster (CPU cluster: per ``cpus_per_group`` CPUs)."""
+    ray, resources, gpus = _connect_ray(address, quiet)
+    options = _task_options(gpus, cpus_per_group)
+    parts = split_runs(entries, gpus or max(1, int(resources.get("CPU", 1)) // cpus_per_group))
+    task = ray.remote(max_retries=2, **options)(_run_one_stream)  # a retried stream resumes its runs
+    print(f"[study] Ray at {address}: {resources.get('CPU', 0):.0f} CPUs, {gpus} GPUs; {len(entries)} runs in "
+          f"{len(parts)} streams with {options}", file=sys.stderr, flush=True)
+    pending = {task.remote(f"stream {k + 1}", part, str(out.absolute()), None if gpus else cpus_per_group, True): f"stream {k + 1}"
+               for k, part in enumerate(parts)}
+    return _collect(ray, pending, "streams")
+
+
+def _run_with_ray(todo, out: Path, address: str, cpus_per_group: int, quiet: bool) -> list[dict]:
+    ray, resources, gpus = _connect_ray(address, quiet)
+    options = _task_options(gpus, cpus_per_group)
     task = ray.remote(max_retries=2, **options)(_run_one_group)  # a retried group resumes from its last generation
     print(f"[study] Ray at {address}: {resources.get('CPU', 0):.0f} CPUs, {gpus} GPUs; {len(todo)} groups with {options}", file=sys.stderr, flush=True)
-    pending = {task.remote(g.name, runs, str(out.absolute()), None if gpus else cpus_per_group, True): g.name for g, runs in todo}
+    pending = {task.remote(g.name, runs, str(out.absolute()), None if gpus else cpus_per_group, True): f"group {g.name}" for g, runs in todo}
+    return _collect(ray, pending, "groups")
+
+
+def _collect(ray, pending: dict, what: str) -> list[dict]:
+    """Wait for the Ray tasks; a failed one is reported and the others go on."""
+    total = len(pending)
     results, failed = [], []
     while pending:
         ready, _ = ray.wait(list(pending), num_returns=1)
@@ -317,7 +404,7 @@ def _run_with_ray(todo, out: Path, address: str, cpus_per_group: int, quiet: boo
             print(f"[study] {name} FAILED ({failed[-1]})", file=sys.stderr, flush=True)
             continue
         results.append(r)
-        print(f"[study] {name} finished in {r['wall_s']:.1f} s ({len(results) + len(failed)}/{len(todo)} groups)", file=sys.stderr, flush=True)
+        print(f"[study] {name} finished in {r['wall_s']:.1f} s ({len(results) + len(failed)}/{total} {what})", file=sys.stderr, flush=True)
     if failed:
         raise GroupsFailed(failed)
     return results
@@ -328,9 +415,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("study", type=Path, help="study TOML file, e.g. experiments/paper.toml")
     p.add_argument("--out", type=Path, required=True, help="study folder (created; reused to resume)")
     p.add_argument("--dry-run", action="store_true", help="list the groups and runs (and what is done) without running")
-    p.add_argument("--ray-address", help="run one Ray task per group on this cluster ('auto', 'ray://host:10001', 'local')")
-    p.add_argument("--cpus-per-group", type=int, default=1, help="with Ray on a CPU cluster: CPUs (and worker processes) per group (default 1)")
-    p.add_argument("--quiet", action="store_true", help="no per-generation progress")
+    p.add_argument("--resume", action="store_true", help="continue the study in --out (finished runs are skipped, killed ones resume)")
+    p.add_argument("--schedule", default="stream", help=f"{' or '.join(SCHEDULES)}: every run in one stream (default), or groups one after another")
+    p.add_argument("--ray-address", help="split the runs into one stream per GPU (or one task per group with --schedule groups) on this cluster ('auto', 'ray://host:10001', 'local')")
+    p.add_argument("--cpus-per-group", type=int, default=1, help="with Ray on a CPU cluster: CPUs (and worker processes) per stream or group (default 1)")
+    p.add_argument("--quiet", action="store_true", help="no progress lines")
     return p
 
 
@@ -339,14 +428,14 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if a.cpus_per_group < 1:
             raise R.UsageError(f"--cpus-per-group {a.cpus_per_group}: must be >= 1")
-        run_study(a.study, a.out, a.ray_address, a.cpus_per_group, a.quiet, a.dry_run)
+        run_study(a.study, a.out, a.ray_address, a.cpus_per_group, a.quiet, a.dry_run, a.schedule, a.resume)
     except R.UsageError as e:
         print(f"error: {e}", file=sys.stderr)
         return EXIT_USAGE
     except GroupsFailed as e:
         for line in e.args[0]:
-            print(f"error: group {line}", file=sys.stderr)
-        print("the other groups finished; fix the cause and run the same command again to resume", file=sys.stderr)
+            print(f"error: {line}", file=sys.stderr)
+        print("the other tasks finished; fix the cause and run the same command again to resume", file=sys.stderr)
         return 1
     except KeyboardInterrupt:
         print("\ninterrupted: every completed generation is saved; run the same command again to resume", file=sys.stderr)

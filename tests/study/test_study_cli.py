@@ -98,7 +98,7 @@ def test_ray_local_cluster(tmp_path):
     )
     p = subprocess.run([sys.executable, "-c", script], cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert p.returncode == 0, p.stderr[-3000:]
-    assert "2 CPUs" in p.stderr and "(2/2 groups)" in p.stderr
+    assert "2 CPUs" in p.stderr and "(2/2 streams)" in p.stderr
     assert "RC2 1" in p.stderr and p.stderr.count("FAILED") == 2 and "different config" in p.stderr, p.stderr[-3000:]
     dbs = sorted(out.glob("*/*/run.sqlite"))
     assert len(dbs) == 4 and all(_gens(d) == 2 for d in dbs)

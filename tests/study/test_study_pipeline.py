@@ -58,7 +58,7 @@ def test_smoke_study_runs_every_run(smoke):
         assert g == 3 and ev == budget * (6 + 3 * 4)
     assert (out / "study.toml").read_text() == SMOKE.read_text()
     assert (out / "flat-b1" / "group.toml").exists()
-    assert "group 4/4" in p.stderr
+    assert "one stream: 16 runs of 4 groups" in p.stderr
 
 
 def test_rerun_skips_finished_runs(smoke):
