@@ -436,13 +436,18 @@ def evaluate_group(backend, runs: list[RunState], plans: list[GenerationPlan]) -
     return out
 
 
-def commit_generation(run: RunState, plan: GenerationPlan, outcomes: list, backend_name: str, timing: dict, checkpoint) -> None:
-    """Select survivors, write the generation in one transaction, then checkpoint.
+@dataclass
+class GenerationRecord:
+    """A learned generation as the database stores it (`RunDatabase.commit_generation`)."""
 
-    ``checkpoint(folder, generation)`` writes the array state a resumed run needs (see
-    `backend_state`); it runs after the commit, so a kill in between only costs the
-    generation, which a resume recomputes.
-    """
+    generation: int
+    rows: list[dict]
+    population_ids: list[int]
+    stats: dict
+
+
+def record_generation(run: RunState, plan: GenerationPlan, outcomes: list, backend_name: str) -> GenerationRecord:
+    """Select survivors and advance the run in memory; returns what to write."""
     from mjxevo.evolve import select_survivors
     from mjxevo.lifetime import write_back
 
@@ -470,15 +475,25 @@ def commit_generation(run: RunState, plan: GenerationPlan, outcomes: list, backe
     run.population = population
     run.evaluations += sum(r["n_evaluations"] for r in rows)
     run.bodies += len(rows)
+    run.next_generation = generation + 1
     fit = np.array([m.fitness for m in population])
     stats = {
         "evaluations": run.evaluations, "bodies": run.bodies,
         "best_fitness": float(fit.max()), "mean_fitness": float(fit.mean()), "median_fitness": float(np.median(fit)),
         "bound_hits": int(sum(m[3] for m in plan.meta)), "nonfinite": int(sum(r["nonfinite"] for r in rows)),
     }
-    run.db.commit_generation(generation, rows, [m.id for m in population], stats, timing)
-    checkpoint(run.checkpoint_dir, generation)
-    run.next_generation = generation + 1
+    return GenerationRecord(generation, rows, [m.id for m in population], stats)
+
+
+def commit_generation(run: RunState, plan: GenerationPlan, outcomes: list, backend_name: str, timing: dict, checkpoint_state: dict) -> None:
+    """Record the generation, write it in one transaction, then checkpoint.
+
+    The checkpoint (`backend_state`: the array state a resumed run needs) follows the
+    commit, so a kill in between only costs the generation, which a resume recomputes.
+    """
+    record = record_generation(run, plan, outcomes, backend_name)
+    run.db.commit_generation(record.generation, record.rows, record.population_ids, record.stats, timing)
+    save_checkpoint(run.checkpoint_dir, record.generation, checkpoint_state)
 
 
 def step_generation(backend, runs: list[RunState], progress: Progress | None) -> None:
@@ -492,8 +507,7 @@ def step_generation(backend, runs: list[RunState], progress: Progress | None) ->
     n_evals_all = sum(len(o.samples_y) for outs in outcomes for o in outs)
     timing = {"wall_s": wall, "evals_per_s": n_evals_all / max(wall, 1e-9), "compiles": backend.compiles - compiles0}
     for run, plan, outs in zip(runs, plans, outcomes):
-        commit_generation(run, plan, outs, backend.name, timing,
-                          lambda folder, g: save_checkpoint(folder, g, backend_state(backend, g)))
+        commit_generation(run, plan, outs, backend.name, timing, backend_state(backend, generation))
     if progress is not None:
         best = max(max(m.fitness for m in r.population) for r in runs)
         mean = float(np.mean([np.mean([m.fitness for m in r.population]) for r in runs]))

@@ -43,6 +43,8 @@ import numpy as np
 from mjxevo import config as C
 from mjxevo import run as R
 
+PROGRESS_INTERVAL = 10.0  # seconds between progress lines (and one whenever a run finishes)
+
 
 @dataclass
 class _Chunk:
@@ -98,34 +100,56 @@ class StreamRun:
         return sum(c.steps * len(c.bodies) for c in self.flight.chunks) if self.flight else 0
 
 
-class CheckpointWriter:
-    """Writes run checkpoints on one background thread, in order.
+class Writer:
+    """Writes each committed generation (database transaction, then checkpoint) on one
+    background thread, in order, while the main thread goes on with the next steps.
 
-    An orbax save costs ~40-130 ms (measured, bench/RESULTS.md) and a stream commits dozens
-    of generations per step (every B=1 run, every step), so in the main thread the saves
-    alone would add seconds to each step; here they overlap the next rollout.  A kill loses
-    only checkpoints not yet written: the resumed run truncates its database back to its
-    newest checkpoint and recomputes the rest, which gives the same rows.
+    A stream commits dozens of generations per step (every B=1 run, every step); an orbax
+    save alone costs ~40-130 ms and a `synchronous=FULL` transaction a few ms more
+    (bench/RESULTS.md), which in the main thread would add seconds to each step.  Here they
+    overlap the next rollouts.  Per run the order is the lockstep path's (the transaction,
+    then the checkpoint), so a kill leaves what it leaves there: the last committed
+    generation, with or without its checkpoint, which a resume handles (it truncates the
+    database back to the newest checkpoint and recomputes the rest: the same rows).  The
+    thread writes through its own connection to each database.
     """
 
-    def __init__(self):
-        self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="checkpoint")
+    def __init__(self, max_pending: int = 256):
+        self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="writer")
         self._pending: deque[Future] = deque()
+        self._dbs: dict[Path, object] = {}  # the thread's connections
+        self.max_pending = max_pending
+        self.busy_seconds = 0.0  # time the thread spent writing
 
-    def submit(self, folder: Path, generation: int, state: dict) -> None:
-        self._raise_finished()
-        self._pending.append(self._pool.submit(R.save_checkpoint, folder, generation, state))
+    def submit(self, run: R.RunState, record: R.GenerationRecord, timing: dict, checkpoint_state: dict) -> None:
+        while self._pending and (self._pending[0].done() or len(self._pending) >= self.max_pending):
+            self._pending.popleft().result()  # re-raises a failed write here, in the main thread
+        self._pending.append(self._pool.submit(self._write, run.db_path, run.checkpoint_dir, record, timing, checkpoint_state))
 
-    def _raise_finished(self) -> None:
-        while self._pending and self._pending[0].done():
-            self._pending.popleft().result()  # re-raises a failed save here, in the main thread
+    def _write(self, db_path: Path, checkpoint_dir: Path, record: R.GenerationRecord, timing: dict, state: dict) -> None:
+        from mjxevo.store import RunDatabase
+
+        t0 = time.perf_counter()
+        db = self._dbs.get(db_path)
+        if db is None:
+            db = self._dbs[db_path] = RunDatabase(db_path)
+        db.commit_generation(record.generation, record.rows, record.population_ids, record.stats, timing)
+        R.save_checkpoint(checkpoint_dir, record.generation, state)
+        self.busy_seconds += time.perf_counter() - t0
 
     def close(self) -> None:
+        """Wait for every write (re-raising the first failure), then close the connections."""
         try:
             while self._pending:
                 self._pending.popleft().result()
         finally:
+            self._pool.submit(self._close_dbs).result()
             self._pool.shutdown(wait=True)
+
+    def _close_dbs(self) -> None:
+        for db in self._dbs.values():
+            db.close()
+        self._dbs.clear()
 
 
 class StreamProgress:
@@ -138,7 +162,7 @@ class StreamProgress:
     latency-bound one (a GPU: a step costs about the same whatever its batch).
     """
 
-    def __init__(self, quiet: bool, interval: float = 10.0, window: float = 120.0):
+    def __init__(self, quiet: bool, interval: float = PROGRESS_INTERVAL, window: float = 120.0):
         self.quiet, self.interval, self.window = quiet, interval, window
         self.start = time.perf_counter()
         self.last_print = -np.inf
@@ -181,11 +205,11 @@ class StreamProgress:
 class Stream:
     """Every run of a study in flight; one `evaluate_many` per backend per step."""
 
-    def __init__(self, runs: list[StreamRun], progress: StreamProgress | None = None, checkpoints: CheckpointWriter | None = None):
+    def __init__(self, runs: list[StreamRun], progress: StreamProgress | None = None, writer: Writer | None = None):
         self.runs = runs
         self.backends = list({id(r.backend): r.backend for r in runs}.values())
         self.progress = progress
-        self.checkpoints = checkpoints
+        self.writer = writer  # None: write in the main thread (`run.commit_generation`)
         self.steps = 0
         self.evaluations = 0
         self.last_rows = 0
@@ -277,21 +301,15 @@ class Stream:
         timing = {"wall_s": wall, "evals_per_s": (self.evaluations - f.evaluations0) / max(wall, 1e-9),
                   "compiles": _compiles(r.backend) - f.compiles0}
         outcomes = [o for c in f.chunks for o in c.outcomes]
-        R.commit_generation(r.state, f.plan, outcomes, r.backend.name, timing, self._checkpoint(r.backend))
+        state = R.backend_state(r.backend, f.plan.generation)  # a snapshot now, if written later
+        if self.writer is None:
+            R.commit_generation(r.state, f.plan, outcomes, r.backend.name, timing, state)
+        else:
+            self.writer.submit(r.state, R.record_generation(r.state, f.plan, outcomes, r.backend.name), timing, state)
         r.flight = None
         self.seconds["commit"] += time.perf_counter() - t0
         if r.state.done and self.progress is not None:
             self.progress.update(self, force=True)
-
-    def _checkpoint(self, backend):
-        def save(folder: Path, generation: int) -> None:
-            state = R.backend_state(backend, generation)  # a snapshot now, written later
-            if self.checkpoints is None:
-                R.save_checkpoint(folder, generation, state)
-            else:
-                self.checkpoints.submit(folder, generation, state)
-
-        return save
 
 
 def _compiles(backend) -> int:
@@ -326,7 +344,7 @@ def make_stream_backends(configs: list[R.RunConfig], workers: int | None = None,
 
 
 def run_stream(entries: list[tuple[R.RunConfig, Path]], resume: bool = True, workers: int | None = None, quiet: bool = False,
-               devices: int | None = None, progress_interval: float = 10.0) -> list[R.RunState]:
+               devices: int | None = None, progress_interval: float | None = None) -> list[R.RunState]:
     """Run (or resume) every run in ``entries`` (config, run folder) in one stream."""
     from mjxevo.sim import resolve_backend
 
@@ -340,9 +358,9 @@ def run_stream(entries: list[tuple[R.RunConfig, Path]], resume: bool = True, wor
             # A template only grows: the newest of its runs' checkpoints holds every earlier one.
             saved = [s.checkpoint for s, b in zip(states, backends) if b is backend and s.checkpoint is not None]
             R.restore_backend(backend, max(saved, key=lambda c: int(c.get("template_growths", 0)), default=None))
-        writer = CheckpointWriter()
+        writer = Writer()
         try:
-            Stream([StreamRun(s, b) for s, b in zip(states, backends)], StreamProgress(quiet, progress_interval), writer).run()
+            Stream([StreamRun(s, b) for s, b in zip(states, backends)], StreamProgress(quiet, PROGRESS_INTERVAL if progress_interval is None else progress_interval), writer).run()
         finally:
             writer.close()
     finally:

@@ -1,0 +1,110 @@
+"""Backends for one stream: evaluate_many == evaluate per handle, one MJX template (one
+compile) for flat and hilly worlds and every controller count, and which runs share."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from mjxevo.body import random_body
+from mjxevo.config import BodyConfig, ControlConfig, FitnessConfig, TerrainConfig, physics_preset
+from mjxevo.sim import MjxBackend, MujocoBackend, SimSettings, bucket_sizes, shared_backends
+
+FLAT = TerrainConfig("flat")
+HILLS = TerrainConfig("hills", first_ridge=0.3)  # a ridge under the spawn: the terrain matters at once
+SETTINGS = SimSettings(BodyConfig(), HILLS, physics_preset("fast"), ControlConfig(duration=0.5), FitnessConfig())
+
+
+def _requests(seed=5):
+    """Two handles' worth of bodies: flat with 1 parameter set, hills with 4."""
+    rng = np.random.default_rng(seed)
+    flat = [random_body(rng, int(rng.integers(5, 9)), 1) for _ in range(2)]
+    hills = [random_body(rng, int(rng.integers(5, 9)), 4) for _ in range(2)]
+    return flat, hills, rng.random((2, 40)).astype(np.float32), rng.random((2, 40)).astype(np.float32)
+
+
+def test_mujoco_evaluate_many_equals_evaluate_per_handle():
+    """Catches results handed back to the wrong request, or a handle simulated on the
+    backend's default terrain instead of its own (flat and hills give other fitness)."""
+    flat, hills, xf, xh = _requests()
+    b = MujocoBackend(SETTINGS, batch_size=4, workers=1)
+    hf, hh = b.prepare(flat, terrain=FLAT), b.prepare(hills, terrain=HILLS)
+    many = b.evaluate_many([(hf, xf), (hh, xh)])
+    for (f, bad), (g, bad1) in zip(many, [b.evaluate(hf, xf), b.evaluate(hh, xh)]):
+        np.testing.assert_array_equal(f, g)
+        np.testing.assert_array_equal(bad, bad1)
+    on_hills = b.evaluate(b.prepare(flat, terrain=HILLS), xf)[0]
+    assert not np.array_equal(on_hills, many[0][0])  # the terrain is the handle's
+
+
+def test_mjx_fallback_bodies_equal_mujoco_c():
+    """With no template budget every body goes to the MuJoCo C fallback: evaluate_many
+    then equals MuJoCo C exactly (no rollout compiled).  Catches fallback rows scattered
+    to the wrong bodies or simulated on the wrong terrain."""
+    from mjxevo.sim.mjx_backend import compile_count
+
+    flat, hills, xf, xh = _requests(7)
+    mjx = MjxBackend(SETTINGS, batch_size=4, max_templates=0, workers=1)
+    c = MujocoBackend(SETTINGS, batch_size=4, workers=1)
+    before = compile_count()
+    got = mjx.evaluate_many([(mjx.prepare(flat, terrain=FLAT), xf), (mjx.prepare(hills, terrain=HILLS), xh)])
+    want = c.evaluate_many([(c.prepare(flat, terrain=FLAT), xf), (c.prepare(hills, terrain=HILLS), xh)])
+    for (f, bad), (g, bad1) in zip(got, want):
+        np.testing.assert_array_equal(f, g)
+        np.testing.assert_array_equal(bad, bad1)
+    assert mjx.fallback_bodies == 4 and compile_count() == before
+
+
+def test_mjx_one_template_for_both_terrains_and_controller_counts():
+    """Flat (1 set) and hills (4 sets) bodies in one rollout: the same fitness as each
+    handle alone, one compile for all of it, and the flat bodies walk as in a template
+    without ridges (the parked ridge boxes are inert).
+
+    Catches ridge boxes left in a flat world (the spawn stands on the first ridge), rows of
+    one request given another's controller vectors, and batch shapes that recompile."""
+    from mjxevo.sim.mjx_backend import compile_count
+
+    flat, hills, xf, xh = _requests()
+    world = MjxBackend(SETTINGS, batch_size=4, workers=1, world=HILLS)
+    context = flat + hills
+    hf, hh = world.prepare(flat, context, terrain=FLAT), world.prepare(hills, context, terrain=HILLS)
+    before = compile_count()
+    many = world.evaluate_many([(hf, xf), (hh, xh)])  # 4 rows: the largest bucket, 4
+    single = [world.evaluate(hf, xf), world.evaluate(hh, xh)]  # each padded to 4: the same shape
+    assert compile_count() - before == 1
+    for (f, bad), (g, _) in zip(many, single):
+        assert not bad.any()
+        np.testing.assert_allclose(f, g, atol=1e-6)
+    plain = MjxBackend(dataclasses.replace(SETTINGS, terrain=FLAT), batch_size=4, workers=1)
+    ref = plain.evaluate(plain.prepare(flat, context), xf)[0]
+    assert plain.sim.template == world.sim.template  # the same robot template, only the world differs
+    np.testing.assert_allclose(many[0][0], ref, atol=1e-5)
+    assert np.abs(many[1][0]).max() > 0
+
+
+def test_bucket_sizes_are_few_and_fit_the_devices():
+    """Catches a bucket list that grows with every batch (unbounded compiles)."""
+    assert bucket_sizes(900, 1) == (113, 225, 450, 900)
+    assert bucket_sizes(904, 8) == (120, 232, 456, 904)  # multiples of 8 devices
+    assert bucket_sizes(1, 1) == (1,)
+
+
+def test_which_runs_share_a_backend():
+    """MuJoCo C: everything that differs only in terrain and controller count shares; MJX:
+    flat joins box hills (parked ridges), a heightfield and other physics do not.  Catches
+    flat runs left in a template of their own (two compiles and two rollouts per step) or a
+    heightfield world put into a box-hills template (different structure)."""
+    base = SimSettings(BodyConfig(), FLAT, physics_preset("fast"), ControlConfig(), FitnessConfig())
+    hills = dataclasses.replace(base, terrain=TerrainConfig("hills"))
+    hfield = dataclasses.replace(base, terrain=TerrainConfig("hills", hill_geometry="hfield"))
+    c4 = dataclasses.replace(base, control=ControlConfig(n_controllers=4))
+    ref = dataclasses.replace(base, physics=physics_preset("reference"))
+    runs = [base, hills, hfield, c4, hills, ref]
+    mjx = shared_backends(["mjx"] * 6, runs)
+    assert [m for m, _, _ in mjx] == [[0, 1, 3, 4], [2], [5]]
+    assert mjx[0][2] == TerrainConfig("hills") and mjx[0][1].terrain == TerrainConfig("hills")
+    assert mjx[1][2] is None and mjx[2][2] is None
+    c = shared_backends(["mujoco"] * 6, runs)
+    assert [m for m, _, _ in c] == [[0, 1, 2, 3, 4], [5]] and all(w is None for _, _, w in c)
+    only_flat = shared_backends(["mjx"] * 2, [base, c4])
+    assert [m for m, _, _ in only_flat] == [[0, 1]] and only_flat[0][2] is None
