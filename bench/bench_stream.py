@@ -91,6 +91,8 @@ def measure_sim(configs, workers, reps, log) -> dict:
     Each entry: ``s`` (best of reps), ``first_s`` (warm-up, compiles included) and
     ``host_s``: the part of ``s`` that does not grow with the simulated duration, where it
     can be isolated (MJX: writing the step's rows into one device batch; see `scaled`)."""
+    import jax
+
     from mjxevo import config as C
     from mjxevo.sim import SimSettings, make_backend
 
@@ -139,10 +141,9 @@ def measure_sim(configs, workers, reps, log) -> dict:
         rows = sum(len(x) for _, x in requests)
         host = 0.0
         sim = getattr(stream_backend, "sim", None)
-        if sim is not None and hasattr(sim, "device_batch"):  # MJX: the rows of a step written into one device batch
-            size = next(b for b in buckets if b >= rows) if rows <= buckets[-1] else buckets[-1]
+        if sim is not None and hasattr(sim, "device_batch") and rows <= buckets[-1]:  # MJX: writing the step's rows into one device batch
             parts = [h.host for h, _ in requests if h.host is not None]
-            host = _best(lambda: sim.device_batch(parts, size), reps)[1] * -(-rows // buckets[-1]) if rows <= size else 0.0
+            host = min(best, _best(lambda: jax.block_until_ready(sim.device_batch(parts, next(b for b in buckets if b >= rows)).model), reps + 3)[1])
         out["stream"][name] = {"batch": rows, "bucket": next((b for b in buckets if b >= rows), None) if buckets else None,
                                "first_s": first_s, "s": best, "host_s": host}
         log(f"  stream {name}: {rows} bodies, {best:.3f} s per step (host part {host:.3f} s; first {first_s:.1f} s)")

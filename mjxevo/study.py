@@ -310,6 +310,10 @@ def run_study(study_path: Path, out: Path, ray_address: str | None = None, cpus_
     groups = plan_study(load_study(study_path), str(study_path))
     if dry_run:
         print(describe(out, groups))
+        if schedule == "stream":
+            todo = [cfg for g in groups for cfg in g.runs if run_status(out, g, cfg) != "done"]
+            print(f"schedule stream: {len(todo)} unfinished runs in one stream, {sum(c.evolve.offspring for c in todo)} bodies per step "
+                  f"while all are in flight")
         return []
     if resume and not (out / "study.toml").exists():
         raise R.UsageError(f"--resume: {out} holds no study (no study.toml); run without --resume to start it")

@@ -18,7 +18,9 @@ Schedule per body (all bodies move in lockstep, one evaluation per step):
 
 Randomness: body b's key ``state.key[b]`` is folded with its observation count, so
 ``propose`` needs no key argument and a body's run depends only on its own key and data
-(a vmapped batch gives the same result as running the bodies one by one).
+(a vmapped batch computes what running the bodies one by one computes, but not bit for
+bit: float rounding depends on the batch shape, and UCB steps amplify it; callers that
+need identical results keep the batch shape, see `mjxevo.lifetime.chunk_learning`).
 
 Non-finite fitness: stored in ``y`` as the worst finite value observed so far for that body
 (0.0 if it has none), so it never poisons the GP; it never becomes ``best_y``.  A body

@@ -13,6 +13,7 @@ from __future__ import annotations
 import hashlib
 import multiprocessing as mp
 import os
+from collections import OrderedDict
 from dataclasses import dataclass
 
 import mujoco
@@ -37,16 +38,23 @@ class RolloutResult:
     trajectory: np.ndarray | None = None  # [control_steps + 1, 3] core positions
 
 
-_MODEL_CACHE: dict[str, mujoco.MjModel] = {}
+# Compiled models per worker, least recently used evicted first.  Bounded (a model is
+# ~60-100 KB, so <= ~100 MB per worker) but above the bodies of one step of the paper's
+# study in one stream (900, which every worker sees, since jobs go to whichever is free):
+# a smaller cache, or one cleared when full, recompiles every model every step.
+MODEL_CACHE_SIZE = 1024
+_MODEL_CACHE: OrderedDict[str, mujoco.MjModel] = OrderedDict()
 
 
 def compiled_model(xml: str) -> mujoco.MjModel:
     key = hashlib.sha1(xml.encode()).hexdigest()
     model = _MODEL_CACHE.get(key)
     if model is None:
-        if len(_MODEL_CACHE) > 256:  # bounded: a long run must not grow memory
-            _MODEL_CACHE.clear()
         model = _MODEL_CACHE[key] = mujoco.MjModel.from_xml_string(xml)
+        while len(_MODEL_CACHE) > MODEL_CACHE_SIZE:
+            _MODEL_CACHE.popitem(last=False)
+    else:
+        _MODEL_CACHE.move_to_end(key)
     return model
 
 

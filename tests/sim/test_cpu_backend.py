@@ -48,3 +48,22 @@ def test_pool_equals_serial():
     with CpuPool(CONTROL, FIT, JR, workers=2) as pool:
         fit, bad = pool.map(jobs)
     assert np.array_equal(fit, serial) and not bad.any()
+
+
+def test_model_cache_is_bounded_and_keeps_the_recently_used(monkeypatch):
+    """Catches a cache that grows without bound, or one cleared when full: a stream step
+    holds more bodies than a lockstep group (900 in the paper's study), and every worker
+    sees all of them, so a cleared cache recompiles every model every step."""
+    from mjxevo.sim import cpu
+
+    monkeypatch.setattr(cpu, "MODEL_CACHE_SIZE", 3)
+    monkeypatch.setattr(cpu, "_MODEL_CACHE", type(cpu._MODEL_CACHE)())
+    a, b, c, d = (_job(s).xml for s in (11, 12, 13, 14))
+    first = cpu.compiled_model(a)
+    cpu.compiled_model(b)
+    cpu.compiled_model(c)
+    assert cpu.compiled_model(a) is first  # a hit moves it to the recent end
+    cpu.compiled_model(d)  # evicts b, the least recently used
+    assert len(cpu._MODEL_CACHE) == 3
+    assert cpu.compiled_model(a) is first
+    assert cpu.compiled_model(b) is not None and len(cpu._MODEL_CACHE) == 3
