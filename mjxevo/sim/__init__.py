@@ -5,9 +5,31 @@
 - ``mujoco``: MuJoCo C, one native MjModel per body, parallel over CPU cores.
 - ``auto``: ``mjx`` when JAX sees a GPU or TPU, else ``mujoco``.
 
-Both expose ``prepare(bodies) -> handle`` (host work once per batch of bodies) and
-``evaluate(handle, learned) -> (fitness, nonfinite)`` where ``learned`` [n_bodies, D_max]
-holds one controller vector per body (the learner's flat [0, 1]^(5k) vector, padded).
+The backend contract (`Backend`; a new backend, e.g. MuJoCo Warp, implements it):
+
+- ``name``; ``batch_size``: how many bodies the lockstep path
+  (`mjxevo.lifetime.learn_bodies`) puts into one handle; ``compiles``: rollout
+  compilations so far (0 if none); ``close()``.
+- ``prepare(bodies, context=(), terrain=None) -> handle``: the host work for a list of
+  bodies, done once per generation and reused by every BO step of it (MJCF, compiled
+  models, template rows).  ``context`` (the current populations) lets a template backend
+  grow for the generations ahead; ``terrain`` (default: the settings' one) is the world
+  these bodies walk in, so that one backend serves runs on different terrains.  A handle
+  stays valid while later handles are prepared (a backend whose structure grows rewrites
+  an old handle itself before it next evaluates it).  ``len(handle)`` = its bodies.
+- ``evaluate(handle, learned) -> (fitness [n], nonfinite [n])``, ``learned`` [n, D_MAX]:
+  one controller vector per body of the handle (the learner's flat [0, 1]^(5k) vector,
+  padded to D_MAX = 40).  A body's result depends only on the body, its terrain and its
+  vector (and, for a template backend, on the template it is written into), never on the
+  other bodies it is evaluated with.
+- ``evaluate_many([(handle, learned), ...]) -> [(fitness, nonfinite), ...]``: the
+  requests of many handles (of many runs) at once, in as few rollouts as the backend can;
+  `mjxevo.stream` calls it once per step with every pending evaluation of a study.  The
+  default loops over `evaluate`; MuJoCo C maps every body over one process pool; MJX
+  concatenates the handles' template rows into rollouts of a few fixed batch sizes
+  (`bucket_sizes`), so compiles stay bounded, and starts them before it runs the MuJoCo C
+  fallback bodies, so that both overlap.
+- `shared_backends` says which runs may share one backend (and so one rollout per step).
 """
 
 from __future__ import annotations

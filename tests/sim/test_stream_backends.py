@@ -108,3 +108,20 @@ def test_which_runs_share_a_backend():
     assert [m for m, _, _ in c] == [[0, 1, 2, 3, 4], [5]] and all(w is None for _, _, w in c)
     only_flat = shared_backends(["mjx"] * 2, [base, c4])
     assert [m for m, _, _ in only_flat] == [[0, 1]] and only_flat[0][2] is None
+
+
+def test_the_generic_evaluate_many_loops_over_evaluate():
+    """A backend that implements only prepare/evaluate (the contract's minimum) serves a
+    stream too.  Catches a default that mixes up the requests' order."""
+    from mjxevo.sim import Backend
+
+    class Sums(Backend):
+        def prepare(self, bodies, context=(), terrain=None):
+            return list(bodies)
+
+        def evaluate(self, handle, learned):
+            return learned.sum(axis=1), np.zeros(len(handle), bool)
+
+    b = Sums()
+    out = b.evaluate_many([(b.prepare([1, 2]), np.ones((2, 40))), (b.prepare([3]), np.full((1, 40), 2.0))])
+    assert [f.tolist() for f, _ in out] == [[40.0, 40.0], [80.0]]
