@@ -88,9 +88,11 @@ def initial_bodies(cfg: R.RunConfig) -> list:
 def measure_sim(configs, workers, reps, log) -> dict:
     """Rollout seconds per step: lockstep groups of 150 per terrain, the stream's batches.
 
-    Each entry: ``s`` (best of reps), ``first_s`` (warm-up, compiles included) and
-    ``host_s``: the part of ``s`` that does not grow with the simulated duration, where it
-    can be isolated (MJX: writing the step's rows into one device batch; see `scaled`)."""
+    Every case is warmed up (``first_s``: compiles included), then timed in ``reps``
+    interleaved rounds (one call of each case per round: a shared machine's load hits all
+    cases alike), ``s`` the best.  ``host_s``: the part of ``s`` that does not grow with the
+    simulated duration, where it can be isolated (MJX: writing the step's rows into one
+    device batch; see `scaled`)."""
     import jax
 
     from mjxevo import config as C
@@ -100,25 +102,22 @@ def measure_sim(configs, workers, reps, log) -> dict:
     bodies = {id(c): initial_bodies(c) for c in configs}
     rng = np.random.default_rng(0)
     x_of = {id(c): rng.random((c.evolve.offspring, 40)).astype(np.float32) for c in configs}
+    cases = []  # (part, name, rows, call)
     # Groups: one backend per terrain, as run_group makes it (the settings of its first run).
-    group_results = {}
     smallest = min(c.learn.budget for c in configs)
+    group_backends, group_members = [], {}
     for env in sorted({c.terrain.name for c in configs}):
-        members = [c for c in configs if c.terrain.name == env and c.learn.budget == smallest]
+        members = group_members[env] = [c for c in configs if c.terrain.name == env and c.learn.budget == smallest]
         first = members[0]
         backend = make_backend(first.backend, SimSettings(first.body, first.terrain, C.physics_preset(first.physics), first.control, first.fitness),
                                batch_size=first.evolve.offspring * len(members), workers=workers)
+        group_backends.append(backend)
         chunk = [b for c in members for b in bodies[id(c)][: c.evolve.offspring]]
         x = np.concatenate([x_of[id(c)] for c in members])
         t0 = time.perf_counter()
         handle = backend.prepare(chunk, [b for c in members for b in bodies[id(c)]])
-        prep = time.perf_counter() - t0
-        c0 = backend.compiles
-        first_s, best, (f, _) = _best(lambda: backend.evaluate(handle, x), reps)  # the device batch is cached in the handle
-        out["groups"][env] = {"batch": len(chunk), "first_s": first_s, "s": best, "host_s": 0.0, "prepare_s": prep, "compiles": backend.compiles - c0}
-        group_results[env] = {id(c): f[k * c.evolve.offspring : (k + 1) * c.evolve.offspring] for k, c in enumerate(members)}
-        log(f"  group {env}: {len(chunk)} bodies, {best:.3f} s per step (first {first_s:.1f} s)")
-        backend.close()
+        out["groups"][env] = {"batch": len(chunk), "host_s": 0.0, "prepare_s": time.perf_counter() - t0}
+        cases.append(("groups", env, len(chunk), lambda backend=backend, handle=handle, x=x: backend.evaluate(handle, x)))  # device batch cached in the handle
     # The stream: one backend for every run (make_stream_backends), handles of 10 per run.
     backends = make_stream_backends(configs, workers=workers, quiet=True)
     stream_backend = backends[0]
@@ -134,31 +133,50 @@ def measure_sim(configs, workers, reps, log) -> dict:
     if buckets:  # MJX: every bucket the stream can pad to (steps of fewer bodies use the smaller ones)
         for size in buckets[:-1]:
             batches[f"{size // configs[0].evolve.offspring} runs"] = configs[: max(1, size // configs[0].evolve.offspring)]
-    c0 = stream_backend.compiles
-    for name, members in batches.items():
-        requests = [(handles[id(c)], x_of[id(c)]) for c in members]
-        first_s, best, res = _best(lambda: stream_backend.evaluate_many(requests), reps)
-        rows = sum(len(x) for _, x in requests)
-        host = 0.0
-        sim = getattr(stream_backend, "sim", None)
+    requests_of = {name: [(handles[id(c)], x_of[id(c)]) for c in members] for name, members in batches.items()}
+    for name, requests in requests_of.items():
+        cases.append(("stream", name, sum(len(x) for _, x in requests), lambda requests=requests: stream_backend.evaluate_many(requests)))
+    c0 = [b.compiles for b in group_backends] + [stream_backend.compiles]
+    results = {}
+    for part, name, rows, call in cases:
+        t0 = time.perf_counter()
+        results[(part, name)] = call()
+        out[part].setdefault(name, {})
+        out[part][name].update(batch=rows, first_s=time.perf_counter() - t0, s=np.inf)
+    out["group_compiles"] = sum(b.compiles for b in group_backends) - sum(c0[:-1]) if group_backends else 0
+    out["stream_compiles"] = stream_backend.compiles - c0[-1]
+    for _ in range(reps):
+        for part, name, rows, call in cases:
+            t0 = time.perf_counter()
+            call()
+            out[part][name]["s"] = min(out[part][name]["s"], time.perf_counter() - t0)
+    sim = getattr(stream_backend, "sim", None)
+    for name, requests in requests_of.items():
+        entry, rows = out["stream"][name], out["stream"][name]["batch"]
+        entry["bucket"] = next((b for b in buckets if b >= rows), None) if buckets else None
+        entry["host_s"] = 0.0
         if sim is not None and hasattr(sim, "device_batch") and rows <= buckets[-1]:  # MJX: writing the step's rows into one device batch
             parts = [h.host for h, _ in requests if h.host is not None]
-            host = min(best, _best(lambda: jax.block_until_ready(sim.device_batch(parts, next(b for b in buckets if b >= rows)).model), reps + 3)[1])
-        out["stream"][name] = {"batch": rows, "bucket": next((b for b in buckets if b >= rows), None) if buckets else None,
-                               "first_s": first_s, "s": best, "host_s": host}
-        log(f"  stream {name}: {rows} bodies, {best:.3f} s per step (host part {host:.3f} s; first {first_s:.1f} s)")
-        if name == "all runs":
-            all_results = dict(zip((id(c) for c in members), res))
-    out["stream_compiles"] = stream_backend.compiles - c0
+            entry["host_s"] = min(entry["s"], _best(lambda: jax.block_until_ready(sim.device_batch(parts, entry["bucket"]).model), reps + 3)[1])
+    for part, name, rows, _ in cases:
+        v = out[part][name]
+        log(f"  {part} {name}: {rows} bodies, {v['s']:.3f} s per step (host part {v['host_s']:.3f} s; first {v['first_s']:.1f} s)")
     # Identity: each handle alone (as a run alone) against the mixed step; and against the groups.
+    all_results = dict(zip((id(c) for c in configs), results[("stream", "all runs")]))
     alone = configs[:: max(1, len(configs) // 6)]
     d_alone = max(float(np.abs(stream_backend.evaluate(handles[id(c)], x_of[id(c)])[0] - all_results[id(c)][0]).max()) for c in alone)
-    common = [c for c in configs if any(id(c) in g for g in group_results.values())]
-    d_groups = max(float(np.abs(group_results[c.terrain.name][id(c)] - all_results[id(c)][0]).max()) for c in common)
+    d_groups = 0.0
+    for env, members in group_members.items():
+        f = results[("groups", env)][0]
+        for k, c in enumerate(members):
+            d_groups = max(d_groups, float(np.abs(f[k * c.evolve.offspring : (k + 1) * c.evolve.offspring] - all_results[id(c)][0]).max()))
     out["identity"] = {"max_abs_fitness_diff_stream_vs_handle_alone": d_alone, "handles_checked": len(alone),
-                       "max_abs_fitness_diff_stream_vs_groups": d_groups, "group_bodies_checked": sum(c.evolve.offspring for c in common)}
+                       "max_abs_fitness_diff_stream_vs_groups": d_groups,
+                       "group_bodies_checked": sum(c.evolve.offspring for m in group_members.values() for c in m)}
     log(f"  identity: stream vs each handle alone max |dfitness| = {d_alone:.3g}; stream vs groups = {d_groups:.3g}")
     out["fallback_bodies"] = int(getattr(stream_backend, "fallback_bodies", 0))
+    for b in group_backends:
+        b.close()
     out["_backend"] = stream_backend
     return out
 
@@ -169,9 +187,9 @@ def scaled(entry: dict, duration: float, short: dict | None) -> float:
     With a second measurement at a very short duration (``short``, MuJoCo C: cheap, no
     compiles), linear in the simulated time through both points; else the part that
     grows with it (``s - host_s``) scaled, the host part as measured."""
-    if short is not None:
+    if short is not None:  # (never below the measured step: noise on a shared machine can tilt the line)
         d0 = short["duration"]
-        return short["s"] + (entry["s"] - short["s"]) * (STUDY_DURATION - d0) / (duration - d0)
+        return max(entry["s"], short["s"] + (entry["s"] - short["s"]) * (STUDY_DURATION - d0) / (duration - d0))
     return (entry["s"] - entry["host_s"]) * STUDY_DURATION / duration + entry["host_s"]
 
 
@@ -280,7 +298,8 @@ def project(configs, sim: dict, learn: dict, host: dict, backend) -> dict:
             chunks = gen0_chunks if g == 0 else 1
             seconds += chunks * sum(sim_step + bo_s[_bo_kind(budget, s)](width) for s in range(budget))
             seconds += per_gen_host + chunks * h["prepare"] * width / offspring  # prepare grows with bodies
-        groups[f"{env}-b{budget}"] = {"steps": (gen0_chunks + generations) * budget, "hours": seconds / 3600}
+        steady = sim_step + np.mean([bo_s[_bo_kind(budget, s)](width) for s in range(budget)]) + (per_gen_host + h["prepare"] * width / offspring) / budget
+        groups[f"{env}-b{budget}"] = {"steps": (gen0_chunks + generations) * budget, "hours": seconds / 3600, "steady_s_per_step": float(steady), "width": width}
 
     # One stream: the run types (runs of one type move together) advanced step by step.
     buckets = getattr(backend, "buckets", None)
@@ -305,6 +324,7 @@ def project(configs, sim: dict, learn: dict, host: dict, backend) -> dict:
     live = {k: {"gen": 0, "step": 0} for k in kinds}
     steps, seconds, writer_total = 0, 0.0, 0.0
     phases: dict[int, int] = {}
+    phase_s: dict[int, float] = {}
     while live:
         rows, main, writer = 0, 0.0, 0.0
         for k, st in live.items():
@@ -324,14 +344,17 @@ def project(configs, sim: dict, learn: dict, host: dict, backend) -> dict:
                 st["gen"], st["step"] = st["gen"] + 1, 0
                 if st["gen"] > generations:
                     del live[k]
-        seconds += max(stream_sim(rows) + main, writer)
+        step_s = max(stream_sim(rows) + main, writer)
+        seconds += step_s
         writer_total += writer
         steps += 1
         phases[rows] = phases.get(rows, 0) + 1
+        phase_s[rows] = phase_s.get(rows, 0.0) + step_s
     seq = sum(g["hours"] for g in groups.values())
     return {"groups": groups, "groups_hours": seq, "stream_hours": seconds / 3600, "stream_steps": steps,
             "stream_writer_hours": writer_total / 3600,
             "stream_steps_by_bodies": {str(k): v for k, v in sorted(phases.items(), key=lambda kv: -kv[1])[:6]},
+            "stream_steady_s_per_step": {str(k): phase_s[k] / v for k, v in sorted(phases.items(), key=lambda kv: -kv[1])[:3]},
             "speedup": seq / max(seconds / 3600, 1e-12)}
 
 
@@ -392,11 +415,13 @@ def print_tables(res: dict) -> None:
     for b, h in res["host_s_per_generation"].items():
         print(f"| {b} | {h['plan'] * 1e3:.1f} | {h['prepare'] * 1e3:.1f} | {h['record'] * 1e3:.1f} | {h['transaction'] * 1e3:.1f} | {h['checkpoint'] * 1e3:.1f} |")
     p = res["projection"]
-    print("\n| projection (30-s evaluations) | sequential steps | hours |\n|---|---|---|")
+    print("\n| projection (30-s evaluations) | sequential steps | steady s per step (all included) | hours |\n|---|---|---|---|")
     for g, v in p["groups"].items():
-        print(f"| group {g} | {v['steps']:,} | {v['hours']:.1f} |")
-    print(f"| **groups in sequence** | {sum(v['steps'] for v in p['groups'].values()):,} | **{p['groups_hours']:.1f}** |")
-    print(f"| **one stream** | {p['stream_steps']:,} | **{p['stream_hours']:.1f}** |")
+        print(f"| group {g} ({v['width']} bodies) | {v['steps']:,} | {v['steady_s_per_step']:.2f} | {v['hours']:.1f} |")
+    print(f"| **groups in sequence** | {sum(v['steps'] for v in p['groups'].values()):,} | | **{p['groups_hours']:.1f}** |")
+    for rows, t in p["stream_steady_s_per_step"].items():
+        print(f"| stream while {rows} bodies per step | {p['stream_steps_by_bodies'][rows]:,} | {t:.2f} | |")
+    print(f"| **one stream** | {p['stream_steps']:,} | | **{p['stream_hours']:.1f}** |")
     print(f"\nstream / groups: {p['speedup']:.2f}x faster; stream steps by bodies per step: {p['stream_steps_by_bodies']}; "
           f"background writer busy {p['stream_writer_hours']:.2f} h; bench took {res['bench_s']:.0f} s", flush=True)
 
