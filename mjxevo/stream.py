@@ -213,8 +213,9 @@ class Stream:
         self.steps = 0
         self.evaluations = 0
         self.last_rows = 0
-        # Host seconds by kind (for bench/bench_stream.py): planning (EA), preparing bodies,
-        # learning (BO propose/tell), evaluating (the backend call), committing (database).
+        # Seconds by kind, reported at the end: planning (EA), preparing bodies, learning (BO
+        # propose/tell), evaluating (the backend calls), committing (recording; the writer's
+        # time is its own).
         self.seconds = dict.fromkeys(("plan", "prepare", "learn", "evaluate", "commit"), 0.0)
 
     # ---- one step ---------------------------------------------------------------------------
@@ -359,10 +360,16 @@ def run_stream(entries: list[tuple[R.RunConfig, Path]], resume: bool = True, wor
             saved = [s.checkpoint for s, b in zip(states, backends) if b is backend and s.checkpoint is not None]
             R.restore_backend(backend, max(saved, key=lambda c: int(c.get("template_growths", 0)), default=None))
         writer = Writer()
+        stream = Stream([StreamRun(s, b) for s, b in zip(states, backends)],
+                        StreamProgress(quiet, PROGRESS_INTERVAL if progress_interval is None else progress_interval), writer)
         try:
-            Stream([StreamRun(s, b) for s, b in zip(states, backends)], StreamProgress(quiet, PROGRESS_INTERVAL if progress_interval is None else progress_interval), writer).run()
+            stream.run()
         finally:
             writer.close()
+        if not quiet:
+            spent = ", ".join(f"{k} {v:.1f}" for k, v in stream.seconds.items())
+            print(f"[stream] {stream.steps:,} steps, {stream.evaluations:,} evaluations; seconds: {spent}; writer {writer.busy_seconds:.1f} "
+                  f"(background); compiles {max(_compiles(b) for b in stream.backends)}", file=sys.stderr, flush=True)  # MJX counts per process
     finally:
         for backend in {id(b): b for b in backends}.values():
             backend.close()

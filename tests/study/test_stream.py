@@ -90,7 +90,7 @@ def test_kill9_resume_progress_and_report_while_running(streamed, tmp_path):
     done = {n: _gens(out / n / "run.sqlite") for n in RUNS}
     assert 2 <= done["hills-b3/c2-s0"] < 9, done
     assert reports and all(found == 8 and incomplete >= 1 for found, incomplete in reports), reports
-    lines = [l for l in log.read_text().splitlines() if l.startswith("[stream]")]
+    lines = [l for l in log.read_text().splitlines() if l.startswith("[stream] runs")]
     pattern = r"\[stream\] runs (\d+)/8 done, (\d+) in flight \| step [\d,]+ .* \| evals [\d,]+ \([\d,.]+/s\) \| elapsed \S+ \| ETA \S+"
     assert lines and all(re.fullmatch(pattern, l) for l in lines), lines[-3:]
     assert study.main([str(MIXED), "--out", str(out), "--resume", "--quiet"]) == 0
@@ -106,3 +106,49 @@ def test_resume_needs_a_study_folder(tmp_path, capsys):
     assert err.startswith("error: --resume") and "\n" not in err
     assert study.main([str(MIXED), "--out", str(tmp_path / "none"), "--schedule", "random"]) == 2
     assert "--schedule 'random': allowed stream, groups" in capsys.readouterr().err
+
+
+class _Run:
+    def __init__(self, steps_left, evals_left, done=False):
+        self.state = type("State", (), {"done": done})()
+        self._steps, self._evals = steps_left, evals_left
+
+    def remaining_steps(self):
+        return self._steps
+
+    def remaining_evaluations(self):
+        return self._evals
+
+
+def test_eta_is_bound_by_the_longest_run_or_by_throughput():
+    """ETA = max(evaluations left / recent evaluations per second, longest run's steps left x
+    recent seconds per step).  Catches an ETA from the evaluation rate alone, which on a
+    latency-bound GPU (a step costs the same with fewer bodies) promises the end far too
+    early once the short runs finish, and one from steps alone, wrong for MuJoCo C."""
+    from mjxevo.stream import StreamProgress
+
+    progress = StreamProgress(quiet=True)
+    progress.history.extend([(0.0, 0, 0), (100.0, 100, 10_000)])  # 1 s per step, 100 evaluations/s
+    stream = type("S", (), {"steps": 100, "evaluations": 10_000, "last_rows": 100})()
+    stream.runs = [_Run(5_000, 50_000), _Run(0, 0, done=True)]  # latency-bound: 5,000 steps > 500 s of evaluations
+    line = progress.line(stream, 100.0)
+    assert "runs 1/2 done, 1 in flight" in line and "ETA 1h23m20s" in line and "(100.0/s)" in line, line
+    stream.runs = [_Run(50, 900_000), _Run(10, 100_000)]  # throughput-bound: 1,000,000 evaluations at 100/s
+    assert "ETA 2h46m40s" in progress.line(stream, 100.0)
+
+
+def test_ray_split_deals_every_run_once_and_balances_the_load():
+    """The runs of the paper's study over 4 streams (one per GPU): each run exactly once,
+    in study order within a stream, evaluations per stream within 5 % of each other, and
+    the 30 B=50 runs (the longest) spread over all streams.  Catches runs dropped or
+    duplicated, and a split by position that puts whole groups on one GPU."""
+    groups = study.plan_study(study.load_study(ROOT / "experiments" / "paper.toml"))
+    entries = [(g.name, cfg) for g in groups for cfg in g.runs]
+    parts = study.split_runs(entries, 4)
+    assert len(parts) == 4 and sorted(id(e) for p in parts for e in p) == sorted(id(e) for e in entries)
+    for p in parts:
+        assert [entries.index(e) for e in p] == sorted(entries.index(e) for e in p)
+    load = [sum(c.learn.budget * (50 + 10 * c.generations) for _, c in p) for p in parts]
+    assert max(load) / min(load) < 1.05, load
+    assert all(sum(c.learn.budget == 50 for _, c in p) >= 7 for p in parts)
+    assert len(study.split_runs(entries[:3], 8)) == 3  # never an empty stream
