@@ -32,7 +32,6 @@ Prints tables and writes JSON.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import os
 import platform

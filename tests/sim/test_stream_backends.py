@@ -4,7 +4,6 @@ compile) for flat and hilly worlds and every controller count, and which runs sh
 import dataclasses
 
 import numpy as np
-import pytest
 
 from mjxevo.body import random_body
 from mjxevo.config import BodyConfig, ControlConfig, FitnessConfig, TerrainConfig, physics_preset
