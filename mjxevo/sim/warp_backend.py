@@ -122,6 +122,10 @@ class WarpBatch:
     neighbours: np.ndarray  # [B, H, H] int32
     n_bodies: int  # real bodies; the rest of the batch repeats body 0
     token: int  # identifies the batch in a program's cache of what is loaded
+    growth: int = 0  # the template (`template_growths`) the rows were written for
+
+    def __len__(self) -> int:
+        return len(self.set_slot)
 
     def with_rows(self, **rows: np.ndarray) -> "WarpBatch":
         """The same bodies with some per-body fields replaced (e.g. actuators switched off)."""
@@ -412,6 +416,7 @@ class WarpSimulator(TemplateHost):
         self._programs: dict[tuple, _Program] = {}  # least recently used first
         self.max_programs = 4  # device memory: older templates' programs are rebuilt if needed
         self.last_overflow = np.zeros(0, np.int64)  # per world, of the latest rollout
+        self.overflowed_bodies = 0  # real bodies (not padding) whose buffers overflowed, all rollouts
 
     # ---- host side ----------------------------------------------------------------------
     def _make_layout(self, ref: mujoco.MjModel) -> _Layout:
@@ -421,27 +426,50 @@ class WarpSimulator(TemplateHost):
         shapes = {f: tuple(getattr(shared, f).numpy().shape[1:]) for f in fields}
         return _Layout(ref, fields, shapes, shared)
 
-    def stack(self, bodies: list[Body], context: list[Body] = (), verify: bool = False) -> WarpBatch:
-        """Stack bodies (repeats allowed) into one batch of ``batch_size`` (padded with body 0).
+    def host_batch(self, bodies: list[Body], terrain=None, verify: bool = False) -> WarpBatch:
+        """The bodies (repeats allowed; all must fit the template) on ``terrain``, as host rows
+        (one world each).
 
         ``verify`` also builds each body's own MuJoCo Warp model and checks that every field
         the batch shares equals the template's, and every per-body row equals that model's.
         """
-        built, order = self.distinct_models(bodies, context)
+        built, order = self.distinct_models(bodies, terrain)
         if self.template not in self._layouts:
             self._layouts[self.template] = self._make_layout(built[0][0])
         layout = self._layouts[self.template]
         if verify:
             for i, (m, *_) in enumerate(built):
                 _verify(layout, m, i)
-        idx = np.asarray(order + [0] * (self.batch_size - len(order)))
+        idx = np.asarray(order)
         rows = {f: np.stack([body_value(m, f, layout.shapes[f]) for m, *_ in built])[idx] for f in layout.fields}
         return WarpBatch(
             self.template, rows,
             np.stack([built[i][1] for i in idx]).astype(np.int32),
             np.stack([built[i][2] for i in idx]).astype(np.float32),
             np.stack([built[i][3] for i in idx]).astype(np.int32),
-            n_bodies=len(bodies), token=next(_TOKENS),
+            n_bodies=len(bodies), token=next(_TOKENS), growth=self.template_growths,
+        )
+
+    def device_batch(self, parts: list[WarpBatch], size: int) -> WarpBatch:
+        """One batch of ``size`` worlds: the parts' rows in order, padded with the first row
+        (the program for ``size`` worlds loads it on its first rollout)."""
+        n = sum(len(p) for p in parts)
+        if not 1 <= n <= size:
+            raise ValueError(f"batch of {n} bodies: allowed 1..{size}")
+        if any(p.growth != self.template_growths or p.template != self.template for p in parts):
+            raise ValueError("host rows were written for an older template; write them again")
+        if len(parts) == 1 and n == size:
+            return parts[0]
+        pad = np.zeros(size - n, int)
+
+        def rows(arrays: list[np.ndarray]) -> np.ndarray:
+            out = np.concatenate(arrays)
+            return np.concatenate([out, out[pad]])
+
+        return WarpBatch(
+            self.template, {f: rows([p.rows[f] for p in parts]) for f in parts[0].rows},
+            rows([p.set_slot for p in parts]), rows([p.hinge_active for p in parts]), rows([p.neighbours for p in parts]),
+            n_bodies=n, token=next(_TOKENS), growth=self.template_growths,
         )
 
     # ---- device side --------------------------------------------------------------------
@@ -463,27 +491,10 @@ class WarpSimulator(TemplateHost):
         program.load([batch])
         program.run(learned)
         self.last_overflow = program.overflow()
+        self.overflowed_bodies += int(np.count_nonzero(self.last_overflow[: batch.n_bodies]))
         out = (_host(program.fitness).astype(float), _host(program.nonfinite).astype(bool))
         if record:
             return (*out, _host(program.trajectory), _host(program.contacts))
-        return out
-
-    def rollout_many(self, batches: list[WarpBatch], learned: list) -> list[tuple[np.ndarray, np.ndarray]]:
-        """Several batches in as few rollouts as possible: the worlds of all batches of one
-        template side by side in one program (batches of an older template run apart)."""
-        out: list = [None] * len(batches)
-        overflow = [None] * len(batches)
-        for template in dict.fromkeys(b.template for b in batches):
-            picked = [i for i, b in enumerate(batches) if b.template == template]
-            sizes = [len(batches[i].set_slot) for i in picked]
-            program = self.program(template, sum(sizes))
-            program.load([batches[i] for i in picked])
-            program.run(np.concatenate([np.asarray(learned[i], np.float32) for i in picked]))
-            fitness, bad, flags = _host(program.fitness).astype(float), _host(program.nonfinite).astype(bool), program.overflow()
-            cuts = np.cumsum([0] + sizes)
-            for i, a, b in zip(picked, cuts[:-1], cuts[1:]):
-                out[i], overflow[i] = (fitness[a:b], bad[a:b]), flags[a:b]
-        self.last_overflow = np.concatenate(overflow)
         return out
 
 

@@ -168,7 +168,7 @@ def test_backend_reports_overflow_evaluates_many_and_falls_back_to_mujoco_c():
     try:
         a = backend.prepare(small[:2])
         b = backend.prepare([small[1], small[-1]])  # the largest body does not fit the first template
-        assert backend.fallback_bodies == 1 and b[3] == [1]
+        assert backend.fallback_bodies == 1 and b.on_cpu == [1]
         xa, xb = learned[:2], learned[[1, 3]]  # small[1] with the same controller in both requests
         many = backend.evaluate_many([(a, xa), (b, xb)])
         for (f, bad), (f1, bad1) in zip(many, [backend.evaluate(a, xa), backend.evaluate(b, xb)]):

@@ -1,0 +1,154 @@
+"""One stream for a whole study (mjxevo.stream): the same databases as each run alone, an
+exact resume after kill -9, progress and reports while it runs, and its pure pieces."""
+
+import os
+import re
+import signal
+import sqlite3
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from mjxevo import report, run, study
+from mjxevo.store import RunDatabase
+
+ROOT = Path(__file__).resolve().parents[2]
+MIXED = Path(__file__).with_name("mixed.toml")
+RUNS = [f"{env}-b{b}/c{c}-s0" for env in ("flat", "hills") for b in (1, 3) for c in (1, 2)]
+
+
+def _gens(db: Path) -> int:
+    try:
+        with sqlite3.connect(f"file:{db}?mode=ro", uri=True, timeout=1) as c:
+            return c.execute("SELECT COUNT(*) FROM generations").fetchone()[0]
+    except sqlite3.Error:
+        return 0
+
+
+def _dump(db: Path) -> dict:
+    with RunDatabase(db) as d:
+        return d.dump_deterministic()
+
+
+@pytest.fixture(scope="module")
+def streamed(tmp_path_factory):
+    out = tmp_path_factory.mktemp("stream") / "s"
+    assert study.main([str(MIXED), "--out", str(out), "--quiet"]) == 0
+    return out
+
+
+def test_every_run_equals_the_run_alone(streamed, tmp_path):
+    """Each run of the stream wrote, row for row, what `mjxevo.run` writes for it alone.
+
+    Catches a run whose learning depends on the stream: a BO state shared by the chunks of
+    several runs (the stream's width instead of the run's offspring: batched BO is not
+    batch-size invariant), bodies simulated on another run's terrain, learning keys or EA
+    numbers drawn from a stream-wide counter, outcomes handed to the wrong chunk."""
+    assert sorted(str(p.relative_to(streamed).parent) for p in streamed.glob("*/*/run.sqlite")) == sorted(RUNS)
+    for name in RUNS:
+        group, folder = name.split("/")
+        controllers = folder.split("-")[0][1:]
+        alone = tmp_path / group
+        argv = ["--config", str(streamed / group / "group.toml"), "--controllers", controllers, "--seeds", "0", "--out", str(alone), "--quiet"]
+        assert run.main(argv) == 0
+        a, b = _dump(streamed / name / "run.sqlite"), _dump(alone / folder / "run.sqlite")
+        for table in a:
+            assert a[table] == b[table], (name, table)
+        assert len(a["generations"]) == 9
+
+
+def test_kill9_resume_progress_and_report_while_running(streamed, tmp_path):
+    """kill -9 of a running stream, then `mjxevo.study --resume`: the same databases as the
+    uninterrupted stream.  Meanwhile its progress names runs done / in flight, evaluations
+    per second and an ETA, and `mjxevo.report` reads the partial databases.
+
+    Catches a resumed stream that restarts runs from generation 0 or from a generation
+    whose checkpoint it never wrote, commits a generation before all of its chunks are
+    learned, or a report that fails on databases being written."""
+    out = tmp_path / "killed"
+    log = tmp_path / "stderr.txt"
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    with open(log, "w") as err:
+        # Progress every 0.2 s instead of 10 s, so that a short study prints several lines.
+        script = ("import sys; from mjxevo import stream, study; stream.PROGRESS_INTERVAL = 0.2; "
+                  f"sys.exit(study.main([{str(MIXED)!r}, '--out', {str(out)!r}]))")
+        proc = subprocess.Popen([sys.executable, "-c", script], cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=err)
+    slow = out / "hills-b3" / "c2-s0" / "run.sqlite"
+    reports = []
+    deadline = time.time() + 300
+    while _gens(slow) < 2 and proc.poll() is None and time.time() < deadline:
+        if _gens(out / "flat-b1" / "c1-s0" / "run.sqlite") and len(reports) < 2:
+            res = report.write_report(out, tmp_path / f"report{len(reports)}")  # while the stream writes
+            reports.append((res["n_runs_found"], len(res["incomplete_runs"])))
+        time.sleep(0.05)
+    assert proc.poll() is None, "the study finished before it could be killed"
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    done = {n: _gens(out / n / "run.sqlite") for n in RUNS}
+    assert 2 <= done["hills-b3/c2-s0"] < 9, done
+    assert reports and all(found == 8 and incomplete >= 1 for found, incomplete in reports), reports
+    lines = [l for l in log.read_text().splitlines() if l.startswith("[stream] runs")]
+    pattern = r"\[stream\] runs (\d+)/8 done, (\d+) in flight \| step [\d,]+ .* \| evals [\d,]+ \([\d,.]+/s\) \| elapsed \S+ \| ETA \S+"
+    assert lines and all(re.fullmatch(pattern, l) for l in lines), lines[-3:]
+    assert study.main([str(MIXED), "--out", str(out), "--resume", "--quiet"]) == 0
+    for name in RUNS:
+        a, b = _dump(out / name / "run.sqlite"), _dump(streamed / name / "run.sqlite")
+        for table in a:
+            assert a[table] == b[table], (name, table)
+
+
+def test_resume_needs_a_study_folder(tmp_path, capsys):
+    assert study.main([str(MIXED), "--out", str(tmp_path / "none"), "--resume"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("error: --resume") and "\n" not in err
+    assert study.main([str(MIXED), "--out", str(tmp_path / "none"), "--schedule", "random"]) == 2
+    assert "--schedule 'random': allowed stream, groups" in capsys.readouterr().err
+
+
+class _Run:
+    def __init__(self, steps_left, evals_left, done=False):
+        self.state = type("State", (), {"done": done})()
+        self._steps, self._evals = steps_left, evals_left
+
+    def remaining_steps(self):
+        return self._steps
+
+    def remaining_evaluations(self):
+        return self._evals
+
+
+def test_eta_is_bound_by_the_longest_run_or_by_throughput():
+    """ETA = max(evaluations left / recent evaluations per second, longest run's steps left x
+    recent seconds per step).  Catches an ETA from the evaluation rate alone, which on a
+    latency-bound GPU (a step costs the same with fewer bodies) promises the end far too
+    early once the short runs finish, and one from steps alone, wrong for MuJoCo C."""
+    from mjxevo.stream import StreamProgress
+
+    progress = StreamProgress(quiet=True)
+    progress.history.extend([(0.0, 0, 0), (100.0, 100, 10_000)])  # 1 s per step, 100 evaluations/s
+    stream = type("S", (), {"steps": 100, "evaluations": 10_000, "last_rows": 100})()
+    stream.runs = [_Run(5_000, 50_000), _Run(0, 0, done=True)]  # latency-bound: 5,000 steps > 500 s of evaluations
+    line = progress.line(stream, 100.0)
+    assert "runs 1/2 done, 1 in flight" in line and "ETA 1h23m20s" in line and "(100.0/s)" in line, line
+    stream.runs = [_Run(50, 900_000), _Run(10, 100_000)]  # throughput-bound: 1,000,000 evaluations at 100/s
+    assert "ETA 2h46m40s" in progress.line(stream, 100.0)
+
+
+def test_ray_split_deals_every_run_once_and_balances_the_load():
+    """The runs of the paper's study over 4 streams (one per GPU): each run exactly once,
+    in study order within a stream, evaluations per stream within 5 % of each other, and
+    the 30 B=50 runs (the longest) spread over all streams.  Catches runs dropped or
+    duplicated, and a split by position that puts whole groups on one GPU."""
+    groups = study.plan_study(study.load_study(ROOT / "experiments" / "paper.toml"))
+    entries = [(g.name, cfg) for g in groups for cfg in g.runs]
+    parts = study.split_runs(entries, 4)
+    assert len(parts) == 4 and sorted(id(e) for p in parts for e in p) == sorted(id(e) for e in entries)
+    for p in parts:
+        assert [entries.index(e) for e in p] == sorted(entries.index(e) for e in p)
+    load = [sum(c.learn.budget * (50 + 10 * c.generations) for _, c in p) for p in parts]
+    assert max(load) / min(load) < 1.05, load
+    assert all(sum(c.learn.budget == 50 for _, c in p) >= 7 for p in parts)
+    assert len(study.split_runs(entries[:3], 8)) == 3  # never an empty stream
