@@ -3,7 +3,7 @@
 #   bash bench/gpu_session.sh sim|learn|runs|study ...   (steps to run, in order)
 set -u
 OUT=${OUT:-/tmp/out}; mkdir -p "$OUT"
-export PYTHONUNBUFFERED=1
+export PYTHONUNBUFFERED=1 PYTHONPATH=/tmp/site:$PWD${PYTHONPATH:+:$PYTHONPATH} XLA_PYTHON_CLIENT_PREALLOCATE=false WARP_CACHE_PATH=/tmp/warp-cache
 log() { echo "== $(date +%H:%M:%S) $*" | tee -a "$OUT/log.txt"; }
 run_timing() {  # per-generation wall time and evaluations/s of every run under $1
   python3 - "$1" "$2" <<'PY'
@@ -20,6 +20,18 @@ PY
 }
 for step in "$@"; do
   case $step in
+    install)  # warp-lang (carried in parts to /tmp/parts, ../shared/tools/carry-big-wheel.sh) + .whl/*.whl -> /tmp/site
+      log install
+      if [ ! -d /tmp/site/warp ]; then
+        cat /tmp/parts/part* > /tmp/warp_lang-1.19.0-py3-none-manylinux_2_28_x86_64.whl && sha256sum /tmp/warp_lang-*.whl | cut -c1-16 | tee -a "$OUT/log.txt"
+        python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --target /tmp/site /tmp/warp_lang-1.19.0-py3-none-manylinux_2_28_x86_64.whl .whl/*.whl 2>&1 | tail -3
+      fi
+      [ -f .wcache/warp-cache.tgz ] && [ ! -d /tmp/warp-cache ] && tar xzf .wcache/warp-cache.tgz -C /tmp
+      python3 -c "import warp, mujoco, mujoco.mjx; print('warp', warp.__version__, 'mujoco', mujoco.__version__)" 2>&1 | tail -1 | tee -a "$OUT/log.txt" ;;
+    warpcheck) log warpcheck; timeout ${CHECK_BOX:-200} python3 bench/check_warp.py --kernel-cache /tmp/warp-cache --out "$OUT/check_warp.json" 2>&1 | tee -a "$OUT/log.txt" ;;
+    backends) log "backends $BACKENDS_ARGS"; timeout ${BACKENDS_BOX:-480} python3 bench/bench_backends.py --kernel-cache /tmp/warp-cache --out "$OUT/backends.json" $BACKENDS_ARGS 2>&1 | tee -a "$OUT/log.txt" ;;
+    stream) log "stream ${STREAM_BACKENDS:-warp,mujoco}"; timeout ${STREAM_BOX:-420} python3 bench/bench_stream.py --backends ${STREAM_BACKENDS:-warp,mujoco} --workers 16 --out "$OUT/stream.json" 2>&1 | tee -a "$OUT/log.txt" ;;
+    cache) tar czf "$OUT/warp-cache.tgz" -C /tmp warp-cache && ls -la "$OUT/warp-cache.tgz" ;;
     sim) log sim; timeout 330 python3 bench/bench_sim.py --batches 1,1024,8192,32768 --envs flat,hills --duration 1 --distinct 256 --cpu-workers 16 --time-budget 290 --out "$OUT/sim.json" 2>&1 | grep -v -i warp | tee -a "$OUT/log.txt" ;;
     sim2) log sim2; timeout 540 python3 bench/bench_sim.py --batches 1,1024,8192,32768 --envs flat,hills --duration 1 --distinct 256 --cpu-workers 16 --cpu-evals 256 --cpu-duration 30 --time-budget 480 --out "$OUT/sim2.json" 2>&1 | grep -v -i warp | tee -a "$OUT/log.txt" ;;
     run5|run1)  # issue 4: hills, budget 30, 5 seeds or 1; RUN_DURATION (s of sim, 30), RUN_GENS (2), RUN_BOX (s, 420)
