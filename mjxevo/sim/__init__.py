@@ -49,6 +49,7 @@ from mjxevo.control import hinge_genes
 from mjxevo.sim.cpu import CpuJob, CpuPool
 
 BACKENDS = ("auto", "mjx", "warp", "mujoco")
+TEMPLATE_BACKENDS = ("mjx", "warp")  # many bodies in one template (`mjx_backend.TemplateHost`)
 
 # What `auto` weighs: 30-s evaluations per second by bodies per BO step on one GPU, and MuJoCo
 # C per host core.  PROVISIONAL: raw 20-module hills body, `fast` preset, H200 (issue 11's
@@ -379,11 +380,12 @@ def make_backend(name: str, settings: SimSettings, batch_size: int, workers: int
 
 
 def _world_family(resolved: str, terrain: TerrainConfig):
-    """Which terrains one backend can hold: MuJoCo C any (a model per body); MJX one world
-    structure: flat ground, box hills with a given ridge count, or one heightfield."""
+    """Which terrains one backend can hold: MuJoCo C any (a model per body); a template
+    backend (MJX, MuJoCo Warp) one world structure: flat ground, box hills with a given
+    ridge count, or one heightfield."""
     from mjxevo.body.terrain import has_ridges, is_flat, ridge_centres
 
-    if resolved != "mjx":
+    if resolved not in TEMPLATE_BACKENDS:
         return None
     if is_flat(terrain):
         return "flat"

@@ -99,10 +99,11 @@ def test_which_runs_share_a_backend():
     c4 = dataclasses.replace(base, control=ControlConfig(n_controllers=4))
     ref = dataclasses.replace(base, physics=physics_preset("reference"))
     runs = [base, hills, hfield, c4, hills, ref]
-    mjx = shared_backends(["mjx"] * 6, runs)
-    assert [m for m, _, _ in mjx] == [[0, 1, 3, 4], [2], [5]]
-    assert mjx[0][2] == TerrainConfig("hills") and mjx[0][1].terrain == TerrainConfig("hills")
-    assert mjx[1][2] is None and mjx[2][2] is None
+    for template_backend in ("mjx", "warp"):  # MuJoCo Warp shares MJX's templates (and their world)
+        mjx = shared_backends([template_backend] * 6, runs)
+        assert [m for m, _, _ in mjx] == [[0, 1, 3, 4], [2], [5]]
+        assert mjx[0][2] == TerrainConfig("hills") and mjx[0][1].terrain == TerrainConfig("hills")
+        assert mjx[1][2] is None and mjx[2][2] is None
     c = shared_backends(["mujoco"] * 6, runs)
     assert [m for m, _, _ in c] == [[0, 1, 2, 3, 4], [5]] and all(w is None for _, _, w in c)
     only_flat = shared_backends(["mjx"] * 2, [base, c4])
