@@ -154,9 +154,11 @@ def measure_sim(configs, workers, reps, log) -> dict:
         entry, rows = out["stream"][name], out["stream"][name]["batch"]
         entry["bucket"] = next((b for b in buckets if b >= rows), None) if buckets else None
         entry["host_s"] = 0.0
-        if sim is not None and hasattr(sim, "device_batch") and rows <= buckets[-1]:  # MJX: writing the step's rows into one device batch
+        if sim is not None and hasattr(sim, "device_batch") and rows <= buckets[-1]:  # template backends: the step's rows into one batch
             parts = [h.host for h, _ in requests if h.host is not None]
-            entry["host_s"] = min(entry["s"], _best(lambda: jax.block_until_ready(sim.device_batch(parts, entry["bucket"]).model), reps + 3)[1])
+            # MJX: concatenated and put on the device; MuJoCo Warp: concatenated on the host
+            # (written into the program's arrays at the start of its rollout, timed there).
+            entry["host_s"] = min(entry["s"], _best(lambda: jax.block_until_ready(getattr(sim.device_batch(parts, entry["bucket"]), "model", 0)), reps + 3)[1])
     for part, name, rows, _ in cases:
         v = out[part][name]
         log(f"  {part} {name}: {rows} bodies, {v['s']:.3f} s per step (host part {v['host_s']:.3f} s; first {v['first_s']:.1f} s)")
