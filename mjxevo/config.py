@@ -62,7 +62,9 @@ class BodyConfig:
     initial_modules_min: int = 5
     initial_modules_max: int = 10
     brick_probability: float = 0.5
-    self_collision: bool = False  # see docs/design.md: off by default (cost in MJX)
+    # SPEC 1: robot geoms collide with each other except within a rigid cluster and between
+    # a cluster and its parent (MuJoCo's parent filter), as in the authors' run.
+    self_collision: bool = True
 
 
 @dataclass(frozen=True)
@@ -122,6 +124,8 @@ class PhysicsConfig:
     ls_iterations: int = 50
     tolerance: float = 1e-8
     cone: str = "pyramidal"
+    impratio: float = 1.0  # frictional-to-normal impedance ratio (MuJoCo default 1)
+    noslip_iterations: int = 0  # MuJoCo's post-solve no-slip iterations (MJX's JAX impl ignores them)
     # MJX only: keep the `max_contacts` deepest contact candidates per step (MJX's
     # `max_contact_points`).  MJX computes a fixed set of contact slots (4 per robot
     # box and terrain), and every slot becomes constraint rows whether it touches or not;

@@ -172,10 +172,17 @@ class Body:
     def cells(self) -> list[tuple[int, int, int]]:
         return [p.cell for p in self.placed()]
 
-    def is_valid(self, max_modules: int | None = None) -> bool:
+    def is_valid(self, max_modules: int | None = None, geometry=None) -> bool:
+        """No two modules on one cell, one core at the root, controller indices in range,
+        at most ``max_modules``; with ``geometry`` also no interpenetration at rest."""
         cells = self.cells()
         if len(set(cells)) != len(cells):
             return False
+        if geometry is not None:
+            from mjxevo.body.layout import layout, rest_overlaps  # layout imports this module
+
+            if rest_overlaps(layout(self, geometry)):
+                return False
         if self.core.type != CORE or any(m.type == CORE for m in list(self.modules())[1:]):
             return False
         for m in self.modules():
@@ -272,14 +279,56 @@ def random_module(rng: np.random.Generator, n_controllers: int, brick_probabilit
     )
 
 
-def add_random_module(body: Body, rng: np.random.Generator, brick_probability: float = 0.5) -> bool:
-    """Attach one random module at a uniformly chosen free slot (in place). False if none is free."""
+# Rejection draws of an add before the possible adds are enumerated (see add_random_module).
+ADD_REJECTION_DRAWS = 32
+
+
+def add_random_module(body: Body, rng: np.random.Generator, brick_probability: float = 0.5, geometry=None) -> bool:
+    """Attach one random module at a uniformly chosen free slot (in place). False if none fits.
+
+    With ``geometry`` (a ModuleGeometry) an add whose module would interpenetrate a separate
+    rigid part of the body at rest is not possible either, like one landing on an occupied
+    cell (SPEC 1: modules may not overlap; a hinge is longer than a grid cell, so a free
+    cell is not enough).  The draw (slot, module) is then repeated: the result is uniform
+    over the possible adds.  After ``ADD_REJECTION_DRAWS`` impossible draws the possible
+    (slot, type, rotation) adds are enumerated and one is drawn uniformly, so this always
+    terminates and says False only when no add fits.  Without ``geometry`` only cells count.
+    """
     slots = body.free_slots()
     if not slots:
         return False
-    path, face = slots[int(rng.integers(len(slots)))]
-    body.module_at(path).children[face] = random_module(rng, body.n_controllers, brick_probability)
+    for _ in range(ADD_REJECTION_DRAWS if geometry is not None else 1):
+        path, face = slots[int(rng.integers(len(slots)))]
+        module = random_module(rng, body.n_controllers, brick_probability)
+        if geometry is None or _fits_at_rest(body, path, face, module, geometry):
+            body.module_at(path).children[face] = module
+            return True
+    possible = [
+        (path, face, kind, rotation)
+        for path, face in slots
+        for kind in (BRICK, HINGE)
+        for rotation in range(4)
+        if _fits_at_rest(body, path, face, Module(kind, rotation, 0 if kind == HINGE else -1), geometry)
+    ]
+    if not possible:
+        return False
+    weights = np.array([brick_probability if p[2] == BRICK else 1 - brick_probability for p in possible])
+    path, face, kind, rotation = possible[int(rng.choice(len(possible), p=weights / weights.sum()))]
+    controller = int(rng.integers(body.n_controllers)) if kind == HINGE else -1
+    body.module_at(path).children[face] = Module(kind, rotation, controller)
     return True
+
+
+def _fits_at_rest(body: Body, path: tuple[str, ...], face: str, module: Module, geometry) -> bool:
+    """Whether ``module`` at (path, face) leaves the body free of interpenetration at rest."""
+    from mjxevo.body.layout import layout, rest_overlaps  # layout imports this module
+
+    parent = body.module_at(path)
+    parent.children[face] = module
+    try:
+        return not rest_overlaps(layout(body, geometry))
+    finally:
+        del parent.children[face]
 
 
 def random_genes(rng: np.random.Generator, n_controllers: int, genes_per_set: int = 5) -> np.ndarray:
@@ -292,13 +341,15 @@ def random_body(
     n_controllers: int = 1,
     brick_probability: float = 0.5,
     genes_per_set: int = 5,
+    geometry=None,
 ) -> Body:
-    """A body of ``n_modules`` modules (core included), grown one free slot at a time."""
+    """A body of ``n_modules`` modules (core included), grown one free slot at a time
+    (with ``geometry``: one possible add at a time, see add_random_module)."""
     if n_modules < 1:
         raise ValueError(f"n_modules {n_modules}: must be >= 1")
     body = Body(Module(CORE), n_controllers, random_genes(rng, n_controllers, genes_per_set))
     while body.n_modules < n_modules:
-        if not add_random_module(body, rng, brick_probability):
+        if not add_random_module(body, rng, brick_probability, geometry):
             break
     return body
 

@@ -131,6 +131,48 @@ def layout(body: Body, geometry: ModuleGeometry) -> BodyLayout:
     )
 
 
+# Depth (m) above which two boxes of separate rigid parts count as interpenetrating at rest.
+# Face-to-face neighbours touch at depth 0 (to rounding); real overlaps are millimetres to
+# centimetres deep (a hinge is 0.0837 m from slot to slot, longer than a 0.0603 m grid cell).
+OVERLAP_TOLERANCE = 1e-6
+
+
+def colliding_clusters(lay: BodyLayout, i: int, j: int) -> bool:
+    """Whether MuJoCo collides geoms of clusters i and j: never within one body (cluster), never
+    between a body and its parent (MuJoCo's default parent filter), every other pair yes."""
+    ci, cj = lay.clusters[i], lay.clusters[j]
+    return i != j and ci.parent != j and cj.parent != i
+
+
+def rest_overlaps(lay: BodyLayout, tolerance: float = OVERLAP_TOLERANCE) -> list[tuple[int, int, float]]:
+    """Module pairs (a < b, indices into Body.placed()) whose boxes interpenetrate at rest
+    across colliding clusters, with the depth (m) of the deepest such box pair.
+
+    At rest every box is axis-aligned in the core frame (rotations are quarter turns, joints
+    at 0), so two boxes interpenetrate exactly when their extents overlap on all three axes;
+    the depth is the smallest of the three overlaps (the translation that separates them).
+    """
+    centre, half, cluster, module = [], [], [], []
+    for ci, c in enumerate(lay.clusters):
+        for geom in c.geoms:
+            centre.append(c.world_pos + c.world_rot @ geom.pos)
+            half.append(np.abs(c.world_rot @ geom.rot) @ geom.half_size)
+            cluster.append(ci)
+            module.append(geom.module_index)
+    if not centre:
+        return []
+    centre, half = np.array(centre), np.array(half)
+    overlap = (half[:, None, :] + half[None, :, :]) - np.abs(centre[:, None, :] - centre[None, :, :])
+    depth = overlap.min(axis=-1)
+    worst: dict[tuple[int, int], float] = {}
+    for g, h in zip(*np.nonzero(np.triu(depth > tolerance, k=1))):
+        if not colliding_clusters(lay, cluster[g], cluster[h]):
+            continue
+        key = (min(module[g], module[h]), max(module[g], module[h]))
+        worst[key] = max(worst.get(key, 0.0), float(depth[g, h]))
+    return sorted((a, b, d) for (a, b), d in worst.items())
+
+
 def total_mass(lay: BodyLayout) -> float:
     return float(sum(geom.mass for c in lay.clusters for geom in c.geoms))
 
@@ -144,4 +186,4 @@ def rot_to_quat(r: np.ndarray) -> np.ndarray:
     return q
 
 
-__all__ = ["BodyLayout", "Cluster", "GeomSpec", "layout", "rot_to_quat", "total_mass"]
+__all__ = ["OVERLAP_TOLERANCE", "BodyLayout", "Cluster", "GeomSpec", "colliding_clusters", "layout", "rest_overlaps", "rot_to_quat", "total_mass"]

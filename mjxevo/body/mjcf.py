@@ -8,7 +8,8 @@ identical names (MJX refuses to stack models whose names differ).
 
 Actuation per hinge (SPEC 1): a position servo (kp) and a velocity servo (kv) held at 0,
 each written as a `general` actuator with explicit gain/bias so that a parked hinge can
-carry zero gains without changing the model's structure.
+carry zero gains without changing the model's structure.  The torque limit bounds their
+sum on the joint (`actuatorfrcrange`), not each actuator.
 """
 
 from __future__ import annotations
@@ -72,7 +73,8 @@ def _option_xml(physics: PhysicsConfig) -> str:
     return (
         f'<option timestep="{physics.timestep}" integrator="{physics.integrator}" solver="{physics.solver}" '
         f'iterations="{physics.iterations}" ls_iterations="{physics.ls_iterations}" '
-        f'tolerance="{physics.tolerance}" cone="{physics.cone}"/>'
+        f'tolerance="{physics.tolerance}" cone="{physics.cone}" impratio="{physics.impratio}" '
+        f'noslip_iterations="{physics.noslip_iterations}"/>'
     )
 
 
@@ -84,6 +86,10 @@ def build_xml(
     physics: PhysicsConfig,
 ) -> str:
     g = body_cfg.geometry
+    # Self-collision: robot geoms collide with each other except within one MuJoCo body (a
+    # rigid cluster) and between a body and its parent body (MuJoCo's default parent filter:
+    # a hinge's moving link never touches the cluster its frame is fixed to).  Off: robot
+    # geoms collide with the terrain only (terrain geoms have contype 0, conaffinity 1).
     robot_contact = 'contype="1" conaffinity="1"' if body_cfg.self_collision else 'contype="1" conaffinity="0"'
     children: dict[int, list[int]] = {i: [] for i in range(-1, len(nodes))}
     for i, n in enumerate(nodes):
@@ -96,9 +102,12 @@ def build_xml(
         if i == 0:
             lines.append(f'{indent}  <freejoint name="root"/>')
         else:
+            # The torque limit bounds the joint's total actuator torque (position servo plus
+            # velocity servo), as a servo's motor does: MuJoCo clamps qfrc_actuator per joint.
             lines.append(
                 f'{indent}  <joint name="j{i}" type="hinge" axis="0 1 0" limited="true" '
-                f'range="{-g.joint_range} {g.joint_range}" armature="{g.armature}"/>'
+                f'range="{-g.joint_range} {g.joint_range}" armature="{g.armature}" '
+                f'actuatorfrclimited="true" actuatorfrcrange="{-g.torque_limit} {g.torque_limit}"/>'
             )
             lines.append(
                 f'{indent}  <site name="s{i}" type="box" size="{_vec([g.touch_half_size] * 3)}" '
@@ -120,14 +129,13 @@ def build_xml(
     for i in range(1, len(nodes)):
         kp = g.kp if nodes[i].active else 0.0
         kv = g.kv if nodes[i].active else 0.0
-        force = f'forcelimited="true" forcerange="{-g.torque_limit} {g.torque_limit}"'
         actuators.append(
             f'<general name="p{i}" joint="j{i}" gaintype="fixed" biastype="affine" gainprm="{kp}" '
-            f'biasprm="0 {-kp} 0" ctrllimited="true" ctrlrange="{-g.joint_range} {g.joint_range}" {force}/>'
+            f'biasprm="0 {-kp} 0" ctrllimited="true" ctrlrange="{-g.joint_range} {g.joint_range}"/>'
         )
         actuators.append(
             f'<general name="v{i}" joint="j{i}" gaintype="fixed" biastype="affine" gainprm="{kv}" '
-            f'biasprm="0 0 {-kv}" ctrllimited="true" ctrlrange="-1 1" {force}/>'
+            f'biasprm="0 0 {-kv}" ctrllimited="true" ctrlrange="-1 1"/>'
         )
         sensors.append(f'<touch name="t{i}" site="s{i}"/>')
     robot = "\n".join(body_xml(0, "    "))

@@ -10,11 +10,15 @@ Design
 - No operator edits its inputs: bodies are deep-copied before they are changed.
 - Body size counts the core (as ``Body.n_modules`` and ``random_body`` do): an initial
   size of 5 means the core plus 4 modules, and ``max_modules`` bounds the same count.
-- Overlaps (two modules on one grid cell) are never allowed (SPEC 1).  Adds only use
-  free slots.  Crossover can create overlaps, because the transplanted subtree meets the
-  other parent's remaining subtrees and its root gets a new rotation; those are resolved
-  by *pruning*: repeatedly, the first module of the transplanted subtree (depth-first
-  order) whose cell is taken by a module of the receiving body is removed together with
+- Overlaps are never allowed (SPEC 1): neither two modules on one grid cell nor boxes of
+  separate rigid parts interpenetrating at rest (a hinge is 0.0837 m from slot to slot,
+  longer than a 0.0603 m cell, so a free cell is not enough; with self-collision such a
+  body would start in deep contact, see docs/design.md).  Adds only use possible adds
+  (``genotype.add_random_module`` with the geometry).  Crossover can create overlaps,
+  because the transplanted subtree meets the other parent's remaining subtrees and its
+  root gets a new rotation; those are resolved by *pruning*: repeatedly, the first module
+  of the transplanted subtree (depth-first order) whose cell is taken by a module of the
+  receiving body, or whose boxes interpenetrate one of the rest, is removed together with
   its own subtree.  Pruning (rather than re-drawing the rotation) keeps the rotation
   uniformly random and the result deterministic.
 - The size bound (``BodyConfig.max_modules``) can be exceeded by crossover: the
@@ -54,6 +58,7 @@ from mjxevo.body.genotype import (
     add_random_module,
     random_body,
 )
+from mjxevo.body.layout import layout, rest_overlaps
 from mjxevo.config import BodyConfig, EvolveConfig
 
 MUTATIONS = ("add", "remove", "switch", "none")
@@ -83,7 +88,7 @@ def initial_population(
     bodies = []
     for _ in range(population_size):
         size = int(rng.integers(lo, hi + 1))
-        bodies.append(random_body(rng, size, n_controllers, body_cfg.brick_probability, genes_per_set))
+        bodies.append(random_body(rng, size, n_controllers, body_cfg.brick_probability, genes_per_set, body_cfg.geometry))
     return bodies
 
 
@@ -186,13 +191,21 @@ def _remove(body: Body, path: tuple[str, ...]) -> None:
     del body.module_at(path[:-1]).children[path[-1]]
 
 
-def _prune_overlaps(body: Body, face: str) -> int:
-    """Remove transplanted modules (subtree at ``face``) that overlap the rest. Returns modules removed."""
+def _prune_overlaps(body: Body, face: str, geometry=None) -> int:
+    """Remove transplanted modules (subtree at ``face``) that overlap the rest (a cell, or
+    with ``geometry`` interpenetrating boxes at rest). Returns modules removed."""
     removed = 0
     while True:
         placed = body.placed()
         others = {p.cell for p in placed if p.path[:1] != (face,)}
-        clash = next((p for p in placed if p.path[:1] == (face,) and p.cell in others), None)
+        moved = [i for i, p in enumerate(placed) if p.path[:1] == (face,)]
+        clashing = {i for i in moved if placed[i].cell in others}
+        if geometry is not None and moved:
+            # The donor was valid and its subtree moved rigidly, so every interpenetration
+            # pairs a transplanted module with one of the rest.
+            for a, b, _ in rest_overlaps(layout(body, geometry)):
+                clashing.update(i for i in (a, b) if i in moved)
+        clash = placed[min(clashing)] if clashing else None
         if clash is None:
             return removed
         removed += sum(1 for p in placed if p.path[: len(clash.path)] == clash.path)
@@ -228,8 +241,10 @@ def crossover_with_bounds(
     a: Body,
     b: Body,
     max_modules: int | None = None,
+    geometry=None,
 ) -> tuple[tuple[Body, Body], tuple[bool, bool]]:
-    """Crossover (see ``crossover``) that also enforces ``max_modules``; returns children and bound hits."""
+    """Crossover (see ``crossover``) that also enforces ``max_modules``; returns children and bound hits.
+    With ``geometry`` transplanted modules that would interpenetrate the rest are pruned too."""
     if a.n_controllers != b.n_controllers:
         raise ValueError(f"parents have {a.n_controllers} and {b.n_controllers} parameter sets")
     face = CORE_FACES[int(rng.integers(len(CORE_FACES)))]
@@ -238,8 +253,8 @@ def crossover_with_bounds(
 
     child_a = _transplant(a, face, b.core.children.get(face), rot_a)
     child_b = _transplant(b, face, a.core.children.get(face), rot_b)
-    _prune_overlaps(child_a, face)
-    _prune_overlaps(child_b, face)
+    _prune_overlaps(child_a, face, geometry)
+    _prune_overlaps(child_b, face, geometry)
     hits = (_trim_to_bound(child_a, face, max_modules), _trim_to_bound(child_b, face, max_modules))
 
     if a.controller_genes is not None and b.controller_genes is not None:
@@ -249,7 +264,7 @@ def crossover_with_bounds(
     return (child_a, child_b), hits
 
 
-def crossover(rng: np.random.Generator, a: Body, b: Body, max_modules: int | None = None) -> tuple[Body, Body]:
+def crossover(rng: np.random.Generator, a: Body, b: Body, max_modules: int | None = None, geometry=None) -> tuple[Body, Body]:
     """Two children: swap the subtrees at one uniformly chosen core face between ``a`` and ``b``.
 
     A face may be empty in one parent or both (then the child has no subtree there / the
@@ -257,7 +272,7 @@ def crossover(rng: np.random.Generator, a: Body, b: Body, max_modules: int | Non
     uniform rotation; overlaps it causes are pruned (module docstring).  Each row of
     ``controller_genes`` is swapped between the children with probability 0.5.
     """
-    children, _ = crossover_with_bounds(rng, a, b, max_modules)
+    children, _ = crossover_with_bounds(rng, a, b, max_modules, geometry)
     return children
 
 
@@ -295,7 +310,7 @@ def mutate(
         if child.n_modules >= body_cfg.max_modules:
             bound_hit = True
         else:
-            add_random_module(child, rng, body_cfg.brick_probability)  # False if no free slot
+            add_random_module(child, rng, body_cfg.brick_probability, body_cfg.geometry)  # False if none fits
     elif r < p_remove:
         name = "remove"
         paths = [p.path for p in child.placed()[1:]]  # never the core
@@ -343,12 +358,12 @@ def make_offspring(
     pairs = select_parent_pairs(rng, fitness, n_pairs, evolve_cfg.parent_tournament)
     out: list[Offspring] = []
     for i, j in pairs:
-        children, cross_hits = crossover_with_bounds(rng, bodies[i], bodies[j], body_cfg.max_modules)
+        children, cross_hits = crossover_with_bounds(rng, bodies[i], bodies[j], body_cfg.max_modules, body_cfg.geometry)
         for child, cross_hit in zip(children, cross_hits):
             if len(out) == evolve_cfg.offspring:
                 break
             mutated, name, mut_hit = mutate(rng, child, body_cfg, evolve_cfg, mutate_genes, gene_sigma)
-            assert mutated.is_valid(body_cfg.max_modules)
+            assert mutated.is_valid(body_cfg.max_modules, body_cfg.geometry)
             out.append(Offspring(mutated, (i, j), name, bool(cross_hit or mut_hit)))
     return out
 

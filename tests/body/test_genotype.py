@@ -84,7 +84,9 @@ def test_exported_geometry_and_mass_match_spec():
     assert m.nu == 2 * body.n_hinges and m.nsensor == body.n_hinges
     assert m.opt.timestep == 0.001 and m.opt.integrator == mujoco.mjtIntegrator.mjINT_RK4
     assert np.allclose(m.jnt_range[1:], [-GEOM.joint_range, GEOM.joint_range])
-    assert np.allclose(m.actuator_forcerange, [-GEOM.torque_limit, GEOM.torque_limit])
+    # SPEC 1: the torque limit bounds the joint's total actuator torque, not each actuator.
+    assert np.allclose(m.jnt_actfrcrange[1:], [-0.948013269, 0.948013269]) and m.jnt_actfrclimited[1:].all()
+    assert not m.actuator_forcelimited.any()
     sizes = sorted({tuple(np.round(2 * s, 7)) for s in m.geom_size[1:]})
     allowed = {tuple(np.round(s, 7)) for s in [(GEOM.core_size,) * 3, (GEOM.brick_size,) * 3, GEOM.hinge_frame_size, GEOM.servo1_size, GEOM.servo2_size]}
     assert set(sizes) <= allowed

@@ -7,7 +7,7 @@ import dataclasses
 import numpy as np
 import pytest
 
-from mjxevo.body.genotype import CORE_FACES, HINGE, Body, random_body
+from mjxevo.body.genotype import CORE_FACES, HINGE, Body, add_random_module, random_body
 from mjxevo.config import BodyConfig, EvolveConfig
 from mjxevo.evolve import (
     crossover,
@@ -166,16 +166,19 @@ def test_mutate_invariants():
     rng = np.random.default_rng(8)
     names = []
     for _ in range(N_DRAWS):
-        body = random_body(rng, int(rng.integers(1, BODY.max_modules + 1)), 4)
+        body = random_body(rng, int(rng.integers(1, BODY.max_modules + 1)), 4, geometry=BODY.geometry)
         before = body.to_json()
         child, name, hit = mutate(rng, body, BODY, EVOLVE)
         names.append(name)
         assert body.to_json() == before  # input never modified
         assert child is not body and child.core is not body.core
-        assert child.is_valid(BODY.max_modules) and child.core.type == "core"
+        assert child.is_valid(BODY.max_modules, BODY.geometry) and child.core.type == "core"
         assert all(0 <= m.controller < 4 for m in child.modules() if m.type == HINGE)
         if name == "add":
-            assert child.n_modules == body.n_modules + (0 if hit or not body.free_slots() else 1)
+            # +1 unless at the bound or no add is possible (no free cell, or every add would
+            # interpenetrate the body: add_random_module says False only then).
+            possible = add_random_module(body.copy(), np.random.default_rng(0), BODY.brick_probability, BODY.geometry)
+            assert child.n_modules == body.n_modules + (0 if hit or not possible else 1)
             assert hit == (body.n_modules >= BODY.max_modules)
         elif name == "remove":
             assert not hit

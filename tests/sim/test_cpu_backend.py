@@ -1,6 +1,8 @@
-"""MuJoCo C backend: determinism, non-finite handling, parallel pool equals serial."""
+"""MuJoCo C backend: determinism, non-finite handling, parallel pool equals serial, torque limit."""
 
+import mujoco
 import numpy as np
+import pytest
 
 from mjxevo.body import random_body
 from mjxevo.body.mjcf import body_to_mjcf
@@ -48,3 +50,37 @@ def test_pool_equals_serial():
     with CpuPool(CONTROL, FIT, JR, workers=2) as pool:
         fit, bad = pool.map(jobs)
     assert np.array_equal(fit, serial) and not bad.any()
+
+
+def _one_hinge_model():
+    from mjxevo.body.genotype import CORE, HINGE, Body, Module
+
+    core = Module(CORE)
+    core.children["front"] = Module(HINGE, controller=0)
+    xml = body_to_mjcf(Body(core), BodyConfig(), TerrainConfig("flat"), PHYSICS_PRESETS["reference"])
+    return mujoco.MjModel.from_xml_string(xml)
+
+
+def saturated_joint_torque(m, d, forward) -> tuple[float, float]:
+    """Drive the hinge as hard as a controller can: the largest target (the joint range) while
+    the joint moves away from it at about the servo's top speed.  Returns (the joint's total
+    actuator torque, what the two actuators ask for before any limit)."""
+    d.qvel[6] = -6.0
+    d.ctrl[0] = 1.047197551  # SPEC 1 joint range: the largest target
+    d = forward(m, d)
+    asked = 5.0 * 1.047197551 + 0.05 * 6.0  # kp * error + kv * speed (SPEC 1)
+    return float(np.asarray(d.qfrc_actuator)[6]), asked
+
+
+def test_torque_limit_bounds_the_joints_total_actuator_torque():
+    """SPEC 1: 0.948013269 N m bounds the sum of the position and velocity servos on the joint.
+    The state asks 5.536 N m; a limit on each actuator separately would let 0.948 + 0.3 through
+    (the velocity servo's 0.05 * 6 adds to the saturated position servo), no limit 5.536."""
+    m = _one_hinge_model()
+
+    def forward(m, d):
+        mujoco.mj_forward(m, d)
+        return d
+
+    total, asked = saturated_joint_torque(m, mujoco.MjData(m), forward)
+    assert asked > 5 and total == pytest.approx(0.948013269, abs=1e-9)
