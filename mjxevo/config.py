@@ -12,7 +12,10 @@ import json
 from dataclasses import dataclass, field
 from typing import Any
 
-CONFIG_VERSION = 2  # 2: PhysicsConfig.max_contacts / max_geom_pairs, TerrainConfig.hill_geometry
+# 2: PhysicsConfig.max_contacts / max_geom_pairs, TerrainConfig.hill_geometry.
+# 3: self-collision on by default, the torque limit on the joint's total, no interpenetration
+#    at rest, PhysicsConfig.impratio / noslip_iterations, the preset's values stored with a run.
+CONFIG_VERSION = 3
 
 
 @dataclass(frozen=True)

@@ -74,8 +74,31 @@ def compute(study_dir: Path, target: float = A.PAPER_EVALUATIONS) -> tuple[dict,
         "fitness_at_evaluations": {**at, "values": {env: {str(b): v for b, v in d.items()} for env, d in at["values"].items()}},
         "rank_tests": A.rank_tests(at),
         "best_per_experiment": A.best_per_experiment(with_data),
+        "physics": physics_of(runs),
     }
     return result, with_data
+
+
+def physics_of(runs: list) -> list[dict]:
+    """Distinct physics (preset and its values, robot self-collision) over the runs, with counts."""
+    seen: dict[str, dict] = {}
+    for r in runs:
+        settings = r.config.get("physics_settings") or {"name": r.config.get("physics")}
+        entry = {"preset": settings.get("name"), "settings": settings, "self_collision": r.config.get("body", {}).get("self_collision")}
+        key = json.dumps(entry, sort_keys=True)
+        seen.setdefault(key, {**entry, "runs": 0})["runs"] += 1
+    return list(seen.values())
+
+
+def describe_physics(p: dict) -> str:
+    s = p["settings"]
+    if "timestep" not in s:  # written before the preset's values were stored (config version < 3)
+        values = "values not stored"
+    else:
+        values = (f"{s['timestep'] * 1e3:g} ms {s['integrator']}, {s['solver']} {s['iterations']} iterations "
+                  f"(line search {s['ls_iterations']}), tolerance {s['tolerance']:g}, {s['cone']} cone")
+    collision = {True: "on", False: "off", None: "not stored"}[p["self_collision"]]
+    return f"preset `{p['preset']}` ({values}); robot self-collision {collision}; {p['runs']} run{'s' if p['runs'] != 1 else ''}"
 
 
 # ---- plotting ------------------------------------------------------------------------------------
@@ -155,6 +178,10 @@ def markdown(res: dict) -> str:
             f"{r['run']} ({r['generations_done']}/{r['generations_expected']} generations)" for r in res["incomplete_runs"]))
     if not res["missing_runs"] and not res["incomplete_runs"]:
         L.append("\nEvery run is complete." if exp is not None else "\nEvery run found is complete.")
+    if len(res["physics"]) == 1:
+        L += ["", f"Physics: {describe_physics(res['physics'][0])}."]
+    else:
+        L += ["", "Physics (the runs differ):", ""] + [f"- {describe_physics(p)}" for p in res["physics"]]
     L += ["", "## Mean population fitness (figure 2)", "",
           "Mean +- std (ddof = 1) over all runs of a budget (controller counts and repetitions pooled); "
           "where runs differ in length, each generation averages the runs that reached it.", "",

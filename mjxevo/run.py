@@ -58,6 +58,7 @@ class RunConfig:
         """What decides the results (the backend is resolved before this is stored)."""
         d = dataclasses.asdict(self)
         d["config_version"] = C.CONFIG_VERSION
+        d["physics_settings"] = dataclasses.asdict(C.physics_preset(self.physics))  # the preset's values, not only its name
         return d
 
 
@@ -279,7 +280,8 @@ class RunState:
         self.checkpoint: dict | None = None
         previous = self.db.get_meta("config") if exists else None
         if previous is None:
-            self.db.write_meta(config=stored, seed=cfg.seed)
+            # The physics a run was simulated with, readable without parsing the config.
+            self.db.write_meta(config=stored, seed=cfg.seed, physics=stored["physics_settings"], self_collision=cfg.body.self_collision)
             return
         old = json.loads(previous) if isinstance(previous, str) else previous
         if old.get("config_version") != C.CONFIG_VERSION:

@@ -36,6 +36,23 @@ PARKED_CULL_RADIUS = 1e6  # a negative bounding radius ranks its pairs last in m
 # parked geoms away does not work: a flipped body would carry them under the ground.)
 
 
+# MJX culls box-box pairs to the `max_geom_pairs` nearest (bounding spheres) per collision
+# group, and groups pairs by (geom types, data ids, condim).  Ridge boxes are 40 m wide, so
+# every robot-ridge pair's sphere gap is about -20 m and would rank before every robot-robot
+# pair: with self-collision on, robot-robot pairs would never be kept on hills.  Box geoms
+# carry no data (id -1, read by nothing else in MJX for boxes), so tagging the terrain's
+# boxes gives robot-terrain pairs a cull group of their own (tests/sim/test_mjx_backend.py).
+TERRAIN_BOX_DATAID = 0
+
+
+def terrain_box_cull_group(m: mujoco.MjModel) -> np.ndarray:
+    """[ngeom] geom_dataid for MJX with the terrain's (world body's) boxes tagged."""
+    dataid = np.array(m.geom_dataid)
+    terrain_boxes = (m.geom_bodyid == 0) & (m.geom_type == mujoco.mjtGeom.mjGEOM_BOX)
+    dataid[terrain_boxes] = TERRAIN_BOX_DATAID
+    return dataid
+
+
 def _parked(m: mujoco.MjModel) -> np.ndarray:
     """[ngeom] bool: the template's parked geoms (written transparent by build_xml)."""
     return m.geom_rgba[:, 3] == 0
@@ -219,7 +236,7 @@ class MjxSimulator:
         first = int(np.argmax(m.geom_bodyid > 0))
         rb[first] = self.core_rbound
         rb[first + 1 :] = self.hfield_rbound
-        return mx.replace(_impl=mx._impl.replace(geom_rbound_hfield=rb))
+        return mx.replace(geom_dataid=terrain_box_cull_group(m), _impl=mx._impl.replace(geom_rbound_hfield=rb))
 
     def _make_reference(self, m: mujoco.MjModel) -> mjx.Model:
         """The template's MJX model, and for each leaf how to read it off a body's MjModel."""

@@ -156,7 +156,12 @@ def test_config_file_and_unknown_keys(tmp_path, capsys):
 
     with RunDatabase(tmp_path / "o" / "c1-s0" / "run.sqlite") as db:
         stored = json.loads(db.get_meta("config"))
+        physics, self_collision = json.loads(db.get_meta("physics")), json.loads(db.get_meta("self_collision"))
     assert stored["terrain"]["hill_height"] == 0.1225 and stored["terrain"]["name"] == "hills"
+    # The meta states the physics the run had: the preset's values (not only its name) and
+    # robot self-collision (on by default, SPEC 1).  Catches a meta that names the preset only.
+    assert physics["name"] == stored["physics"] and {"timestep", "integrator", "iterations", "cone"} <= set(physics)
+    assert physics == stored["physics_settings"] and self_collision is True
     cfg.write_text('[terrain]\nheight = 3\n')
     assert main(["--config", str(cfg), "--out", str(tmp_path / "p"), *SMALL]) == 2
     assert "unknown config key 'height'" in capsys.readouterr().err

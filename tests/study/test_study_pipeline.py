@@ -78,6 +78,10 @@ def test_report_matches_independent_sql(smoke, tmp_path):
         assert (tmp_path / f).stat().st_size > 0, f
     res = json.loads((tmp_path / "report.json").read_text())
     assert res["missing_runs"] == [] and res["incomplete_runs"] == [] and res["n_runs_found"] == 16
+    # The report states the physics every run had (one preset, self-collision on: SPEC 1).
+    assert len(res["physics"]) == 1 and res["physics"][0]["runs"] == 16 and res["physics"][0]["self_collision"] is True
+    md = (tmp_path / "report.md").read_text()
+    assert f"Physics: preset `{res['physics'][0]['preset']}` (" in md and "robot self-collision on; 16 runs" in md
     # 1. each run's last-generation mean population fitness, recomputed in SQL
     for r in res["runs"]:
         g, ev, mean = _sql_last_mean(out / r["run"] / "run.sqlite")

@@ -1,0 +1,298 @@
+"""Fidelity of physics presets on what evolution selects (issue 14), MuJoCo C.
+
+For every candidate preset and terrain, several short evolutions with BO are run *under
+that preset* (mjxevo.run, `--backend mujoco`), then every distinct individual (body +
+learned controller) is re-scored with its learned controller under:
+
+- ``reference`` (SPEC 6: 1 ms RK4, Newton 100 iterations),
+- ``reference`` with the spawn height moved by 1e-6 m (the reference's own noise ceiling),
+- the candidate with the spawn height moved by 1e-6 m (the candidate's own ceiling).
+
+Per run: Spearman's rho(candidate, reference), rho(reference, reference+1e-6),
+rho(candidate, candidate+1e-6); the top 10 by the candidate: mean fitness under both and
+how much of it they keep under ``reference`` (median of the per-individual ratios, and the
+ratio of the means), against what the reference's own top 10 keep under its perturbation.
+The goal (issue 14, both terrains, on the mean over runs): rho(c, r) >= rho(r, r') - 0.03;
+rho(c, c') >= rho(r, r') - 0.05; median kept >= 90 %; mean kept >= the reference's own - 10
+points.  A cost phase then times each preset on the same evolved individuals, one process,
+CPU seconds per 30-s evaluation (robust to a shared machine).
+
+Results are checkpointed to the JSON after every run (a killed bench loses at most one), and
+a rerun skips what the JSON holds: add seeds or presets and run again.
+
+    python bench/bench_evolved_fidelity.py --presets fast,balanced --envs hills --seeds 1 --out /tmp/screen.json
+    nice -n 10 python bench/bench_evolved_fidelity.py --presets fast,f5-conv,balanced --seeds 1-3 --workers 2
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import platform
+import sqlite3
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from mjxevo import config as C  # noqa: E402
+from mjxevo.body.genotype import Body  # noqa: E402
+from mjxevo.run import RunConfig, parse_int_list, run_group  # noqa: E402
+from mjxevo.sim import MujocoBackend, SimSettings  # noqa: E402
+
+PERTURBATION = 1e-6  # m added to the spawn clearance
+TOP = 10
+_REF = C.PHYSICS_PRESETS["reference"]
+_FAST = C.PHYSICS_PRESETS["fast"]
+
+
+def _p(name: str, base: C.PhysicsConfig, **kw) -> C.PhysicsConfig:
+    return dataclasses.replace(base, name=name, **kw)
+
+
+# Candidates beyond the registered presets.  On MuJoCo C, Newton converges in ~2 iterations
+# at 5 ms (fast hits its cap of 4 in ~10 % of steps), so more iterations cost little there;
+# on MuJoCo Warp iterations are nearly free and the time step is what costs.
+CANDIDATES: dict[str, C.PhysicsConfig] = {
+    # 5 ms, converged Newton (fast's cap of 4 iterations removed).
+    "f5-conv": _p("f5-conv", _FAST, iterations=50, ls_iterations=50),
+    # 5 ms, converged, elliptic friction cones (exact Coulomb cone instead of 4 pyramid edges).
+    "f5-ell": _p("f5-ell", _FAST, iterations=50, ls_iterations=50, cone="elliptic"),
+    # 5 ms, converged, elliptic, stiff friction (impratio 10: less creep on slopes).
+    "f5-ell-imp10": _p("f5-ell-imp10", _FAST, iterations=50, ls_iterations=50, cone="elliptic", impratio=10.0),
+    # 5 ms RK4 (the reference's integrator) with a converged solver.
+    "f5-rk4": _p("f5-rk4", _REF, timestep=0.005, iterations=50, ls_iterations=50),
+    # 2.5 ms implicit-fast, converged.
+    "f2.5-conv": _p("f2.5-conv", _FAST, timestep=0.0025, iterations=50, ls_iterations=50),
+    # 2 ms implicit-fast, converged (balanced without its 10-iteration cap).
+    "f2-conv": _p("f2-conv", _FAST, timestep=0.002, iterations=50, ls_iterations=50),
+    # 2.5 ms RK4, converged.
+    "f2.5-rk4": _p("f2.5-rk4", _REF, timestep=0.0025, iterations=50, ls_iterations=50),
+    # 1 ms implicit-fast (the reference's step, other integrator): is it the integrator?
+    "f1-imp": _p("f1-imp", _REF, integrator="implicitfast"),
+}
+
+
+def preset(name: str) -> C.PhysicsConfig:
+    if name in C.PHYSICS_PRESETS:
+        return C.PHYSICS_PRESETS[name]
+    if name in CANDIDATES:
+        return CANDIDATES[name]
+    raise SystemExit(f"--presets {name!r}: allowed {', '.join([*C.PHYSICS_PRESETS, *CANDIDATES])}")
+
+
+def spearman(a, b) -> float:
+    from scipy.stats import spearmanr
+
+    return float(spearmanr(a, b).statistic)
+
+
+# ---- one run -------------------------------------------------------------------------------------
+
+
+def evolve(name: str, env: str, seed: int, a, folder: Path) -> tuple[Path, float]:
+    """The short evolution of the issue under preset ``name`` (reused when already complete)."""
+    C.PHYSICS_PRESETS.setdefault(name, preset(name))  # run_group looks presets up by name
+    cfg = RunConfig(
+        seed=seed, backend="mujoco", physics=name, generations=a.generations,
+        terrain=C.TerrainConfig(env),
+        learn=C.LearnConfig(budget=a.budget),
+        evolve=C.EvolveConfig(population=a.population, offspring=a.offspring, generations=a.generations),
+    )
+    db = folder / cfg.name / "run.sqlite"
+    t0 = time.perf_counter()
+    run_group([cfg], folder, resume=db.exists(), workers=a.workers, quiet=True)
+    return db, time.perf_counter() - t0
+
+
+def individuals(db: Path) -> tuple[list[Body], np.ndarray, np.ndarray]:
+    """Distinct (genotype, learned controller) individuals of a run and their stored fitness."""
+    con = sqlite3.connect(f"file:{db}?mode=ro", uri=True)
+    rows = con.execute("SELECT genotype, learned_params, fitness FROM individuals ORDER BY id").fetchall()
+    con.close()
+    seen, bodies, params, fitness = set(), [], [], []
+    for genotype, learned, fit in rows:
+        if (genotype, learned) in seen:
+            continue
+        seen.add((genotype, learned))
+        bodies.append(Body.from_json(genotype))
+        params.append(json.loads(learned))
+        fitness.append(fit)
+    x = np.zeros((len(params), max(len(p) for p in params)))
+    for i, p in enumerate(params):
+        x[i, : len(p)] = p
+    return bodies, x, np.array(fitness, dtype=float)
+
+
+def score(bodies: list[Body], x: np.ndarray, physics: C.PhysicsConfig, env: str, clearance: float, workers: int) -> np.ndarray:
+    settings = SimSettings(C.BodyConfig(), C.TerrainConfig(env), physics, C.ControlConfig(), C.FitnessConfig(spawn_clearance=clearance))
+    backend = MujocoBackend(settings, len(bodies), workers)
+    try:
+        fitness, _ = backend.evaluate(backend.prepare(bodies), x)
+    finally:
+        backend.close()
+    return fitness
+
+
+def metrics(cand, cand_p, ref, ref_p) -> dict:
+    cand, cand_p, ref, ref_p = (np.asarray(v, dtype=float) for v in (cand, cand_p, ref, ref_p))
+    top = np.argsort(-cand, kind="stable")[:TOP]
+    ref_top = np.argsort(-ref, kind="stable")[:TOP]
+    ratio = np.where(cand[top] > 1e-9, ref[top] / np.where(cand[top] > 1e-9, cand[top], 1.0), np.nan)
+    ref_ratio = np.where(ref[ref_top] > 1e-9, ref_p[ref_top] / np.where(ref[ref_top] > 1e-9, ref[ref_top], 1.0), np.nan)
+    return {
+        "n": int(len(cand)),
+        "rho_cand_ref": spearman(cand, ref),
+        "rho_ref_ref_p": spearman(ref, ref_p),
+        "rho_cand_cand_p": spearman(cand, cand_p),
+        "top_mean_cand": float(cand[top].mean()),
+        "top_mean_ref": float(ref[top].mean()),
+        "top_median_kept": float(np.nanmedian(ratio)),
+        "top_mean_kept": float(ref[top].mean() / cand[top].mean()),
+        "ref_top_median_kept": float(np.nanmedian(ref_ratio)),
+        "ref_top_mean_kept": float(ref_p[ref_top].mean() / ref[ref_top].mean()),
+    }
+
+
+def goal(m: dict) -> dict:
+    """Issue 14's goal on (run-averaged) figures; True where met."""
+    return {
+        "rho": m["rho_cand_ref"] >= m["rho_ref_ref_p"] - 0.03,
+        "own_rho": m["rho_cand_cand_p"] >= m["rho_ref_ref_p"] - 0.05,
+        "median_kept": m["top_median_kept"] >= 0.90,
+        "mean_kept": m["top_mean_kept"] >= m["ref_top_mean_kept"] - 0.10,
+    }
+
+
+def run_one(name: str, env: str, seed: int, a) -> dict:
+    physics = preset(name)
+    db, evolve_s = evolve(name, env, seed, a, a.work / name / env)
+    bodies, x, stored = individuals(db)
+    t0 = time.perf_counter()
+    cand_p = score(bodies, x, physics, env, 0.1 + PERTURBATION, a.workers)
+    ref = stored.copy() if name == "reference" else score(bodies, x, _REF, env, 0.1, a.workers)
+    ref_p = cand_p if name == "reference" else score(bodies, x, _REF, env, 0.1 + PERTURBATION, a.workers)
+    m = metrics(stored, cand_p, ref, ref_p)
+    return {"preset": name, "env": env, "seed": seed, "evolve_wall_s": evolve_s, "rescore_wall_s": time.perf_counter() - t0,
+            **m, "cand": stored.tolist(), "cand_p": cand_p.tolist(), "ref": ref.tolist(), "ref_p": ref_p.tolist(),
+            "genotypes": [b.to_json() for b in bodies], "params": x.tolist()}
+
+
+# ---- aggregation, cost, table --------------------------------------------------------------------
+
+
+KEYS = ("rho_cand_ref", "rho_ref_ref_p", "rho_cand_cand_p", "top_mean_cand", "top_mean_ref", "top_median_kept", "top_mean_kept", "ref_top_mean_kept")
+
+
+def summary(runs: list[dict]) -> list[dict]:
+    rows = []
+    for name in dict.fromkeys(r["preset"] for r in runs):
+        for env in dict.fromkeys(r["env"] for r in runs):
+            rs = [r for r in runs if r["preset"] == name and r["env"] == env]
+            if not rs:
+                continue
+            m = {k: float(np.mean([r[k] for r in rs])) for k in KEYS}
+            m["worst_rho_cand_ref"] = float(min(r["rho_cand_ref"] for r in rs))
+            m["worst_top_median_kept"] = float(min(r["top_median_kept"] for r in rs))
+            rows.append({"preset": name, "env": env, "runs": len(rs), "seeds": [r["seed"] for r in rs],
+                         "individuals": int(sum(r["n"] for r in rs)), **m, "goal": goal(m)})
+    return rows
+
+
+def cost(result: dict, names: list[str], n_bodies: int) -> list[dict]:
+    """CPU s per 30-s evaluation of each preset on the same evolved individuals (one process)."""
+    out = []
+    for env in dict.fromkeys(r["env"] for r in result["runs"]):
+        pool = [(r["ref"][i], g, r["params"][i]) for r in result["runs"] if r["env"] == env for i, g in enumerate(r["genotypes"])]
+        pool.sort(key=lambda t: -t[0])  # the fittest gaits (they move the most, touch the most)
+        chosen = pool[:n_bodies]
+        bodies = [Body.from_json(g) for _, g, _ in chosen]
+        x = np.zeros((len(chosen), max(len(p) for *_, p in chosen)))
+        for i, (*_, p) in enumerate(chosen):
+            x[i, : len(p)] = p
+        for name in names:
+            t0 = time.process_time()
+            score(bodies, x, preset(name), env, 0.1, workers=1)
+            s = (time.process_time() - t0) / len(bodies)
+            out.append({"preset": name, "env": env, "bodies": len(bodies), "cpu_s_per_eval": s})
+            print(f"cost {env:5} {name:14} {s:.3f} CPU s per 30-s evaluation", flush=True)
+    return out
+
+
+def describe(name: str) -> str:
+    p = preset(name)
+    extra = "".join([f", {p.cone}" if p.cone != "pyramidal" else "", f", impratio {p.impratio:g}" if p.impratio != 1 else "",
+                     f", noslip {p.noslip_iterations}" if p.noslip_iterations else ""])
+    return f"{p.timestep * 1e3:g} ms {p.integrator}, Newton {p.iterations}/{p.ls_iterations}{extra}"
+
+
+def table(result: dict) -> str:
+    cost_of = {(c["preset"], c["env"]): c["cpu_s_per_eval"] for c in result.get("cost", [])}
+    lines = ["| preset | terrain | runs | individuals | C s/eval | rho(p, ref) | rho(ref, ref') | rho(p, p') | top-10 mean p -> ref (m) "
+             "| top-10 median kept | top-10 mean kept (ref's own) | goal |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    for s in result["summary"]:
+        c = cost_of.get((s["preset"], s["env"]))
+        met = "yes" if all(s["goal"].values()) else "no: " + ", ".join(k for k, v in s["goal"].items() if not v)
+        lines.append(
+            f"| {s['preset']} ({describe(s['preset'])}) | {s['env']} | {s['runs']} | {s['individuals']} | {'' if c is None else f'{c:.3f}'} "
+            f"| {s['rho_cand_ref']:.2f} (min {s['worst_rho_cand_ref']:.2f}) | {s['rho_ref_ref_p']:.2f} | {s['rho_cand_cand_p']:.2f} "
+            f"| {s['top_mean_cand']:.3f} -> {s['top_mean_ref']:.3f} | {100 * s['top_median_kept']:.0f} % (min {100 * s['worst_top_median_kept']:.0f} %) "
+            f"| {100 * s['top_mean_kept']:.0f} % ({100 * s['ref_top_mean_kept']:.0f} %) | {met} |")
+    return "\n".join(lines)
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--presets", default="fast,balanced", help=f"registered: {', '.join(C.PHYSICS_PRESETS)}; candidates: {', '.join(CANDIDATES)}")
+    p.add_argument("--envs", default="flat,hills")
+    p.add_argument("--seeds", default="1-3")
+    p.add_argument("--budget", type=int, default=20)
+    p.add_argument("--population", type=int, default=10)
+    p.add_argument("--offspring", type=int, default=6)
+    p.add_argument("--generations", type=int, default=5)
+    p.add_argument("--workers", type=int, default=2)
+    p.add_argument("--cost-bodies", type=int, default=12, help="evolved individuals per terrain timed in the cost phase (0: skip it)")
+    p.add_argument("--work", type=Path, default=Path("/tmp/mjxevo-evolved-fidelity"), help="run folders (reused when complete)")
+    p.add_argument("--out", type=Path, default=ROOT / "bench" / "evolved-fidelity.json")
+    a = p.parse_args()
+    names = a.presets.split(",")
+    for n in names:
+        preset(n)
+    seeds = parse_int_list(a.seeds, "--seeds")
+    result = json.loads(a.out.read_text()) if a.out.exists() else {"runs": []}
+    result.update(bench="evolved_fidelity", machine=f"{platform.node()} {platform.machine()} {platform.processor()}",
+                  command=" ".join(sys.argv), protocol={k: getattr(a, k) for k in ("budget", "population", "offspring", "generations", "workers")},
+                  presets={n: dataclasses.asdict(preset(n)) for n in {*names, *(r["preset"] for r in result["runs"])}})
+    done = {(r["preset"], r["env"], r["seed"]) for r in result["runs"]}
+    a.out.parent.mkdir(parents=True, exist_ok=True)
+    for seed in seeds:  # seed-major: every preset gets its first runs before anyone gets a third
+        for env in a.envs.split(","):
+            for name in names:
+                if (name, env, seed) in done:
+                    continue
+                r = run_one(name, env, seed, a)
+                result["runs"].append(r)
+                result["summary"] = summary(result["runs"])
+                result["date"] = time.strftime("%Y-%m-%d %H:%M:%S")
+                a.out.write_text(json.dumps(result, indent=1))
+                print(f"{name:14} {env:5} seed {seed}: n {r['n']}  rho(p,ref) {r['rho_cand_ref']:.2f}  rho(ref,ref') {r['rho_ref_ref_p']:.2f}  "
+                      f"rho(p,p') {r['rho_cand_cand_p']:.2f}  top10 {r['top_mean_cand']:.3f} -> {r['top_mean_ref']:.3f}  "
+                      f"median kept {100 * r['top_median_kept']:.0f} %  mean kept {100 * r['top_mean_kept']:.0f} % "
+                      f"(ref's own {100 * r['ref_top_mean_kept']:.0f} %)  [{r['evolve_wall_s']:.0f} + {r['rescore_wall_s']:.0f} s]", flush=True)
+    result["summary"] = summary(result["runs"])
+    if a.cost_bodies:
+        result["cost"] = cost(result, list(dict.fromkeys([*(s["preset"] for s in result["summary"]), "reference"])), a.cost_bodies)
+    a.out.write_text(json.dumps(result, indent=1))
+    print(table(result))
+    print(f"wrote {a.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
