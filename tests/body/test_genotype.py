@@ -72,38 +72,59 @@ def test_controller_layout_and_neighbours():
 
 
 def test_exported_geometry_and_mass_match_spec():
+    """Every module box and mass of a random body, against SPEC 1's numbers as literals
+    (catches a wrong default in config.py, which a comparison with the defaults would not)."""
     rng = np.random.default_rng(5)
     body = random_body(rng, 15, 2)
     n_bricks = sum(m.type == BRICK for m in body.modules())
-    expected_mass = GEOM.core_mass + n_bricks * GEOM.brick_mass + body.n_hinges * (GEOM.hinge_frame_mass + GEOM.servo1_mass + GEOM.servo2_mass)
+    expected_mass = 0.250 + n_bricks * 0.030 + body.n_hinges * (0.011 + 0.058 + 0.020)
     lay = layout(body, GEOM)
     assert total_mass(lay) == pytest.approx(expected_mass)
     xml = body_to_mjcf(body, BodyConfig(), TerrainConfig("flat"), PHYSICS_PRESETS["reference"])
     m = mujoco.MjModel.from_xml_string(xml)
     assert m.body_mass[1:].sum() == pytest.approx(expected_mass, rel=1e-9)
     assert m.nu == 2 * body.n_hinges and m.nsensor == body.n_hinges
+    # SPEC 6: the reference physics.
     assert m.opt.timestep == 0.001 and m.opt.integrator == mujoco.mjtIntegrator.mjINT_RK4
-    assert np.allclose(m.jnt_range[1:], [-GEOM.joint_range, GEOM.joint_range])
+    assert m.opt.solver == mujoco.mjtSolver.mjSOL_NEWTON and m.opt.iterations == 100 and m.opt.tolerance == 1e-8
+    assert m.opt.cone == mujoco.mjtCone.mjCONE_PYRAMIDAL
+    assert np.allclose(m.jnt_range[1:], [-1.047197551, 1.047197551])
     # SPEC 1: the torque limit bounds the joint's total actuator torque, not each actuator.
     assert np.allclose(m.jnt_actfrcrange[1:], [-0.948013269, 0.948013269]) and m.jnt_actfrclimited[1:].all()
     assert not m.actuator_forcelimited.any()
-    sizes = sorted({tuple(np.round(2 * s, 7)) for s in m.geom_size[1:]})
-    allowed = {tuple(np.round(s, 7)) for s in [(GEOM.core_size,) * 3, (GEOM.brick_size,) * 3, GEOM.hinge_frame_size, GEOM.servo1_size, GEOM.servo2_size]}
-    assert set(sizes) <= allowed
+    assert np.allclose(m.dof_armature[6:], 0.02)
+    # Position servo kp = 5 (force 5 (ctrl - q)), velocity servo kv = 0.05 (force 0.05 (ctrl - qdot)).
+    assert np.allclose(m.actuator_gainprm[0::2, 0], 5.0) and np.allclose(m.actuator_biasprm[0::2, :3], [0, -5.0, 0])
+    assert np.allclose(m.actuator_gainprm[1::2, 0], 0.05) and np.allclose(m.actuator_biasprm[1::2, :3], [0, 0, -0.05])
+    # Contacts: MuJoCo defaults (condim 3, friction 1 / 0.005 / 0.0001).
+    assert (m.geom_condim == 3).all() and np.allclose(m.geom_friction, [1, 0.005, 0.0001])
+    sizes = {tuple(np.round(2 * s, 7)) for s in m.geom_size[1:]}
+    spec_boxes = {(0.089,) * 3, (0.0603,) * 3, (0.018, 0.053, 0.0165891), (0.0583, 0.0512, 0.020), (0.002, 0.053, 0.053)}
+    assert sizes <= {tuple(np.round(b, 7)) for b in spec_boxes} and (0.089, 0.089, 0.089) in sizes
+    assert np.allclose(m.site_size, 0.035)  # touch sensor boxes
 
 
 def test_hinge_chain_distances_follow_spec():
+    """Core -> hinge -> brick along +x, every offset of SPEC 1 as a literal, on the exported
+    MuJoCo model: frame centre at slot + 0.009, joint at slot + 0.034525, servo1 at joint +
+    0.018, servo2 at joint + 0.04815, the next slot at joint + 0.04915, the touch site 0.08
+    along the link.  The core's front slot is 0.0445 from its centre."""
     core = Module(CORE)
     core.children["front"] = Module(HINGE, controller=0, children={"front": Module(BRICK)})
-    lay = layout(Body(core), GEOM)
-    hinge = lay.clusters[1]
-    slot = GEOM.core_size / 2
-    assert hinge.world_pos[0] == pytest.approx(slot + GEOM.hinge_joint_offset)
-    brick = hinge.geoms[-1]
-    assert brick.role == "brick"
-    assert hinge.world_pos[0] + brick.pos[0] == pytest.approx(slot + GEOM.hinge_joint_offset + GEOM.hinge_next_slot_offset + GEOM.brick_size / 2)
-    frame = [g for g in lay.clusters[0].geoms if g.role == "hinge_frame"][0]
-    assert frame.pos[0] == pytest.approx(slot + GEOM.hinge_frame_offset)
+    m = mujoco.MjModel.from_xml_string(body_to_mjcf(Body(core), BodyConfig(), TerrainConfig("flat"), PHYSICS_PRESETS["fast"]))
+    link = 2  # world 0, core cluster 1, the hinge's moving link 2
+    assert m.body_parentid[link] == 1
+    np.testing.assert_allclose(m.body_pos[link], [0.0445 + 0.034525, 0, 0], atol=1e-12)
+    core_geoms = {round(float(2 * m.geom_size[g][0]), 7): m.geom_pos[g] for g in np.flatnonzero(m.geom_bodyid == 1)}
+    np.testing.assert_allclose(core_geoms[0.018], [0.0445 + 0.009, 0, 0], atol=1e-12)  # hinge frame
+    link_geoms = {round(float(2 * m.geom_size[g][0]), 7): m.geom_pos[g] for g in np.flatnonzero(m.geom_bodyid == link)}
+    np.testing.assert_allclose(link_geoms[0.0583], [0.018, 0, 0], atol=1e-12)  # servo1
+    np.testing.assert_allclose(link_geoms[0.002], [0.04815, 0, 0], atol=1e-12)  # servo2
+    np.testing.assert_allclose(link_geoms[0.0603], [0.04915 + 0.0603 / 2, 0, 0], atol=1e-12)  # brick past the next slot
+    np.testing.assert_allclose(m.site_pos[0], [0.08, 0, 0], atol=1e-12)
+    assert m.jnt_axis[1].tolist() == [0, 1, 0]  # the joint axis is local y
+    # Masses per rigid body: core 0.25 + frame 0.011; link: servo1 0.058 + servo2 0.020 + brick 0.030.
+    assert m.body_mass[1] == pytest.approx(0.261) and m.body_mass[link] == pytest.approx(0.108)
 
 
 def test_spawn_puts_bounding_box_bottom_above_ground():
