@@ -55,8 +55,8 @@ def nodes_from_layout(lay: BodyLayout) -> list[NodeSpec]:
     return nodes
 
 
-def parked_geom() -> GeomSlot:
-    return GeomSlot(np.full(3, PARKED_HALF_SIZE), np.zeros(3), np.array([1.0, 0, 0, 0]), PARKED_MASS, parked=True)
+def parked_geom(pos=(0.0, 0.0, 0.0)) -> GeomSlot:
+    return GeomSlot(np.full(3, PARKED_HALF_SIZE), np.asarray(pos, dtype=float), np.array([1.0, 0, 0, 0]), PARKED_MASS, parked=True)
 
 
 def spawn_height(lay: BodyLayout, terrain: TerrainConfig, clearance: float) -> float:

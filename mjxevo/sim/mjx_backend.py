@@ -31,9 +31,10 @@ from mjxevo.sim import template as tmpl
 PARKED_MARGIN = -1e3  # a geom with this margin can never be in contact (MJX-NOTES)
 PARKED_CULL_RADIUS = 1e6  # a negative bounding radius ranks its pairs last in max_geom_pairs
 # With `max_contact_points` MJX keeps the deepest contact candidates.  A parked geom is a
-# 1 mm box at its body's origin, which lies inside the robot, so its candidates are never
-# deeper than a real penetrating contact (dist < 0) and cannot crowd one out.  (Moving
-# parked geoms away does not work: a flipped body would carry them under the ground.)
+# 2 mm box inside the robot (a lattice point near its node's origin, in servo1 or the core:
+# mjxevo.sim.template), so its terrain candidates are never deeper than a real penetrating
+# contact, and parked boxes never touch each other.  (Moving parked geoms away does not
+# work: a flipped body would carry them under the ground.)
 
 
 # MJX culls box-box pairs to the `max_geom_pairs` nearest (bounding spheres) per collision
@@ -253,7 +254,8 @@ class MjxSimulator:
     # ---- device side ------------------------------------------------------------------
     def rollout(self, batch: Batch, learned: jax.Array, record: bool = False):
         """learned [batch_size, 5 * max_sets] -> (fitness [B], nonfinite [B]); with ``record``
-        also the core position [B, T, 3] and the active contact count [B, T] after each tick."""
+        also the core position [B, T, 3] and the active contact count [B, T] after each tick,
+        with ``record="joints"`` also the template's hinge angles [B, T, H]."""
         # On the CPU, MJX's Cholesky factorisations are traced as plain jnp loops instead of
         # batched LAPACK calls, which can deadlock XLA's 2-thread pool (mjxevo/linalg.py).
         with plain_cholesky_in_jax_scipy(jax.default_backend() == "cpu"):
@@ -310,7 +312,8 @@ def rollout_one(model, data0, set_slot, hinge_active, neighbours, learned, *, co
         target, phase = control_step(phase, touch, params, neighbours, control, joint_range, jnp)
         d = d.replace(ctrl=d.ctrl.at[0::2].set(target * mask))
         d = jax.lax.fori_loop(0, substeps, physics_step, d, unroll=unroll)
-        return (d, phase), ((d.qpos[:3], active_contacts(d)) if record else None)
+        recorded = (d.qpos[:3], active_contacts(d)) + ((d.qpos[7:],) if record == "joints" else ())
+        return (d, phase), (recorded if record else None)
 
     (data, _), traj = jax.lax.scan(control_tick, (data, jnp.zeros(n_h, data.qpos.dtype)), None, length=control.control_steps)
     end = data.qpos[:3]

@@ -174,19 +174,38 @@ def embed(template: Template, lay: BodyLayout) -> list[int] | None:
     return mapping
 
 
+# Where parked geoms sit, in their node's frame: every geom slot of the template gets its own
+# point of a 3-mm lattice, so two parked 2-mm boxes never touch (with self-collision, MJX
+# evaluates parked-parked pairs when a small body leaves the robot-robot cull short of real
+# pairs, and coincident parked boxes, 2 mm deep in each other, filled every contact slot of
+# the `max_contacts` cap).  The lattice spans x 0..36 mm, y +-18 mm, z +-6 mm from the node's
+# origin: inside servo1 for a hinge node (its origin is the joint; servo1 spans x -11..47 mm,
+# y +-25.6 mm, z +-10 mm) and inside the core for the root, so a parked geom's terrain
+# contacts are never deeper than its container's.  Unused nodes sit at their parent's origin.
+PARKED_LATTICE_STEP = 0.003
+_LATTICE_SHAPE = (13, 13, 5)
+
+
+def parked_position(slot: int) -> np.ndarray:
+    i, j, k = np.unravel_index(slot % int(np.prod(_LATTICE_SHAPE)), _LATTICE_SHAPE)
+    return PARKED_LATTICE_STEP * np.array([i, j - 6, k - 2], dtype=float)
+
+
 def template_nodes(template: Template, lay: BodyLayout, mapping: list[int]) -> list[NodeSpec]:
     """NodeSpecs of the template with the body's clusters in place and the rest parked."""
     own = nodes_from_layout(lay)
     hosted = {t: own[c] for c, t in enumerate(mapping)}
     out = []
+    first_slot = np.cumsum((0,) + template.geom_slots)
     for t, parent in enumerate(template.parents):
         slots = template.geom_slots[t]
         if t in hosted:
             n = hosted[t]
-            geoms = list(n.geoms) + [parked_geom() for _ in range(slots - len(n.geoms))]
+            geoms = list(n.geoms) + [parked_geom(parked_position(first_slot[t] + k)) for k in range(len(n.geoms), slots)]
             out.append(NodeSpec(parent, n.pos, n.quat, geoms, True, n.touch_pos))
         else:
-            out.append(NodeSpec(parent, np.zeros(3), np.array([1.0, 0, 0, 0]), [parked_geom() for _ in range(slots)], False))
+            geoms = [parked_geom(parked_position(first_slot[t] + k)) for k in range(slots)]
+            out.append(NodeSpec(parent, np.zeros(3), np.array([1.0, 0, 0, 0]), geoms, False))
     return out
 
 

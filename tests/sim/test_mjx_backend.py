@@ -1,19 +1,29 @@
-"""MJX backend: padded template == own model == MuJoCo C; no recompiles; NaN -> 0 + flag.
+"""MJX backend: padded template == own model == MuJoCo C; no recompiles; NaN -> 0 + flag;
+self-contacts and ridge contacts both survive the pair cull; parked geoms never collide.
 
 Physics here is converged (50 solver iterations) so that padding cannot change where an
-unconverged solve stops (MJX-NOTES); horizons are short to keep CPU time small.
+unconverged solve stops (MJX-NOTES); horizons are short to keep CPU time small.  Every
+parity tolerance comes with its null: the same comparison against the same bodies with
+dead actuators (zero gains) must fail it, so a tolerance cannot pass a robot that does
+not act.  Self-collision is on (the default, SPEC 1).
 """
 
 import dataclasses
 
+import jax
+import mujoco
 import numpy as np
 import pytest
+from mujoco import mjx
 
 from mjxevo.body import random_body
+from mjxevo.body.genotype import Body
+from mjxevo.body.layout import layout
 from mjxevo.body.mjcf import body_to_mjcf
 from mjxevo.config import BodyConfig, ControlConfig, FitnessConfig, PhysicsConfig, TerrainConfig
 from mjxevo.control import hinge_genes
-from mjxevo.sim.cpu import CpuJob, rollout
+from mjxevo.sim import template as tmpl
+from mjxevo.sim.cpu import CpuJob, compiled_model, rollout
 from mjxevo.sim.mjx_backend import MjxSimulator, compile_count
 
 CONVERGED = PhysicsConfig("converged", timestep=0.005, integrator="implicitfast", iterations=50, ls_iterations=50, tolerance=1e-10)
@@ -22,15 +32,21 @@ FIT = FitnessConfig()
 BODY = BodyConfig()
 N = 4
 
-# Stated tolerances (core position, m, over 1 s):
-# Padded template vs the body's own unpadded MJX model.  On hills the two drift apart
-# slowly even in float64 (2e-4 m after 1 s; 1.7e-3 m in float32): heightfield contacts
-# are sensitive to the extra (inactive) constraint rows.  Measured, see docs/design.md.
+# Stated tolerances, each measured on these bodies next to its null (dead actuators):
+# Padded template vs the body's own unpadded MJX model (core position, m, over 1 s).  On
+# hills the two drift apart slowly even in float64 (2e-4 m after 1 s; 1.7e-3 m in float32).
 PAD_TOL = {"flat": 1e-4, "hills": 5e-3}
-C_TOL_BEFORE_CONTACT = 1e-5  # MJX vs MuJoCo C while airborne (same model, same integrator)
-# MJX vs MuJoCo C overall: MJX's box-plane contact points differ from C's for thin boxes
-# (servo2 is 2 mm thick), and MJX collides boxes with heightfield prisms differently from C
-# (measured 12.8 cm over 1 s for one hills body): see docs/design.md.
+# MJX vs MuJoCo C while airborne (the ticks before the first contact): same model, same
+# integrator; the joint-level torque clamp under saturation leaves ~1e-5 m.
+AIRBORNE_TOL = 2e-5
+# MJX vs MuJoCo C, hinge angles (rad) over 1 s: the servos track their targets through the
+# contacts, so joint angles are what actuation changes most (dead joints flop by tenths of
+# a radian) and what contact details change least.
+JOINT_TOL = {"flat": 0.05, "hills": 0.05}
+# MJX vs MuJoCo C, core position overall: MJX's box-plane contact points differ from C's for
+# thin boxes (servo2 is 2 mm thick), up to ~5 cm over 1 s, which is as much as actuation moves
+# these bodies: this bound catches gross errors (masses, gravity, a wrong terrain), not
+# actuation; the joint and airborne comparisons do (docs/design.md).
 C_TOL = {"flat": 0.05, "hills": 0.15}
 
 
@@ -41,9 +57,30 @@ def _terrain(env):
 
 def _bodies(seed):
     rng = np.random.default_rng(seed)
-    bodies = [random_body(rng, int(rng.integers(5, 11)), 4) for _ in range(N)]
+    bodies = [random_body(rng, int(rng.integers(5, 11)), 4, geometry=BODY.geometry) for _ in range(N)]
     learned = rng.random((N, 40)).astype(np.float32)
     return bodies, learned
+
+
+def _dead(batch):
+    """The same stacked batch with every actuator gain and bias zeroed (limp joints): per-body
+    values, so the compiled rollout is reused."""
+    m = batch.model
+    return dataclasses.replace(batch, model=m.replace(actuator_gainprm=0 * m.actuator_gainprm, actuator_biasprm=0 * m.actuator_biasprm))
+
+
+def _c_run(env, body, learned, dead=False):
+    """MuJoCo C: core positions [T, 3], hinge angles [T, h] after each tick, fitness."""
+    xml = body_to_mjcf(body, BODY, _terrain(env), CONVERGED)
+    model = compiled_model(xml)
+    if dead:
+        model = mujoco.MjModel.from_xml_string(xml)
+        model.actuator_gainprm[:] = 0
+        model.actuator_biasprm[:] = 0
+    joints = []
+    r = rollout(CpuJob(xml, hinge_genes(body, learned), body.neighbour_matrix()), CONTROL, FIT, BODY.geometry.joint_range,
+                record=True, model=model, observer=lambda tick, d: joints.append(d.qpos[7:].copy()) if tick >= 0 else None)
+    return r.trajectory[1:], np.array(joints), r.fitness
 
 
 @pytest.fixture(scope="module", params=["flat", "hills"])
@@ -52,38 +89,62 @@ def padded(request):
     bodies, learned = _bodies(3 if env == "flat" else 4)
     sim = MjxSimulator(BODY, _terrain(env), CONVERGED, CONTROL, FIT, batch_size=N)
     batch = sim.stack(bodies, verify=True)
-    fit, bad, traj, contacts = sim.rollout(batch, learned, record=True)
-    return env, sim, bodies, learned, np.asarray(fit), np.asarray(bad), np.asarray(traj), np.asarray(contacts)
+    fit, bad, traj, contacts, angles = (np.asarray(v) for v in sim.rollout(batch, learned, record="joints"))
+    # The template's hinge angles of each body, in the body's own hinge order.
+    slots = [tmpl.hinge_slots(sim.template, tmpl.embed(sim.template, layout(b, BODY.geometry))) for b in bodies]
+    joints = [angles[i][:, s] for i, s in enumerate(slots)]
+    c = [_c_run(env, b, learned[i]) for i, b in enumerate(bodies)]
+    c_dead = [_c_run(env, b, learned[i], dead=True) for i, b in enumerate(bodies)]
+    return dict(env=env, sim=sim, batch=batch, bodies=bodies, learned=learned, fit=fit, bad=bad, traj=traj, contacts=contacts,
+                joints=joints, c=c, c_dead=c_dead)
 
 
 def test_template_pads_bodies(padded):
-    env, sim, bodies, *_ = padded
+    sim, bodies = padded["sim"], padded["bodies"]
     assert sim.template.n_hinges >= max(b.n_hinges for b in bodies)
     assert sim.template.n_geoms >= max(int((sim.body_model(b)[0].geom_bodyid > 0).sum()) for b in bodies)
 
 
-def test_padded_equals_own_model_and_mujoco_c(padded):
-    env, sim, bodies, learned, fit, bad, traj, _ = padded
-    assert not bad.any()
-    terrain = _terrain(env)
+def test_padded_equals_own_model_and_dead_actuators_fail(padded):
+    """Catches padding that changes the physics (parked geoms colliding, masses, gains of the
+    wrong slot); the null (the own model with dead actuators) must fail the same tolerance."""
+    r = padded
+    env = r["env"]
+    assert not r["bad"].any()
     for i in (0, 1):  # two bodies against their own unpadded template: one compile each
-        own = MjxSimulator(BODY, terrain, CONVERGED, CONTROL, FIT, batch_size=1, geom_headroom=0, geom_headroom_factor=1.0, lookahead_adds=0)
-        f_own, _, t_own, _ = own.rollout(own.stack([bodies[i]]), learned[i : i + 1], record=True)
-        assert own.template.n_nodes == bodies[i].n_hinges + 1
-        assert np.abs(np.asarray(t_own)[0] - traj[i]).max() < PAD_TOL[env]
-    for i, body in enumerate(bodies):
-        xml = body_to_mjcf(body, BODY, terrain, CONVERGED)
-        c = rollout(CpuJob(xml, hinge_genes(body, learned[i]), body.neighbour_matrix()), CONTROL, FIT, BODY.geometry.joint_range, record=True)
-        err = np.abs(c.trajectory[1:] - traj[i]).max(axis=1)
-        assert err[0] < C_TOL_BEFORE_CONTACT  # the first 50 ms: falling freely under actuation
-        assert err.max() < C_TOL[env]
-        assert abs(c.fitness - fit[i]) < C_TOL[env]
+        own = MjxSimulator(BODY, _terrain(env), CONVERGED, CONTROL, FIT, batch_size=1, geom_headroom=0, geom_headroom_factor=1.0, lookahead_adds=0)
+        batch = own.stack([r["bodies"][i]])
+        _, _, t_own, _ = own.rollout(batch, r["learned"][i : i + 1], record=True)
+        _, _, t_dead, _ = own.rollout(_dead(batch), r["learned"][i : i + 1], record=True)
+        assert own.template.n_nodes == r["bodies"][i].n_hinges + 1
+        assert np.abs(np.asarray(t_own)[0] - r["traj"][i]).max() < PAD_TOL[env]
+        assert np.abs(np.asarray(t_dead)[0] - r["traj"][i]).max() > PAD_TOL[env]
+
+
+def test_mjx_equals_mujoco_c_and_dead_actuators_fail(padded):
+    """MJX vs MuJoCo C on the same bodies: airborne core positions, hinge angles throughout,
+    core positions and fitness within the gross bound.  Nulls: C with dead actuators fails the
+    airborne and the joint tolerance.  Catches a controller that does not drive the joints, a
+    hinge order that differs between backends, a wrong torque limit or servo gain in MJX."""
+    r = padded
+    env = r["env"]
+    for i in range(N):
+        c_traj, c_joints, c_fit = r["c"][i]
+        d_traj, d_joints, _ = r["c_dead"][i]
+        airborne = int(np.argmax(r["contacts"][i] > 0))  # ticks before MJX's first contact
+        assert airborne >= 1  # premise: spawned above the ground
+        assert np.abs(c_traj[:airborne] - r["traj"][i][:airborne]).max() < AIRBORNE_TOL
+        assert np.abs(d_traj[:airborne] - r["traj"][i][:airborne]).max() > AIRBORNE_TOL
+        assert np.abs(c_joints - r["joints"][i]).max() < JOINT_TOL[env]
+        assert np.abs(d_joints - r["joints"][i]).max() > JOINT_TOL[env]
+        assert np.abs(c_traj - r["traj"][i]).max() < C_TOL[env]
+        assert abs(c_fit - r["fit"][i]) < C_TOL[env]
 
 
 def test_contact_cap_drops_only_empty_contact_slots(padded):
     """max_contacts keeps the deepest candidates: with fewer real contacts than the cap the
     rollout equals the uncapped one (the cap only removes empty constraint rows)."""
-    env, sim, bodies, learned, fit, bad, traj, contacts = padded
+    env, sim, bodies, learned, traj, contacts = (padded[k] for k in ("env", "sim", "bodies", "learned", "traj", "contacts"))
     assert CONVERGED.max_contacts > 0 and 4 * sim.template.n_geoms > CONVERGED.max_contacts  # the cap is active
     uncapped = dataclasses.replace(CONVERGED, max_contacts=0, max_geom_pairs=0)
     free = MjxSimulator(BODY, _terrain(env), uncapped, CONTROL, FIT, batch_size=N)
@@ -96,7 +157,7 @@ def test_contact_cap_drops_only_empty_contact_slots(padded):
 
 
 def test_new_bodies_in_the_template_do_not_recompile(padded):
-    env, sim, bodies, learned, fit, *_ = padded
+    sim, bodies, learned, fit = (padded[k] for k in ("sim", "bodies", "learned", "fit"))
     sim.rollout(sim.stack(bodies), learned)  # the production (non-recording) rollout: compiled once here
     before = compile_count()
     # Same bodies in another order, and a new body that fits the template.
@@ -110,10 +171,86 @@ def test_new_bodies_in_the_template_do_not_recompile(padded):
 
 
 def test_nonfinite_physics_gives_zero_and_flag(padded):
-    env, sim, bodies, learned, *_ = padded
+    sim, bodies, learned = (padded[k] for k in ("sim", "bodies", "learned"))
     bad_learned = learned.copy()
     bad_learned[1] = np.nan
     f, bad = sim.rollout(sim.stack(bodies), bad_learned)
     f, bad = np.asarray(f), np.asarray(bad)
     assert bad[1] and f[1] == 0.0
     assert not bad[[0, 2, 3]].any()
+
+
+# A body whose boxes interpenetrate at rest (the EA never makes one; the simulator takes it):
+# a link's brick sits 14.35 mm deep in the servo of a sibling hinge's link (MuJoCo C agrees).
+OVERLAPPING = ('{"core":{"children":{"down":{"controller":0,"rotation":1,"type":"hinge"},"left":{"children":{"right":{"children":'
+               '{"front":{"children":{"up":{"rotation":3,"type":"brick"}},"rotation":0,"type":"brick"}},"controller":0,"rotation":1,'
+               '"type":"hinge"}},"rotation":1,"type":"brick"},"up":{"controller":0,"rotation":2,"type":"hinge"}},"type":"core"},"n_controllers":1}')
+
+
+def _contacts_at_rest(sim, body, sink, physics=CONVERGED):
+    """MJX and MuJoCo C contacts of ``body`` (in ``sim``'s template) at rest, lowered by
+    ``sink`` below its spawn height: per backend (robot-robot depths, touched terrain geoms),
+    and MJX's (geom pairs, dist) with a parked flag."""
+    from mjxevo.sim.mjx_backend import _parked
+
+    batch = sim.stack([body])
+    mx = jax.tree.map(lambda x: x[0], batch.model)
+    d = mjx.make_data(mx)
+    qpos = np.asarray(mx.qpos0).copy()
+    qpos[2] -= sink
+    d = jax.jit(mjx.forward)(mx, d.replace(qpos=qpos))
+    m = sim.body_model(body)[0]
+    c = d._impl.contact
+    geom, dist, active = np.asarray(c.geom), np.asarray(c.dist), np.asarray(c.dist < c.includemargin)
+    robot, parked = m.geom_bodyid > 0, _parked(m)
+    mjx_self = sorted(-dist[active & robot[geom].all(1)])
+    mjx_terrain = set(geom[active & ~robot[geom].all(1)].min(1).tolist())
+    cm = mujoco.MjModel.from_xml_string(body_to_mjcf(body, BODY, sim.terrain, physics))
+    cd = mujoco.MjData(cm)
+    cd.qpos[:] = cm.qpos0
+    cd.qpos[2] -= sink
+    mujoco.mj_forward(cm, cd)
+    con = cd.contact[: cd.ncon]
+    c_robot = cm.geom_bodyid > 0
+    c_self = sorted(-x.dist for x in con if c_robot[x.geom1] and c_robot[x.geom2] and x.dist < 0)
+    c_terrain = {int(min(x.geom1, x.geom2)) for x in con if not (c_robot[x.geom1] and c_robot[x.geom2]) and x.dist < 0}
+    return (mjx_self, mjx_terrain), (c_self, c_terrain), (geom, dist, parked[geom].any(1))
+
+
+@pytest.mark.parametrize("env", ["flat", "hills"])
+def test_self_contacts_and_terrain_contacts_both_survive_the_cull(env):
+    """The overlapping body pressed 1 mm into the terrain (on hills: into the first ridge's
+    slope), among bigger bodies: MJX keeps its self-contact (as deep as MuJoCo C finds it) and
+    touches the same terrain geoms as C.  Catches robot-robot pairs culled away (on hills,
+    40-m-wide ridge boxes rank first by bounding sphere: one cull group for both kinds would
+    keep no robot-robot pair) and ridge pairs crowded out by robot-robot ones."""
+    bodies, _ = _bodies(3)
+    sim = MjxSimulator(BODY, _terrain(env), CONVERGED, CONTROL, FIT, batch_size=1)
+    body = Body.from_json(OVERLAPPING)
+    sim.fit(bodies + [body])
+    (mjx_self, mjx_terrain), (c_self, c_terrain), _ = _contacts_at_rest(sim, body, sink=FIT.spawn_clearance + 1e-3)
+    assert c_self and c_terrain  # premise: C finds both kinds
+    assert mjx_self and max(mjx_self) == pytest.approx(max(c_self), abs=1e-4) == pytest.approx(0.01435, abs=1e-4)
+    assert mjx_terrain == c_terrain
+    if env == "hills":
+        assert len(c_terrain - {0}) >= 1  # a ridge box (geom 0 is the ground plane)
+
+
+def test_parked_geoms_never_fill_the_contact_cap():
+    """A small body in a large template, pressed 1 mm into the ground: every contact slot that
+    the `max_contacts` cap keeps and that involves a parked geom has positive distance, and the
+    real ground contacts are there.  Catches parked geoms placed on top of each other (their
+    2-mm boxes overlap by 2 mm, deeper than a resting contact, and filled all 32 slots)."""
+    from mjxevo.body.genotype import BRICK, CORE, HINGE, Module
+
+    bodies, _ = _bodies(3)
+    sim = MjxSimulator(BODY, TerrainConfig("flat"), CONVERGED, CONTROL, FIT, batch_size=1)
+    core = Module(CORE)
+    core.children["front"] = Module(HINGE, controller=0, children={"front": Module(BRICK)})
+    tiny = Body(core, n_controllers=4)
+    sim.fit(bodies + [tiny])
+    assert sim.template.n_geoms - 5 > 20  # premise: many parked slots around a 5-box body
+    (_, mjx_terrain), (_, c_terrain), (geom, dist, parked) = _contacts_at_rest(sim, tiny, sink=FIT.spawn_clearance + 1e-3)
+    assert len(dist) == CONVERGED.max_contacts
+    assert (dist[parked] > 0).all()
+    assert mjx_terrain == c_terrain == {0} and (dist[~parked] < 0).sum() >= 4

@@ -42,8 +42,11 @@ def test_embed_rejects_bodies_that_do_not_fit():
     assert tm.union(None, [small]) == tm.union(None, [small, small])
 
 
-def _simulate(generations, fitness_of, runs=1, seed=0):
-    sim = MjxSimulator(BODY, TerrainConfig("flat"), PHYSICS_PRESETS["fast"], ControlConfig(), FitnessConfig(), batch_size=10 * runs)
+def _simulate(generations, fitness_of, runs=1, seed=0, max_templates=10**6):
+    """Template growth over simulated evolution (no physics).  The default cap is off
+    (10**6 templates), so the growth count is the policy's own, not the cap's."""
+    sim = MjxSimulator(BODY, TerrainConfig("flat"), PHYSICS_PRESETS["fast"], ControlConfig(), FitnessConfig(), batch_size=10 * runs,
+                       max_templates=max_templates)
     ec = EvolveConfig()
     rng = np.random.default_rng(seed)
     pops = [initial_population(rng, 50, BODY, 4) for _ in range(runs)]
@@ -61,14 +64,21 @@ def _simulate(generations, fitness_of, runs=1, seed=0):
 
 
 def test_neutral_evolution_stays_within_the_compile_bound():
+    """Without any cap, the growth policy (union with the populations and a look-ahead of 2
+    adds) needs few templates over a whole run: measured 6 and 3 for seeds 0 and 1, stated
+    bound 10.  Catches a policy that grows for every new body (e.g. without the look-ahead)."""
     sim, fallback = _simulate(495, lambda b, rng: rng.random())
     assert sim.template_growths <= 10
     assert fallback == 0
 
 
-def test_size_pressure_is_bounded_by_the_template_budget():
+def test_size_pressure_growth_is_bounded_and_the_cap_counts_fallbacks():
+    """Selection for size (fitness = hinges), 150 generations.  Uncapped, the policy itself
+    needed 8 / 9 templates (seeds 0 / 1; bound stated here: 12).  With a cap that binds (3),
+    the bodies that no longer fit are counted (and simulated by MuJoCo C on the host), never
+    silently dropped: fit() returns them, and they are few."""
     sim, fallback = _simulate(150, lambda b, rng: b.n_hinges + rng.random())
-    assert sim.template_growths <= sim.max_templates
-    # Under pressure the template budget binds; the few bodies outside it are counted
-    # (and simulated by MuJoCo C on the host), never silently dropped: measured 14 of 1550.
-    assert 0 < fallback <= 0.03 * (50 + 150 * 10)
+    assert sim.template_growths <= 12 and fallback == 0
+    capped, fallback = _simulate(150, lambda b, rng: b.n_hinges + rng.random(), max_templates=3)
+    assert capped.template_growths == 3
+    assert 0 < fallback <= 0.1 * (50 + 150 * 10)
