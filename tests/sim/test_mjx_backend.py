@@ -187,6 +187,24 @@ OVERLAPPING = ('{"core":{"children":{"down":{"controller":0,"rotation":1,"type":
                '"type":"hinge"}},"rotation":1,"type":"brick"},"up":{"controller":0,"rotation":2,"type":"hinge"}},"type":"core"},"n_controllers":1}')
 
 
+def _sink_into_terrain(body, terrain, depth=1e-3) -> float:
+    """How far to lower the spawned body (m) for its lowest point to sit ``depth`` inside
+    the terrain (MuJoCo C distances; a few steps on slopes, where vertical > shortest gap)."""
+    m = mujoco.MjModel.from_xml_string(body_to_mjcf(body, BODY, terrain, CONVERGED))
+    d = mujoco.MjData(m)
+    robot, ground = np.flatnonzero(m.geom_bodyid > 0), np.flatnonzero(m.geom_bodyid == 0)
+    sink = 0.0
+    for _ in range(20):
+        d.qpos[:] = m.qpos0
+        d.qpos[2] -= sink
+        mujoco.mj_forward(m, d)
+        gap = min(mujoco.mj_geomDistance(m, d, int(g), int(t), 1.0, None) for g in robot for t in ground)
+        if gap <= -depth + 1e-5:
+            return sink
+        sink += gap + depth
+    raise AssertionError("could not press the body into the terrain")
+
+
 def _contacts_at_rest(sim, body, sink, physics=CONVERGED):
     """MJX and MuJoCo C contacts of ``body`` (in ``sim``'s template) at rest, lowered by
     ``sink`` below its spawn height: per backend (robot-robot depths, touched terrain geoms),
@@ -228,7 +246,7 @@ def test_self_contacts_and_terrain_contacts_both_survive_the_cull(env):
     sim = MjxSimulator(BODY, _terrain(env), CONVERGED, CONTROL, FIT, batch_size=1)
     body = Body.from_json(OVERLAPPING)
     sim.fit(bodies + [body])
-    (mjx_self, mjx_terrain), (c_self, c_terrain), _ = _contacts_at_rest(sim, body, sink=FIT.spawn_clearance + 1e-3)
+    (mjx_self, mjx_terrain), (c_self, c_terrain), _ = _contacts_at_rest(sim, body, _sink_into_terrain(body, sim.terrain))
     assert c_self and c_terrain  # premise: C finds both kinds
     assert mjx_self and max(mjx_self) == pytest.approx(max(c_self), abs=1e-4) == pytest.approx(0.01435, abs=1e-4)
     assert mjx_terrain == c_terrain
@@ -250,7 +268,7 @@ def test_parked_geoms_never_fill_the_contact_cap():
     tiny = Body(core, n_controllers=4)
     sim.fit(bodies + [tiny])
     assert sim.template.n_geoms - 5 > 20  # premise: many parked slots around a 5-box body
-    (_, mjx_terrain), (_, c_terrain), (geom, dist, parked) = _contacts_at_rest(sim, tiny, sink=FIT.spawn_clearance + 1e-3)
+    (_, mjx_terrain), (_, c_terrain), (geom, dist, parked) = _contacts_at_rest(sim, tiny, _sink_into_terrain(tiny, sim.terrain))
     assert len(dist) == CONVERGED.max_contacts
     assert (dist[parked] > 0).all()
     assert mjx_terrain == c_terrain == {0} and (dist[~parked] < 0).sum() >= 4
