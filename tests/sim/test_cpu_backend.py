@@ -24,12 +24,20 @@ def _job(seed, env="flat", genes=None):
 
 
 def test_rollout_is_deterministic_and_moves():
-    job = _job(1)
-    a = rollout(job, CONTROL, FIT, JR, record=True)
-    b = rollout(job, CONTROL, FIT, JR, record=True)
+    """Determinism, and the robot moving under its controller, measured from where it has
+    landed (t = 1 s: it spawns 0.1 m up, falls and settles), not from the spawn point, whose
+    fall alone would pass.  Null: the same body with zero amplitude (the servos hold 0) stays
+    within 5 mm over the same 2 s (measured 0.005 m; driven: 0.115 m)."""
+    job = _job(2)
+    control = ControlConfig(duration=3.0)
+    a = rollout(job, control, FIT, JR, record=True)
+    b = rollout(job, control, FIT, JR, record=True)
     assert a.fitness == b.fitness and np.array_equal(a.trajectory, b.trajectory)
     assert not a.nonfinite
-    assert np.abs(a.trajectory[-1] - a.trajectory[0]).max() > 1e-3
+    landed = 20  # ticks of 0.05 s
+    moved = lambda traj: np.abs(traj[landed:, :2] - traj[landed, :2]).max()  # noqa: E731
+    still = rollout(CpuJob(job.xml, job.genes * np.array([0, 1, 1, 1, 1]), job.neighbours), control, FIT, JR, record=True)
+    assert moved(a.trajectory) > 0.05 and moved(still.trajectory) < 0.01
 
 
 def test_nonfinite_controller_gives_zero_and_flag():
