@@ -46,7 +46,7 @@ def main() -> int:
     physics = PHYSICS_PRESETS[a.physics]
     cap = physics.max_contacts
     rng = np.random.default_rng(a.seed)
-    bodies = [random_body(rng, int(rng.integers(a.min_modules, a.max_modules + 1)), 4) for _ in range(a.bodies)]
+    bodies = [random_body(rng, int(rng.integers(a.min_modules, a.max_modules + 1)), 4, geometry=BodyConfig().geometry) for _ in range(a.bodies)]
     learned = rng.random((a.bodies, 40)).astype(np.float32)
     result = {"bench": "contacts", "date": time.strftime("%Y-%m-%d %H:%M:%S"), "device": str(jax.devices()[0].device_kind),
               "argv": sys.argv[1:], "physics": dataclasses.asdict(physics), "rows": []}

@@ -67,6 +67,9 @@ CANDIDATES: dict[str, C.PhysicsConfig] = {
     "f5-ell-imp10": _p("f5-ell-imp10", _FAST, iterations=50, ls_iterations=50, cone="elliptic", impratio=10.0),
     # 5 ms RK4 (the reference's integrator) with a converged solver.
     "f5-rk4": _p("f5-rk4", _REF, timestep=0.005, iterations=50, ls_iterations=50),
+    # 10 ms RK4, converged (two force evaluations per 5 ms: cheaper per simulated second than
+    # 2 ms implicit-fast on a GPU, where the step is what costs).
+    "f10-rk4": _p("f10-rk4", _REF, timestep=0.01, iterations=50, ls_iterations=50),
     # 2.5 ms implicit-fast, converged.
     "f2.5-conv": _p("f2.5-conv", _FAST, timestep=0.0025, iterations=50, ls_iterations=50),
     # 2 ms implicit-fast, converged (balanced without its 10-iteration cap).

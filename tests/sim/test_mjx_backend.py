@@ -36,17 +36,19 @@ N = 4
 # Padded template vs the body's own unpadded MJX model (core position, m, over 1 s).  On
 # hills the two drift apart slowly even in float64 (2e-4 m after 1 s; 1.7e-3 m in float32).
 PAD_TOL = {"flat": 1e-4, "hills": 5e-3}
-# MJX vs MuJoCo C while airborne (the ticks before the first contact): same model, same
-# integrator; the joint-level torque clamp under saturation leaves ~1e-5 m.
-AIRBORNE_TOL = 2e-5
-# MJX vs MuJoCo C, hinge angles (rad) over 1 s: the servos track their targets through the
-# contacts, so joint angles are what actuation changes most (dead joints flop by tenths of
-# a radian) and what contact details change least.
+# MJX vs MuJoCo C while airborne (the 2-4 ticks before the first contact): same model, same
+# integrator; measured <= 1.4e-5 m flat (2 ticks) and <= 4.2e-5 m hills (3-4 ticks; float32
+# MJX), dead actuators >= 4.4e-5 m flat and >= 4.3e-4 m hills.
+AIRBORNE_TOL = {"flat": 2.5e-5, "hills": 1e-4}
+# MJX vs MuJoCo C, hinge angles (rad) over the first 0.25 s (landing included): joint angles
+# are what actuation changes most; measured <= 0.015 rad, dead actuators >= 0.36 rad.  Later
+# MJX's contact points (below) let the gaits part: 0.27 rad after 1 s, near the null's 0.36.
+JOINT_TICKS = 5
 JOINT_TOL = {"flat": 0.05, "hills": 0.05}
 # MJX vs MuJoCo C, core position overall: MJX's box-plane contact points differ from C's for
-# thin boxes (servo2 is 2 mm thick), up to ~5 cm over 1 s, which is as much as actuation moves
-# these bodies: this bound catches gross errors (masses, gravity, a wrong terrain), not
-# actuation; the joint and airborne comparisons do (docs/design.md).
+# thin boxes (servo2 is 2 mm thick), up to 3.1 cm over 1 s, as much as actuation moves these
+# bodies (dead actuators: 0.8-6 cm flat, 2-24 cm hills): this bound catches gross errors
+# (masses, gravity, a wrong terrain), not actuation; the joint and airborne comparisons do.
 C_TOL = {"flat": 0.05, "hills": 0.15}
 
 
@@ -133,10 +135,10 @@ def test_mjx_equals_mujoco_c_and_dead_actuators_fail(padded):
         d_traj, d_joints, _ = r["c_dead"][i]
         airborne = int(np.argmax(r["contacts"][i] > 0))  # ticks before MJX's first contact
         assert airborne >= 1  # premise: spawned above the ground
-        assert np.abs(c_traj[:airborne] - r["traj"][i][:airborne]).max() < AIRBORNE_TOL
-        assert np.abs(d_traj[:airborne] - r["traj"][i][:airborne]).max() > AIRBORNE_TOL
-        assert np.abs(c_joints - r["joints"][i]).max() < JOINT_TOL[env]
-        assert np.abs(d_joints - r["joints"][i]).max() > JOINT_TOL[env]
+        assert np.abs(c_traj[:airborne] - r["traj"][i][:airborne]).max() < AIRBORNE_TOL[env]
+        assert np.abs(d_traj[:airborne] - r["traj"][i][:airborne]).max() > AIRBORNE_TOL[env]
+        assert np.abs(c_joints[:JOINT_TICKS] - r["joints"][i][:JOINT_TICKS]).max() < JOINT_TOL[env]
+        assert np.abs(d_joints[:JOINT_TICKS] - r["joints"][i][:JOINT_TICKS]).max() > JOINT_TOL[env]
         assert np.abs(c_traj - r["traj"][i]).max() < C_TOL[env]
         assert abs(c_fit - r["fit"][i]) < C_TOL[env]
 
