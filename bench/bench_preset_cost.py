@@ -19,6 +19,7 @@ fast steps; solver iterations cost little where the solver converges early.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 import time
@@ -57,6 +58,7 @@ def _block(out) -> None:
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--presets", default="fast,f5-rk4,balanced")
+    p.add_argument("--max-geom-pairs", default="", help="also run each preset with these MJX box-pair cull sizes, e.g. 64,256")
     p.add_argument("--backends", default="warp,mjx")
     p.add_argument("--batches", default="150,900")
     p.add_argument("--envs", default="hills")
@@ -75,17 +77,21 @@ def main() -> int:
     bodies = [random_body(rng, int(rng.integers(5, 16)), 4, geometry=body_cfg.geometry) for _ in range(64)]
     result = {"bench": "preset_cost", "date": time.strftime("%Y-%m-%d %H:%M:%S"), "device": str(jax.devices()[0]),
               "command": " ".join(sys.argv), "rows": []}
-    print(f"{'backend':7} {'preset':10} {'env':5} {'batch':>5} {'compile s':>9} {'ms/sim s':>9} {'ms/step':>8} {'s/30-s eval':>11}", flush=True)
+    print(f"{'backend':7} {'preset':16} {'env':5} {'batch':>5} {'compile s':>9} {'ms/sim s':>9} {'ms/step':>8} {'s/30-s eval':>11} {'CPU ms/step':>8}", flush=True)
     for backend in a.backends.split(","):
         if backend not in sims:
             continue
         for env in a.envs.split(","):
             for batch in (int(b) for b in a.batches.split(",")):
-                for name in a.presets.split(","):
+                variants = [(name, None) for name in a.presets.split(",")]
+                if backend == "mjx":  # the cull is MJX's (Warp has its own broadphase)
+                    variants += [(name, int(k)) for name in a.presets.split(",") for k in a.max_geom_pairs.split(",") if k]
+                for name, pairs in variants:
                     if time.perf_counter() - start > a.time_budget:
                         print(f"time budget spent: skipping {backend} {name} {env} {batch}", flush=True)
                         continue
-                    physics = preset(name)
+                    physics = preset(name) if pairs is None else dataclasses.replace(preset(name), max_geom_pairs=pairs)
+                    label = name if pairs is None else f"{name}/pairs{pairs}"
                     sim = sims[backend](body_cfg, C.TerrainConfig(env), physics, control, C.FitnessConfig(), batch_size=batch)
                     chosen = [bodies[i % len(bodies)] for i in range(batch)]
                     learned = rng.random((batch, 40)).astype(np.float32)
@@ -93,18 +99,20 @@ def main() -> int:
                     t0 = time.perf_counter()
                     _block(sim.rollout(stacked, learned))
                     compile_s = time.perf_counter() - t0
-                    runs = []
+                    runs, cpu = [], []
                     for _ in range(a.repeats):
-                        t0 = time.perf_counter()
+                        t0, c0 = time.perf_counter(), time.process_time()
                         _block(sim.rollout(stacked, learned))
                         runs.append(time.perf_counter() - t0)
+                        cpu.append(time.process_time() - c0)  # what a CPU device used, robust to a shared host
                     best = min(runs)
                     steps = control.control_steps * physics.substeps(control.control_dt)
-                    row = {"backend": backend, "preset": name, "env": env, "batch": batch, "compile_s": compile_s,
+                    row = {"backend": backend, "preset": label, "env": env, "batch": batch, "compile_s": compile_s,
                            "ms_per_sim_s": 1e3 * best / a.duration, "ms_per_step": 1e3 * best / steps, "s_per_30s_eval": best * 30 / a.duration,
-                           "physics": {k: getattr(physics, k) for k in ("timestep", "integrator", "iterations", "ls_iterations", "cone")}}
+                           "cpu_ms_per_step": 1e3 * min(cpu) / steps,
+                           "physics": {k: getattr(physics, k) for k in ("timestep", "integrator", "iterations", "ls_iterations", "cone", "max_geom_pairs", "max_contacts")}}
                     result["rows"].append(row)
-                    print(f"{backend:7} {name:10} {env:5} {batch:5d} {compile_s:9.1f} {row['ms_per_sim_s']:9.1f} {row['ms_per_step']:8.3f} {row['s_per_30s_eval']:11.2f}", flush=True)
+                    print(f"{backend:7} {label:16} {env:5} {batch:5d} {compile_s:9.1f} {row['ms_per_sim_s']:9.1f} {row['ms_per_step']:8.3f} {row['s_per_30s_eval']:11.2f} {row['cpu_ms_per_step']:8.3f}", flush=True)
                     a.out.write_text(json.dumps(result, indent=1))
     a.out.write_text(json.dumps(result, indent=1))
     print(f"wrote {a.out}")

@@ -95,7 +95,8 @@ def cull(a) -> list[dict]:
     rows = []
     for env in a.envs.split(","):
         terrain = C.TerrainConfig(env, first_ridge=0.3) if env == "hills" else C.TerrainConfig(env)
-        worst_rank, contacts_max, ticks_with = 0, 0, 0
+        worst_rank, contacts_max, ticks_with, worst_terrain_rank = 0, 0, 0, 0
+        self_ranks, terrain_ranks, ticks = [], [], 0  # per tick with such contacts: the rank needed
         for body, genes in _jobs(a, env):
             m = mujoco.MjModel.from_xml_string(body_to_mjcf(body, BODY_ON, terrain, C.PHYSICS_PRESETS[a.preset]))
             d = mujoco.MjData(m)
@@ -106,13 +107,24 @@ def cull(a) -> list[dict]:
             g1, g2 = robot[g1], robot[g2]
             allowed = (b_of[g1] != b_of[g2]) & (parent[b_of[g1]] != b_of[g2]) & (parent[b_of[g2]] != b_of[g1])
             g1, g2 = g1[allowed], g2[allowed]
+            # Robot-terrain box pairs (hills: the ridge boxes), culled in their own group.
+            boxes = np.flatnonzero((m.geom_bodyid == 0) & (m.geom_type == mujoco.mjtGeom.mjGEOM_BOX))
+            t1, t2 = np.repeat(boxes, len(robot)), np.tile(robot, len(boxes))
             params, nb = decode_genes(genes), body.neighbour_matrix()
             phase = np.zeros(len(genes))
             substeps = int(round(0.05 / m.opt.timestep))
             for _ in range(int(a.cull_duration / 0.05)):
+                ticks += 1
                 target, phase = control_step(phase, d.sensordata[: len(genes)], params, nb, C.ControlConfig(), GEOM.joint_range, np)
                 d.ctrl[0::2] = target
                 mujoco.mj_step(m, d, substeps)
+                on_boxes = {(min(c.geom1, c.geom2), max(c.geom1, c.geom2)) for c in d.contact[: d.ncon]
+                            if c.dist < 0 and (b_of[c.geom1] == 0) != (b_of[c.geom2] == 0) and min(c.geom1, c.geom2) in boxes}
+                if on_boxes:
+                    gap = np.linalg.norm(d.geom_xpos[t1] - d.geom_xpos[t2], axis=1) - m.geom_rbound[t1] - m.geom_rbound[t2]
+                    rank = {(int(t1[i]), int(t2[i])): r + 1 for r, i in enumerate(np.argsort(gap, kind="stable"))}
+                    terrain_ranks.append(max(rank[p] for p in on_boxes))
+                    worst_terrain_rank = max(worst_terrain_rank, terrain_ranks[-1])
                 touching = {(min(c.geom1, c.geom2), max(c.geom1, c.geom2)) for c in d.contact[: d.ncon]
                             if b_of[c.geom1] > 0 and b_of[c.geom2] > 0 and c.dist < 0}
                 if not touching:
@@ -122,9 +134,14 @@ def cull(a) -> list[dict]:
                 gap = np.linalg.norm(d.geom_xpos[g1] - d.geom_xpos[g2], axis=1) - m.geom_rbound[g1] - m.geom_rbound[g2]
                 order = np.argsort(gap, kind="stable")
                 rank = {(int(g1[i]), int(g2[i])): r + 1 for r, i in enumerate(order)}
-                worst_rank = max(worst_rank, max(rank[p] for p in touching))
+                self_ranks.append(max(rank[p] for p in touching))
+                worst_rank = max(worst_rank, self_ranks[-1])
         row = {"env": env, "bodies": a.bodies, "source": "evolved" if a.from_json else "random", "seconds": a.cull_duration,
-               "ticks_with_self_contact": ticks_with, "max_self_contacts": contacts_max, "max_cull_rank_needed": worst_rank}
+               "ticks_with_self_contact": ticks_with, "max_self_contacts": contacts_max, "max_cull_rank_needed": worst_rank,
+               "max_terrain_box_rank_needed": worst_terrain_rank, "ticks": ticks,
+               # Ticks on which a cull of K pairs would have dropped a contact, per K.
+               "ticks_needing_more_than": {k: {"self": int(sum(r > k for r in self_ranks)), "terrain_boxes": int(sum(r > k for r in terrain_ranks))}
+                                           for k in (16, 32, 64, 128, 256)}}
         print(f"cull      {row}", flush=True)
         rows.append(row)
     return rows
@@ -167,17 +184,19 @@ def mjx_cost(a) -> list[dict]:
                 t0 = time.perf_counter()
                 jax.block_until_ready(sim.rollout(stacked, learned))
                 compile_s = time.perf_counter() - t0
-                runs = []
+                runs, cpu = [], []
                 for _ in range(a.repeats):
-                    t0 = time.perf_counter()
+                    t0, c0 = time.perf_counter(), time.process_time()
                     jax.block_until_ready(sim.rollout(stacked, learned))
                     runs.append(time.perf_counter() - t0)
+                    cpu.append(time.process_time() - c0)  # on a shared CPU host: what the rollout itself used
                 steps = control.control_steps * C.PHYSICS_PRESETS[a.preset].substeps(control.control_dt)
                 row = {"env": env, "batch": batch, "self_collision": label, "device": str(jax.devices()[0]), "template_nodes": sim.template.n_nodes,
-                       "template_geoms": sim.template.n_geoms, "compile_s": compile_s, "run_s": min(runs), "ms_per_step": 1e3 * min(runs) / steps}
+                       "template_geoms": sim.template.n_geoms, "compile_s": compile_s, "run_s": min(runs), "ms_per_step": 1e3 * min(runs) / steps,
+                       "cpu_ms_per_step": 1e3 * min(cpu) / steps}
                 rows.append(row)
-                print(f"mjx       {env:5} batch {batch:4} self-collision {label:3}: {row['ms_per_step']:.3f} ms per step "
-                      f"(compile {compile_s:.1f} s, template {row['template_nodes']} nodes / {row['template_geoms']} geoms)", flush=True)
+                print(f"mjx       {env:5} batch {batch:4} self-collision {label:3}: {row['ms_per_step']:.3f} ms per step wall, "
+                      f"{row['cpu_ms_per_step']:.3f} CPU ms (compile {compile_s:.1f} s, template {row['template_nodes']} nodes / {row['template_geoms']} geoms)", flush=True)
     return rows
 
 

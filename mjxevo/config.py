@@ -136,9 +136,12 @@ class PhysicsConfig:
     # (bench/RESULTS.md), so the cap drops only empty slots.  0: no cap.  MuJoCo C
     # has dynamic contacts and ignores it.
     max_contacts: int = 32
-    # MJX only: box-box candidate pairs (robot vs terrain boxes) kept after a bounding-sphere
-    # cull (MJX's `max_geom_pairs`); plane and heightfield pairs are never culled.  0: off.
-    max_geom_pairs: int = 64
+    # MJX only: box-box candidate pairs kept after a bounding-sphere cull (MJX's
+    # `max_geom_pairs`), per group: robot vs terrain boxes, robot vs robot (self-collision);
+    # plane and heightfield pairs are never culled.  0: off.  Measured (bench/RESULTS.md): a
+    # ridge contact ranked beyond 64 in 3.6 % (evolved gaits) / 11 % (random, 5-30 modules) of
+    # ticks on a slope, beyond 128 in 0 % / 0.9 %; robot-robot contacts never beyond 18.
+    max_geom_pairs: int = 128
 
     def substeps(self, control_dt: float) -> int:
         n = control_dt / self.timestep
