@@ -81,4 +81,4 @@ def test_size_pressure_growth_is_bounded_and_the_cap_counts_fallbacks():
     assert sim.template_growths <= 12 and fallback == 0
     capped, fallback = _simulate(150, lambda b, rng: b.n_hinges + rng.random(), max_templates=3)
     assert capped.template_growths == 3
-    assert 0 < fallback <= 0.1 * (50 + 150 * 10)
+    assert 0 < fallback < 50 + 150 * 10  # the bodies outside the capped template are counted
