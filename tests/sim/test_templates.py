@@ -66,9 +66,10 @@ def _simulate(generations, fitness_of, runs=1, seed=0, max_templates=10**6):
 def test_neutral_evolution_stays_within_the_compile_bound():
     """Without any cap, the growth policy (union with the populations and a look-ahead of 2
     adds) needs few templates over a whole run: measured 6 and 3 for seeds 0 and 1, stated
-    bound 10.  Catches a policy that grows for every new body (e.g. without the look-ahead)."""
+    bound 8.  Catches a policy that grows only for the bodies that do not fit (no populations,
+    no look-ahead: measured 9 for seed 0, and 16 under size pressure below)."""
     sim, fallback = _simulate(495, lambda b, rng: rng.random())
-    assert sim.template_growths <= 10
+    assert sim.template_growths <= 8
     assert fallback == 0
 
 
