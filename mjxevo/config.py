@@ -12,7 +12,10 @@ import json
 from dataclasses import dataclass, field
 from typing import Any
 
-CONFIG_VERSION = 2  # 2: PhysicsConfig.max_contacts / max_geom_pairs, TerrainConfig.hill_geometry
+# 2: PhysicsConfig.max_contacts / max_geom_pairs, TerrainConfig.hill_geometry.
+# 3: self-collision on by default, the torque limit on the joint's total, no interpenetration
+#    at rest, PhysicsConfig.impratio / noslip_iterations, the preset's values stored with a run.
+CONFIG_VERSION = 3
 
 
 @dataclass(frozen=True)
@@ -62,7 +65,9 @@ class BodyConfig:
     initial_modules_min: int = 5
     initial_modules_max: int = 10
     brick_probability: float = 0.5
-    self_collision: bool = False  # see docs/design.md: off by default (cost in MJX)
+    # SPEC 1: robot geoms collide with each other except within a rigid cluster and between
+    # a cluster and its parent (MuJoCo's parent filter), as in the authors' run.
+    self_collision: bool = True
 
 
 @dataclass(frozen=True)
@@ -122,6 +127,8 @@ class PhysicsConfig:
     ls_iterations: int = 50
     tolerance: float = 1e-8
     cone: str = "pyramidal"
+    impratio: float = 1.0  # frictional-to-normal impedance ratio (MuJoCo default 1)
+    noslip_iterations: int = 0  # MuJoCo's post-solve no-slip iterations (MJX's JAX impl ignores them)
     # MJX only: keep the `max_contacts` deepest contact candidates per step (MJX's
     # `max_contact_points`).  MJX computes a fixed set of contact slots (4 per robot
     # box and terrain), and every slot becomes constraint rows whether it touches or not;
@@ -129,9 +136,12 @@ class PhysicsConfig:
     # (bench/RESULTS.md), so the cap drops only empty slots.  0: no cap.  MuJoCo C
     # has dynamic contacts and ignores it.
     max_contacts: int = 32
-    # MJX only: box-box candidate pairs (robot vs terrain boxes) kept after a bounding-sphere
-    # cull (MJX's `max_geom_pairs`); plane and heightfield pairs are never culled.  0: off.
-    max_geom_pairs: int = 64
+    # MJX only: box-box candidate pairs kept after a bounding-sphere cull (MJX's
+    # `max_geom_pairs`), per group: robot vs terrain boxes, robot vs robot (self-collision);
+    # plane and heightfield pairs are never culled.  0: off.  Measured (bench/RESULTS.md): a
+    # ridge contact ranked beyond 64 in 3.6 % (evolved gaits) / 11 % (random, 5-30 modules) of
+    # ticks on a slope, beyond 128 in 0 % / 0.9 %; robot-robot contacts never beyond 18.
+    max_geom_pairs: int = 128
 
     def substeps(self, control_dt: float) -> int:
         n = control_dt / self.timestep

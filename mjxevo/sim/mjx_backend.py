@@ -32,9 +32,27 @@ from mjxevo.sim import template as tmpl
 PARKED_MARGIN = -1e3  # a geom with this margin can never be in contact (MJX-NOTES)
 PARKED_CULL_RADIUS = 1e6  # a negative bounding radius ranks its pairs last in max_geom_pairs
 # With `max_contact_points` MJX keeps the deepest contact candidates.  A parked geom is a
-# 1 mm box at its body's origin, which lies inside the robot, so its candidates are never
-# deeper than a real penetrating contact (dist < 0) and cannot crowd one out.  (Moving
-# parked geoms away does not work: a flipped body would carry them under the ground.)
+# 2 mm box inside the robot (a lattice point near its node's origin, in servo1 or the core:
+# mjxevo.sim.template), so its terrain candidates are never deeper than a real penetrating
+# contact, and parked boxes never touch each other.  (Moving parked geoms away does not
+# work: a flipped body would carry them under the ground.)
+
+
+# MJX culls box-box pairs to the `max_geom_pairs` nearest (bounding spheres) per collision
+# group, and groups pairs by (geom types, data ids, condim).  Ridge boxes are 40 m wide, so
+# every robot-ridge pair's sphere gap is about -20 m and would rank before every robot-robot
+# pair: with self-collision on, robot-robot pairs would never be kept on hills.  Box geoms
+# carry no data (id -1, read by nothing else in MJX for boxes), so tagging the terrain's
+# boxes gives robot-terrain pairs a cull group of their own (tests/sim/test_mjx_backend.py).
+TERRAIN_BOX_DATAID = 0
+
+
+def terrain_box_cull_group(m: mujoco.MjModel) -> np.ndarray:
+    """[ngeom] geom_dataid for MJX with the terrain's (world body's) boxes tagged."""
+    dataid = np.array(m.geom_dataid)
+    terrain_boxes = (m.geom_bodyid == 0) & (m.geom_type == mujoco.mjtGeom.mjGEOM_BOX)
+    dataid[terrain_boxes] = TERRAIN_BOX_DATAID
+    return dataid
 
 
 def _parked(m: mujoco.MjModel) -> np.ndarray:
@@ -298,7 +316,7 @@ class MjxSimulator(TemplateHost):
         first = int(np.argmax(m.geom_bodyid > 0))
         rb[first] = self.core_rbound
         rb[first + 1 :] = self.hfield_rbound
-        return mx.replace(_impl=mx._impl.replace(geom_rbound_hfield=rb))
+        return mx.replace(geom_dataid=terrain_box_cull_group(m), _impl=mx._impl.replace(geom_rbound_hfield=rb))
 
     def _make_reference(self, m: mujoco.MjModel) -> mjx.Model:
         """The template's MJX model, and for each leaf how to read it off a body's MjModel."""
@@ -315,7 +333,8 @@ class MjxSimulator(TemplateHost):
     # ---- device side ------------------------------------------------------------------
     def rollout(self, batch: Batch, learned: jax.Array, record: bool = False):
         """learned [batch_size, 5 * max_sets] -> (fitness [B], nonfinite [B]); with ``record``
-        also the core position [B, T, 3] and the active contact count [B, T] after each tick."""
+        also the core position [B, T, 3] and the active contact count [B, T] after each tick,
+        with ``record="joints"`` also the template's hinge angles [B, T, H]."""
         # On the CPU, MJX's Cholesky factorisations are traced as plain jnp loops instead of
         # batched LAPACK calls, which can deadlock XLA's 2-thread pool (mjxevo/linalg.py).
         with plain_cholesky_in_jax_scipy(jax.default_backend() == "cpu"):
@@ -372,7 +391,8 @@ def rollout_one(model, data0, set_slot, hinge_active, neighbours, learned, *, co
         target, phase = control_step(phase, touch, params, neighbours, control, joint_range, jnp)
         d = d.replace(ctrl=d.ctrl.at[0::2].set(target * mask))
         d = jax.lax.fori_loop(0, substeps, physics_step, d, unroll=unroll)
-        return (d, phase), ((d.qpos[:3], active_contacts(d)) if record else None)
+        recorded = (d.qpos[:3], active_contacts(d)) + ((d.qpos[7:],) if record == "joints" else ())
+        return (d, phase), (recorded if record else None)
 
     (data, _), traj = jax.lax.scan(control_tick, (data, jnp.zeros(n_h, data.qpos.dtype)), None, length=control.control_steps)
     end = data.qpos[:3]

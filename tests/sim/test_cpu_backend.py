@@ -1,6 +1,8 @@
-"""MuJoCo C backend: determinism, non-finite handling, parallel pool equals serial."""
+"""MuJoCo C backend: determinism, non-finite handling, parallel pool equals serial, torque limit."""
 
+import mujoco
 import numpy as np
+import pytest
 
 from mjxevo.body import random_body
 from mjxevo.body.mjcf import body_to_mjcf
@@ -22,12 +24,20 @@ def _job(seed, env="flat", genes=None):
 
 
 def test_rollout_is_deterministic_and_moves():
-    job = _job(1)
-    a = rollout(job, CONTROL, FIT, JR, record=True)
-    b = rollout(job, CONTROL, FIT, JR, record=True)
+    """Determinism, and the robot moving under its controller, measured from where it has
+    landed (t = 1 s: it spawns 0.1 m up, falls and settles), not from the spawn point, whose
+    fall alone would pass.  Null: the same body with zero amplitude (the servos hold 0) stays
+    within 5 mm over the same 2 s (measured 0.005 m; driven: 0.115 m)."""
+    job = _job(2)
+    control = ControlConfig(duration=3.0)
+    a = rollout(job, control, FIT, JR, record=True)
+    b = rollout(job, control, FIT, JR, record=True)
     assert a.fitness == b.fitness and np.array_equal(a.trajectory, b.trajectory)
     assert not a.nonfinite
-    assert np.abs(a.trajectory[-1] - a.trajectory[0]).max() > 1e-3
+    landed = 20  # ticks of 0.05 s
+    moved = lambda traj: np.abs(traj[landed:, :2] - traj[landed, :2]).max()  # noqa: E731
+    still = rollout(CpuJob(job.xml, job.genes * np.array([0, 1, 1, 1, 1]), job.neighbours), control, FIT, JR, record=True)
+    assert moved(a.trajectory) > 0.05 and moved(still.trajectory) < 0.01
 
 
 def test_nonfinite_controller_gives_zero_and_flag():
@@ -67,3 +77,37 @@ def test_model_cache_is_bounded_and_keeps_the_recently_used(monkeypatch):
     assert len(cpu._MODEL_CACHE) == 3
     assert cpu.compiled_model(a) is first
     assert cpu.compiled_model(b) is not None and len(cpu._MODEL_CACHE) == 3
+
+
+def _one_hinge_model():
+    from mjxevo.body.genotype import CORE, HINGE, Body, Module
+
+    core = Module(CORE)
+    core.children["front"] = Module(HINGE, controller=0)
+    xml = body_to_mjcf(Body(core), BodyConfig(), TerrainConfig("flat"), PHYSICS_PRESETS["reference"])
+    return mujoco.MjModel.from_xml_string(xml)
+
+
+def saturated_joint_torque(m, d, forward) -> tuple[float, float]:
+    """Drive the hinge as hard as a controller can: the largest target (the joint range) while
+    the joint moves away from it at about the servo's top speed.  Returns (the joint's total
+    actuator torque, what the two actuators ask for before any limit)."""
+    d.qvel[6] = -6.0
+    d.ctrl[0] = 1.047197551  # SPEC 1 joint range: the largest target
+    d = forward(m, d)
+    asked = 5.0 * 1.047197551 + 0.05 * 6.0  # kp * error + kv * speed (SPEC 1)
+    return float(np.asarray(d.qfrc_actuator)[6]), asked
+
+
+def test_torque_limit_bounds_the_joints_total_actuator_torque():
+    """SPEC 1: 0.948013269 N m bounds the sum of the position and velocity servos on the joint.
+    The state asks 5.536 N m; a limit on each actuator separately would let 0.948 + 0.3 through
+    (the velocity servo's 0.05 * 6 adds to the saturated position servo), no limit 5.536."""
+    m = _one_hinge_model()
+
+    def forward(m, d):
+        mujoco.mj_forward(m, d)
+        return d
+
+    total, asked = saturated_joint_torque(m, mujoco.MjData(m), forward)
+    assert asked > 5 and total == pytest.approx(0.948013269, abs=1e-9)
