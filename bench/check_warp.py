@@ -45,7 +45,9 @@ def main() -> int:
     from mjxevo.sim.cpu import CpuJob, rollout
     from mjxevo.sim.warp_backend import WarpSimulator
 
-    converged = PhysicsConfig("converged", timestep=0.005, integrator="implicitfast", iterations=50, ls_iterations=50, tolerance=1e-10)
+    # Euler: under implicitfast MuJoCo C and MuJoCo Warp treat the velocity servo's implicit
+    # damping differently while the joint torque limit clamps (tests/sim/test_warp_backend.py).
+    converged = PhysicsConfig("converged", timestep=0.005, integrator="Euler", iterations=50, ls_iterations=50, tolerance=1e-10)
     control, fit, body_cfg = ControlConfig(duration=1.0), FitnessConfig(), BodyConfig()
     rng = np.random.default_rng(7)
     bodies = [random_body(rng, int(rng.integers(5, 16)), 4) for _ in range(a.bodies)]

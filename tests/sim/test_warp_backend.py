@@ -27,8 +27,16 @@ from mjxevo.sim.warp_backend import WarpSimulator, compile_count, module_loads  
 # first ridge under the robots, so that slopes are touched within 1 s).
 # The same bodies too: in one pytest process MJX-JAX's rollout of their template is then
 # compiled once for both files (~40 s per terrain on 2 cores).
-from test_mjx_backend import BODY, CONTROL, CONVERGED, FIT, N, _bodies, _terrain  # noqa: E402
+from test_mjx_backend import BODY, CONTROL, FIT, N, _bodies, _terrain  # noqa: E402
+from test_mjx_backend import CONVERGED as MJX_CONVERGED  # noqa: E402
 from test_mjx_backend import C_TOL as MJX_C_TOL  # noqa: E402  (MJX-JAX vs MuJoCo C)
+
+# The converged physics of the MJX tests, with the Euler integrator.  Under implicitfast,
+# MuJoCo C drops the velocity servo's implicit damping while the joint's total actuator
+# torque is clamped by actuatorfrcrange (SPEC 1's torque limit); MuJoCo Warp 3.17 drops it
+# only for an actuator's own forcerange, so with saturating servos the two part by 2-3 cm
+# over 1 s (measured; docs/design.md).  Euler has no actuator derivatives: there they agree.
+CONVERGED = dataclasses.replace(MJX_CONVERGED, name="converged-euler", integrator="Euler")
 
 # Stated tolerances (core position, m, max over the 1-s trajectory), measured on these bodies:
 # Warp vs MuJoCo C <= 1.9e-4 (flat and hills; Warp float32, C float64, box-box pairs by the
