@@ -56,11 +56,15 @@ class RunConfig:
         return f"c{self.control.n_controllers}-s{self.seed}"
 
     def deterministic_dict(self) -> dict:
-        """What decides the results (the backend is resolved before this is stored)."""
+        """What decides the results (the backend is resolved before this is stored), plus
+        the `DERIVED_CONFIG_KEYS`: written for readers and compared on resume, never read back."""
         d = dataclasses.asdict(self)
         d["config_version"] = C.CONFIG_VERSION
         d["physics_settings"] = dataclasses.asdict(C.physics_preset(self.physics))  # the preset's values, not only its name
         return d
+
+
+DERIVED_CONFIG_KEYS = ("config_version", "physics_settings")
 
 
 def default_generations(budget: int) -> int:
@@ -893,7 +897,7 @@ def resume_configs(a: argparse.Namespace) -> tuple[list[RunConfig], dict]:
 
     configs, differences = [], {}
     for st in chosen:
-        base = {k: v for k, v in st.config.items() if k != "config_version"}
+        base = {k: v for k, v in st.config.items() if k not in DERIVED_CONFIG_KEYS}
         values = _with_values(base, req)
         cfg = _build(values, req, st.config["control"]["n_controllers"], st.config["seed"])
         asked = dict(cfg.deterministic_dict(), backend=resolve_backend(cfg.backend, cfg.evolve.offspring * len(chosen))[0])
