@@ -320,6 +320,8 @@ RULES: dict[str, dict[str, Check]] = {
         "ls_iterations": Check(0, 10_000),
         "tolerance": Check(0, 1),
         "cone": Check(allowed=("pyramidal", "elliptic")),
+        "impratio": Check(0, 1000, lo_open=True),  # MuJoCo: ratio of frictional to normal impedance, > 0
+        "noslip_iterations": Check(0, 10_000),
         "max_contacts": Check(0, 100_000),
         "max_geom_pairs": Check(0, 100_000),
     },
