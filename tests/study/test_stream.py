@@ -152,3 +152,24 @@ def test_ray_split_deals_every_run_once_and_balances_the_load():
     assert max(load) / min(load) < 1.05, load
     assert all(sum(c.learn.budget == 50 for _, c in p) >= 7 for p in parts)
     assert len(study.split_runs(entries[:3], 8)) == 3  # never an empty stream
+
+
+def test_a_mixed_stream_on_mujoco_warp_shares_one_template(tmp_path):
+    """The same mixed study (flat and box hills, budgets 1 and 3, controllers 1 and 2) on the
+    warp backend (Warp's CPU device): every run completes, one backend serves both terrains
+    (flat worlds carry the ridges parked), and the compiles stay within the bucket sizes of
+    one template (at most 4 per template, never one per generation).  Catches a stream that
+    cannot drive MuJoCo Warp, flat and hills worlds put into one template without parked
+    ridges (their rows do not fit: an error), and programs rebuilt per step."""
+    pytest.importorskip("warp")
+    from mjxevo.sim.warp_backend import compile_count
+
+    toml = tmp_path / "mixed-warp.toml"
+    toml.write_text(MIXED.read_text().replace('backend = "mujoco"', 'backend = "warp"').replace("generations = 8", "generations = 3"))
+    before = compile_count()
+    assert study.main([str(toml), "--out", str(tmp_path / "s"), "--quiet"]) == 0
+    assert all(_gens(tmp_path / "s" / name / "run.sqlite") == 4 for name in RUNS)
+    for name in (RUNS[0], RUNS[-1]):  # a flat and a hills run
+        with RunDatabase(tmp_path / "s" / name / "run.sqlite") as d:
+            assert {r["backend"] for r in d._rows("SELECT backend FROM individuals")} == {"warp"}
+    assert 1 <= compile_count() - before <= 4
