@@ -162,14 +162,20 @@ def metrics(cand, cand_p, ref, ref_p) -> dict:
     }
 
 
+def shortfall(m: dict) -> dict:
+    """How far each figure of issue 14's goal is from its threshold (0 where met), on
+    (run-averaged) figures: rho in rho units, kept in fractions."""
+    return {
+        "rho": max(0.0, m["rho_ref_ref_p"] - 0.03 - m["rho_cand_ref"]),
+        "own_rho": max(0.0, m["rho_ref_ref_p"] - 0.05 - m["rho_cand_cand_p"]),
+        "median_kept": max(0.0, 0.90 - m["top_median_kept"]),
+        "mean_kept": max(0.0, m["ref_top_mean_kept"] - 0.10 - m["top_mean_kept"]),
+    }
+
+
 def goal(m: dict) -> dict:
     """Issue 14's goal on (run-averaged) figures; True where met."""
-    return {
-        "rho": m["rho_cand_ref"] >= m["rho_ref_ref_p"] - 0.03,
-        "own_rho": m["rho_cand_cand_p"] >= m["rho_ref_ref_p"] - 0.05,
-        "median_kept": m["top_median_kept"] >= 0.90,
-        "mean_kept": m["top_mean_kept"] >= m["ref_top_mean_kept"] - 0.10,
-    }
+    return {k: v == 0.0 for k, v in shortfall(m).items()}
 
 
 def run_one(name: str, env: str, seed: int, a) -> dict:
@@ -189,7 +195,8 @@ def run_one(name: str, env: str, seed: int, a) -> dict:
 # ---- aggregation, cost, table --------------------------------------------------------------------
 
 
-KEYS = ("rho_cand_ref", "rho_ref_ref_p", "rho_cand_cand_p", "top_mean_cand", "top_mean_ref", "top_median_kept", "top_mean_kept", "ref_top_mean_kept")
+KEYS = ("rho_cand_ref", "rho_ref_ref_p", "rho_cand_cand_p", "top_mean_cand", "top_mean_ref", "top_median_kept", "top_mean_kept",
+        "ref_top_median_kept", "ref_top_mean_kept")
 
 
 def summary(runs: list[dict]) -> list[dict]:
@@ -200,11 +207,28 @@ def summary(runs: list[dict]) -> list[dict]:
             if not rs:
                 continue
             m = {k: float(np.mean([r[k] for r in rs])) for k in KEYS}
+            m["sd"] = {k: float(np.std([r[k] for r in rs], ddof=1)) if len(rs) > 1 else None for k in KEYS}
+            pooled = {k: np.concatenate([r[k] for r in rs]) for k in ("cand", "cand_p", "ref", "ref_p")}
+            m["pooled"] = {"rho_cand_ref": spearman(pooled["cand"], pooled["ref"]), "rho_ref_ref_p": spearman(pooled["ref"], pooled["ref_p"]),
+                           "rho_cand_cand_p": spearman(pooled["cand"], pooled["cand_p"])}
             m["worst_rho_cand_ref"] = float(min(r["rho_cand_ref"] for r in rs))
             m["worst_top_median_kept"] = float(min(r["top_median_kept"] for r in rs))
             rows.append({"preset": name, "env": env, "runs": len(rs), "seeds": [r["seed"] for r in rs],
-                         "individuals": int(sum(r["n"] for r in rs)), **m, "goal": goal(m)})
+                         "individuals": int(sum(r["n"] for r in rs)), **m, "goal": goal(m), "shortfall": shortfall(m)})
     return rows
+
+
+def closeness(summary_rows: list[dict]) -> list[tuple[str, float, bool]]:
+    """Per preset evolved on every terrain: (name, total shortfall over the terrains' goal
+    figures, goal met on all of them), best first.  The reference itself is not a candidate."""
+    envs = {s["env"] for s in summary_rows}
+    out = []
+    for name in dict.fromkeys(s["preset"] for s in summary_rows):
+        rows = [s for s in summary_rows if s["preset"] == name]
+        if name == "reference" or {s["env"] for s in rows} != envs:
+            continue
+        out.append((name, float(sum(sum(s["shortfall"].values()) for s in rows)), all(all(s["goal"].values()) for s in rows)))
+    return sorted(out, key=lambda t: t[1])
 
 
 def cost(result: dict, names: list[str], n_bodies: int) -> list[dict]:
@@ -241,12 +265,22 @@ def table(result: dict) -> str:
              "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for s in result["summary"]:
         c = cost_of.get((s["preset"], s["env"]))
-        met = "yes" if all(s["goal"].values()) else "no: " + ", ".join(k for k, v in s["goal"].items() if not v)
+        if s["preset"] == "reference":  # evolved under the reference: the protocol's own ceiling
+            lines.append(
+                f"| reference ({describe('reference')}), evolved under itself | {s['env']} | {s['runs']} | {s['individuals']} | {'' if c is None else f'{c:.3f}'} "
+                f"| | {s['rho_ref_ref_p']:.2f} | = | {s['top_mean_cand']:.3f} -> itself +1e-6 m: {s['top_mean_cand'] * s['ref_top_mean_kept']:.3f} "
+                f"| {100 * s['ref_top_median_kept']:.0f} % | {100 * s['ref_top_mean_kept']:.0f} % | (ceiling) |")
+            continue
+        met = "yes" if all(s["goal"].values()) else "no: " + ", ".join(f"{k} -{v:.2f}" for k, v in s["shortfall"].items() if v > 0)
         lines.append(
             f"| {s['preset']} ({describe(s['preset'])}) | {s['env']} | {s['runs']} | {s['individuals']} | {'' if c is None else f'{c:.3f}'} "
             f"| {s['rho_cand_ref']:.2f} (min {s['worst_rho_cand_ref']:.2f}) | {s['rho_ref_ref_p']:.2f} | {s['rho_cand_cand_p']:.2f} "
             f"| {s['top_mean_cand']:.3f} -> {s['top_mean_ref']:.3f} | {100 * s['top_median_kept']:.0f} % (min {100 * s['worst_top_median_kept']:.0f} %) "
             f"| {100 * s['top_mean_kept']:.0f} % ({100 * s['ref_top_mean_kept']:.0f} %) | {met} |")
+    ranked = closeness(result["summary"])
+    if ranked:
+        lines += ["", "Total shortfall from the goal over both terrains (0 = met): "
+                  + ", ".join(f"{n} {v:.2f}{' (met)' if ok else ''}" for n, v, ok in ranked)]
     return "\n".join(lines)
 
 
