@@ -76,6 +76,10 @@ CANDIDATES: dict[str, C.PhysicsConfig] = {
     "f2-conv": _p("f2-conv", _FAST, timestep=0.002, iterations=50, ls_iterations=50),
     # 2.5 ms RK4, converged.
     "f2.5-rk4": _p("f2.5-rk4", _REF, timestep=0.0025, iterations=50, ls_iterations=50),
+    # 5 ms semi-implicit Euler, converged: the integrator on which MuJoCo C and MuJoCo Warp
+    # agree (under implicit-fast C drops the servo's implicit damping while a joint's torque
+    # limit clamps; Warp keeps it: tests/sim/test_warp_backend.py).
+    "f5-euler": _p("f5-euler", _FAST, integrator="Euler", iterations=50, ls_iterations=50),
     # 1 ms implicit-fast (the reference's step, other integrator): is it the integrator?
     "f1-imp": _p("f1-imp", _REF, integrator="implicitfast"),
 }

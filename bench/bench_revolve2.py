@@ -80,9 +80,10 @@ def run_mjxevo(preset: str, n: int, workers: int, seconds: float, modules: int, 
     control = ControlConfig(duration=seconds)
     settings = SimSettings(BodyConfig(), TerrainConfig("flat"), physics_preset(preset), control, FitnessConfig())
     rng = np.random.default_rng(seed)
-    bodies = [random_body(rng, modules) for _ in range(n)]
+    geometry = BodyConfig().geometry  # bodies the EA could make (no interpenetration at rest)
+    bodies = [random_body(rng, modules, geometry=geometry) for _ in range(n)]
     learned = rng.random((n, 40))
-    warm = [random_body(np.random.default_rng(seed + 10_000 + i), modules) for i in range(workers)]
+    warm = [random_body(np.random.default_rng(seed + 10_000 + i), modules, geometry=geometry) for i in range(workers)]
     be = MujocoBackend(settings, batch_size=n, workers=workers)
     try:
         t0 = time.perf_counter()
@@ -114,6 +115,7 @@ def main() -> int:
     p.add_argument("--n-revolve2", type=int, default=64)
     p.add_argument("--n-reference", type=int, default=64)
     p.add_argument("--n-default", type=int, default=512)
+    p.add_argument("--also", default="", help="more presets timed like the default, e.g. fast:512,balanced:128 (preset:evaluations)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--skip-revolve2", action="store_true")
     p.add_argument("--out", type=Path, default=Path("bench/revolve2.json"))
@@ -130,6 +132,7 @@ def main() -> int:
         rv["loadavg_after"] = os.getloadavg()
         rows.append(rv)
     presets = [("reference", a.n_reference)] + ([(DEFAULT_PHYSICS, a.n_default)] if DEFAULT_PHYSICS != "reference" else [])
+    presets += [(name, int(n)) for name, n in (item.split(":") for item in a.also.split(",") if item)]
     for preset, n in presets:
         if n > 0:
             rows.append(run_mjxevo(preset, n, a.processes, a.seconds, a.modules, a.seed) | dict(loadavg_after=os.getloadavg()))
