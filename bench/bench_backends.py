@@ -52,13 +52,17 @@ def _setup(a):
     import numpy as np
 
     from mjxevo.body import random_body
-    from mjxevo.config import PHYSICS_PRESETS, BodyConfig, ControlConfig, FitnessConfig, TerrainConfig
+    from mjxevo.config import BodyConfig, ControlConfig, FitnessConfig, TerrainConfig
+
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from bench_evolved_fidelity import preset  # registered presets and issue 14's candidates
 
     rng = np.random.default_rng(1)
-    bodies = [random_body(rng, int(rng.integers(a.min_modules, a.max_modules + 1)), 4) for _ in range(a.distinct)]
+    geometry = BodyConfig().geometry  # bodies the EA can make (none interpenetrate at rest)
+    bodies = [random_body(rng, int(rng.integers(a.min_modules, a.max_modules + 1)), 4, geometry=geometry) for _ in range(a.distinct)]
     learned = rng.random((a.distinct, 40)).astype(np.float32)
     fixed = sorted(bodies, key=lambda b: b.n_modules)[len(bodies) // 2]
-    physics = PHYSICS_PRESETS[a.physics]
+    physics = preset(a.physics)
     return dict(np=np, batches=a.batches.split(","), bodies=bodies, learned=learned, fixed=fixed, physics=physics, body=BodyConfig(), fit=FitnessConfig(),
                 control=ControlConfig(duration=a.duration), terrain=lambda env: TerrainConfig(env))
 
@@ -286,7 +290,7 @@ def main() -> int:
     p.add_argument("--batches", default="10,50,150,900,4096")
     p.add_argument("--envs", default="flat,hills")
     p.add_argument("--models", default="padded,raw")
-    p.add_argument("--physics", default="fast")
+    p.add_argument("--physics", default="fast", help="a preset of mjxevo.config or a candidate of bench_evolved_fidelity.py")
     p.add_argument("--duration", type=float, default=1.0, help="simulated seconds per timed GPU rollout")
     p.add_argument("--distinct", type=int, default=256)
     p.add_argument("--min-modules", type=int, default=5)

@@ -71,14 +71,21 @@ def _dead(batch):
     return dataclasses.replace(batch, model=m.replace(actuator_gainprm=0 * m.actuator_gainprm, actuator_biasprm=0 * m.actuator_biasprm))
 
 
+def c_model(env, body, physics, dead=False):
+    """(xml, MuJoCo C model) of one body alone; ``dead``: every actuator's gain and bias zeroed
+    (a fresh model: the compiled one is cached and shared)."""
+    xml = body_to_mjcf(body, BODY, _terrain(env), physics)
+    if not dead:
+        return xml, compiled_model(xml)
+    model = mujoco.MjModel.from_xml_string(xml)
+    model.actuator_gainprm[:] = 0
+    model.actuator_biasprm[:] = 0
+    return xml, model
+
+
 def _c_run(env, body, learned, dead=False):
     """MuJoCo C: core positions [T, 3], hinge angles [T, h] after each tick, fitness."""
-    xml = body_to_mjcf(body, BODY, _terrain(env), CONVERGED)
-    model = compiled_model(xml)
-    if dead:
-        model = mujoco.MjModel.from_xml_string(xml)
-        model.actuator_gainprm[:] = 0
-        model.actuator_biasprm[:] = 0
+    xml, model = c_model(env, body, CONVERGED, dead)
     joints = []
     r = rollout(CpuJob(xml, hinge_genes(body, learned), body.neighbour_matrix()), CONTROL, FIT, BODY.geometry.joint_range,
                 record=True, model=model, observer=lambda tick, d: joints.append(d.qpos[7:].copy()) if tick >= 0 else None)

@@ -10,7 +10,6 @@ the first Warp use in a process compiles its kernels (~30 s here, cached on disk
 
 import dataclasses
 
-import mujoco
 import numpy as np
 import pytest
 
@@ -21,13 +20,13 @@ from mjxevo.body.mjcf import body_to_mjcf  # noqa: E402
 from mjxevo.config import ControlConfig, TerrainConfig  # noqa: E402
 from mjxevo.control import hinge_genes  # noqa: E402
 from mjxevo.sim import SimSettings, WarpBackend  # noqa: E402
-from mjxevo.sim.cpu import CpuJob, compiled_model, rollout  # noqa: E402
+from mjxevo.sim.cpu import CpuJob, rollout  # noqa: E402
 from mjxevo.sim.warp_backend import WarpSimulator, compile_count, module_loads  # noqa: E402
 # The converged physics, 1-s control and terrains of the MJX backend's tests (hills with the
 # first ridge under the robots, so that slopes are touched within 1 s).
 # The same bodies too: in one pytest process MJX-JAX's rollout of their template is then
 # compiled once for both files (~40 s per terrain on 2 cores).
-from test_mjx_backend import BODY, CONTROL, FIT, N, _bodies, _terrain  # noqa: E402
+from test_mjx_backend import BODY, CONTROL, FIT, N, _bodies, _terrain, c_model  # noqa: E402
 from test_mjx_backend import CONVERGED as MJX_CONVERGED  # noqa: E402
 from test_mjx_backend import C_TOL as MJX_C_TOL  # noqa: E402  (MJX-JAX vs MuJoCo C)
 
@@ -54,12 +53,7 @@ def _dead(batch):
 
 
 def _c_trajectory(env, body, learned, dead=False):
-    xml = body_to_mjcf(body, BODY, _terrain(env), CONVERGED)
-    model = compiled_model(xml)
-    if dead:
-        model = mujoco.MjModel.from_xml_string(xml)
-        model.actuator_gainprm[:] = 0
-        model.actuator_biasprm[:] = 0
+    xml, model = c_model(env, body, CONVERGED, dead)
     job = CpuJob(xml, hinge_genes(body, learned), body.neighbour_matrix())
     r = rollout(job, CONTROL, FIT, BODY.geometry.joint_range, record=True, model=model)
     return r.trajectory[1:], r.fitness
