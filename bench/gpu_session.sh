@@ -31,6 +31,15 @@ for step in "$@"; do
     warpcheck) log warpcheck; timeout ${CHECK_BOX:-200} python3 bench/check_warp.py --kernel-cache /tmp/warp-cache --out "$OUT/check_warp.json" 2>&1 | tee -a "$OUT/log.txt" ;;
     backends) log "backends $BACKENDS_ARGS"; timeout ${BACKENDS_BOX:-480} python3 bench/bench_backends.py --kernel-cache /tmp/warp-cache --out "$OUT/backends.json" $BACKENDS_ARGS 2>&1 | tee -a "$OUT/log.txt" ;;
     stream) log "stream ${STREAM_BACKENDS:-warp,mujoco}"; timeout ${STREAM_BOX:-420} python3 bench/bench_stream.py --backends ${STREAM_BACKENDS:-warp,mujoco} --workers 16 --out "$OUT/stream.json" 2>&1 | tee -a "$OUT/log.txt" ;;
+    presets)  # issue 14: what each candidate preset costs on MuJoCo Warp (PRESETS, comma-separated)
+      for p in ${PRESETS//,/ }; do
+        log "preset $p"; timeout ${PRESET_BOX:-120} python3 bench/bench_backends.py --kernel-cache /tmp/warp-cache --impls warp --models padded --envs hills --batches ${PRESET_BATCHES:-900,4096} --physics $p --time-box $((${PRESET_BOX:-120} - 10)) --out "$OUT/preset-$p.json" 2>&1 | tail -4 | tee -a "$OUT/log.txt"
+      done ;;
+    slice)  # issue 11: a measured slice of the paper's study on one backend (SLICE_BACKEND, SLICE_S seconds)
+      log "study slice ${SLICE_BACKEND:-warp} ${SLICE_S:-300} s"; rm -rf /tmp/slice
+      (echo "backend = \"${SLICE_BACKEND:-warp}\""; cat experiments/paper.toml) > /tmp/paper-slice.toml
+      timeout ${SLICE_S:-300} python3 -m mjxevo.study /tmp/paper-slice.toml --out /tmp/slice 2>&1 | tr '\r' '\n' | grep -v -i "^warp\|^module " | tail -25 | tee -a "$OUT/log.txt"
+      python3 bench/slice_summary.py /tmp/slice --seconds ${SLICE_S:-300} --out "$OUT/slice.json" 2>&1 | tee -a "$OUT/log.txt" ;;
     cache) tar czf "$OUT/warp-cache.tgz" -C /tmp warp-cache && ls -la "$OUT/warp-cache.tgz" ;;
     sim) log sim; timeout 330 python3 bench/bench_sim.py --batches 1,1024,8192,32768 --envs flat,hills --duration 1 --distinct 256 --cpu-workers 16 --time-budget 290 --out "$OUT/sim.json" 2>&1 | grep -v -i warp | tee -a "$OUT/log.txt" ;;
     sim2) log sim2; timeout 540 python3 bench/bench_sim.py --batches 1,1024,8192,32768 --envs flat,hills --duration 1 --distinct 256 --cpu-workers 16 --cpu-evals 256 --cpu-duration 30 --time-budget 480 --out "$OUT/sim2.json" 2>&1 | grep -v -i warp | tee -a "$OUT/log.txt" ;;
