@@ -31,10 +31,8 @@ for step in "$@"; do
     warpcheck) log warpcheck; timeout ${CHECK_BOX:-200} python3 bench/check_warp.py --kernel-cache /tmp/warp-cache --out "$OUT/check_warp.json" 2>&1 | tee -a "$OUT/log.txt" ;;
     backends) log "backends $BACKENDS_ARGS"; timeout ${BACKENDS_BOX:-480} python3 bench/bench_backends.py --kernel-cache /tmp/warp-cache --out "$OUT/backends.json" $BACKENDS_ARGS 2>&1 | tee -a "$OUT/log.txt" ;;
     stream) log "stream ${STREAM_BACKENDS:-warp,mujoco}"; timeout ${STREAM_BOX:-420} python3 bench/bench_stream.py --backends ${STREAM_BACKENDS:-warp,mujoco} --workers 16 --out "$OUT/stream.json" 2>&1 | tee -a "$OUT/log.txt" ;;
-    presets)  # issue 14: what each candidate preset costs on MuJoCo Warp (PRESETS, comma-separated)
-      for p in ${PRESETS//,/ }; do
-        log "preset $p"; timeout ${PRESET_BOX:-120} python3 bench/bench_backends.py --kernel-cache /tmp/warp-cache --impls warp --models padded --envs hills --batches ${PRESET_BATCHES:-900,4096} --physics $p --time-box $((${PRESET_BOX:-120} - 10)) --out "$OUT/preset-$p.json" 2>&1 | tail -4 | tee -a "$OUT/log.txt"
-      done ;;
+    presets)  # issue 14: what each candidate preset costs on MuJoCo Warp (PRESETS, comma-separated), one process
+      log "presets $PRESETS"; timeout ${PRESET_BOX:-240} python3 bench/bench_preset_cost.py --backends warp --presets $PRESETS --batches ${PRESET_BATCHES:-900,4096} --envs hills --duration 1 --repeats 2 --time-budget $((${PRESET_BOX:-240} - 40)) --out "$OUT/preset-cost.json" 2>&1 | grep -v -i "^module \|^warp " | tee -a "$OUT/log.txt" ;;
     slice)  # issue 11: a measured slice of the paper's study on one backend (SLICE_BACKEND, SLICE_S seconds)
       log "study slice ${SLICE_BACKEND:-warp} ${SLICE_S:-300} s"; rm -rf /tmp/slice
       (echo "backend = \"${SLICE_BACKEND:-warp}\""; cat experiments/paper.toml) > /tmp/paper-slice.toml
