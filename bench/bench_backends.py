@@ -290,7 +290,7 @@ def main() -> int:
     p.add_argument("--batches", default="10,50,150,900,4096")
     p.add_argument("--envs", default="flat,hills")
     p.add_argument("--models", default="padded,raw")
-    p.add_argument("--physics", default="fast", help="a preset of mjxevo.config or a candidate of bench_evolved_fidelity.py")
+    p.add_argument("--physics", default=None, help="a preset of mjxevo.config or a candidate of bench_evolved_fidelity.py (default: the default preset)")
     p.add_argument("--duration", type=float, default=1.0, help="simulated seconds per timed GPU rollout")
     p.add_argument("--distinct", type=int, default=256)
     p.add_argument("--min-modules", type=int, default=5)
@@ -303,6 +303,11 @@ def main() -> int:
     p.add_argument("--child", help=argparse.SUPPRESS)
     p.add_argument("--budget", type=float, help=argparse.SUPPRESS)
     a = p.parse_args()
+    if a.physics is None:
+        sys.path.insert(0, str(ROOT))
+        from mjxevo.config import DEFAULT_PHYSICS
+
+        a.physics = DEFAULT_PHYSICS
     if a.child:
         child(a)
         return 0

@@ -79,7 +79,8 @@ CANDIDATES: dict[str, C.PhysicsConfig] = {
     # 5 ms semi-implicit Euler, converged: the integrator on which MuJoCo C and MuJoCo Warp
     # agree (under implicit-fast C drops the servo's implicit damping while a joint's torque
     # limit clamps; Warp keeps it: tests/sim/test_warp_backend.py).
-    "f5-euler": _p("f5-euler", _FAST, integrator="Euler", iterations=50, ls_iterations=50),
+    # (= the registered preset `euler`)
+    "f5-euler": _p("f5-euler", C.PHYSICS_PRESETS["euler"]),
     # 1 ms implicit-fast (the reference's step, other integrator): is it the integrator?
     "f1-imp": _p("f1-imp", _REF, integrator="implicitfast"),
 }

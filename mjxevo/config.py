@@ -158,8 +158,13 @@ PHYSICS_PRESETS: dict[str, PhysicsConfig] = {
     # Candidates measured next to it; see bench/RESULTS.md.
     "coarse": PhysicsConfig("coarse", timestep=0.01, integrator="implicitfast", iterations=4, ls_iterations=8),
     "balanced": PhysicsConfig("balanced", timestep=0.002, integrator="implicitfast", iterations=10, ls_iterations=20),
+    # 5 ms semi-implicit Euler, Newton run to convergence (it stops at tolerance 1e-8, in ~2-3
+    # iterations at 5 ms).  Measured on what evolution selects (bench/bench_evolved_fidelity.py,
+    # issue 14): the closest to `reference` of every preset tried; and the integrator on which
+    # MuJoCo C and MuJoCo Warp agree (docs/design.md).
+    "euler": PhysicsConfig("euler", timestep=0.005, integrator="Euler", iterations=50, ls_iterations=50),
 }
-DEFAULT_PHYSICS = "fast"
+DEFAULT_PHYSICS = "euler"  # issue 14: the closest to `reference` on evolved gaits (bench/RESULTS.md)
 
 
 @dataclass(frozen=True)
