@@ -205,9 +205,9 @@ def test_report_states_terrain_physics_and_duration(smoke, tmp_path):
     rows = [line for line in section.splitlines() if line.startswith("| hills | 5 | 4 |") or line.startswith("| flat | 1 | 1 |")]
     assert len(rows) == 2, section
     hills = next(r for r in rows if r.startswith("| hills"))
-    # smoke.toml: first crest 0.45 m, default hills 0.35 m high every 2 m; physics "fast"; 2 s
-    assert "hills 0.35 m high every 2 m" in hills and "first crest 0.45 m" in hills and "| fast | 2 |" in hills
-    assert "| flat | fast | 2 |" in next(r for r in rows if r.startswith("| flat"))
+    # smoke.toml: first crest 0.45 m, default hills 0.35 m high every 2 m; the default physics "euler"; 2 s
+    assert "hills 0.35 m high every 2 m" in hills and "first crest 0.45 m" in hills and "| euler | 2 |" in hills
+    assert "| flat | euler | 2 |" in next(r for r in rows if r.startswith("| flat"))
 
 
 def test_study_ends_with_a_summary(smoke):
