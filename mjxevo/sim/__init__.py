@@ -54,7 +54,9 @@ TEMPLATE_BACKENDS = ("mjx", "warp")  # many bodies in one template (`mjx_backend
 # What `auto` weighs: 30-s evaluations per second by bodies per BO step on one GPU, and MuJoCo
 # C per host core.  PROVISIONAL: raw 20-module hills body, `fast` preset, H200 (issue 11's
 # table; MuJoCo C 85.9 on 16 cores).  To be replaced by padded-template figures from
-# bench/bench_backends.py (bench/RESULTS.md).  Between measured batches: log-log interpolation.
+# bench/bench_backends.py (bench/RESULTS.md); the default is `euler` now (issue 14), whose
+# cost on the GPU is not measured yet: on MuJoCo C it costs what `fast` costs (0.095-0.099 vs
+# 0.083-0.112 CPU s per evaluation).  Between measured batches: log-log interpolation.
 MEASURED_EVALS30_PER_S: dict[str, dict[int, float]] = {
     "warp": {10: 5.5, 150: 73.3, 900: 373.0, 4096: 943.0},
     "mjx": {10: 1.37, 150: 17.4, 900: 64.5, 4096: 110.0},
