@@ -81,6 +81,9 @@ CANDIDATES: dict[str, C.PhysicsConfig] = {
     # limit clamps; Warp keeps it: tests/sim/test_warp_backend.py).
     # (= the registered preset `euler`)
     "f5-euler": _p("f5-euler", C.PHYSICS_PRESETS["euler"]),
+    # The same at 10 ms (half the GPU steps) and at 2.5 ms.
+    "f10-euler": _p("f10-euler", C.PHYSICS_PRESETS["euler"], timestep=0.01),
+    "f2.5-euler": _p("f2.5-euler", C.PHYSICS_PRESETS["euler"], timestep=0.0025),
     # 1 ms implicit-fast (the reference's step, other integrator): is it the integrator?
     "f1-imp": _p("f1-imp", _REF, integrator="implicitfast"),
 }
