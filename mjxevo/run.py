@@ -769,9 +769,13 @@ def commit_generation(run: RunState, plan: GenerationPlan, outcomes: list, backe
     The checkpoint (`backend_state`: the array state a resumed run needs) follows the
     commit, so a kill in between only costs the generation, which a resume recomputes.
     """
-    record = record_generation(run, plan, outcomes, backend_name)
-    run.db.commit_generation(record.generation, record.rows, record.population_ids, record.stats, timing)
-    save_checkpoint(run.checkpoint_dir, record.generation, checkpoint_state)
+    write_generation(run.db, run.checkpoint_dir, record_generation(run, plan, outcomes, backend_name), timing, checkpoint_state)
+
+
+def write_generation(db, checkpoint_dir: Path, record: GenerationRecord, timing: dict, checkpoint_state: dict) -> None:
+    """The generation's transaction, then its checkpoint (in this order: see `commit_generation`)."""
+    db.commit_generation(record.generation, record.rows, record.population_ids, record.stats, timing)
+    save_checkpoint(checkpoint_dir, record.generation, checkpoint_state)
 
 
 def step_generation(backend, runs: list[RunState], progress: Progress | None) -> None:
@@ -849,7 +853,7 @@ def run_group(runs_cfg: list[RunConfig], out: Path, resume: bool, workers: int |
                 print(f"resuming {r.folder} from generation {r.next_generation} (of {r.cfg.generations})", file=sys.stderr)
     restore_backend(backend, next((r.checkpoint for r in runs if r.checkpoint is not None), None))
     label = f"{first.terrain.name} B{first.learn.budget} {len(runs)} run{'s' if len(runs) > 1 else ''}"
-    progress = Progress(label, first.generations, quiet, first.evolve.offspring * len(runs))
+    progress = Progress(label, first.generations, quiet, batch_size)
     try:
         while not all(r.done for r in runs):
             g = min(r.next_generation for r in runs if not r.done)

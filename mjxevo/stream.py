@@ -77,7 +77,7 @@ class StreamRun:
 
     @property
     def evals_per_body(self) -> int:
-        return 1 if self.state.cfg.learn.learner == "evosearch" else self.state.cfg.learn.budget
+        return R.evaluations_per_body(self.state.cfg.learn)
 
     def remaining_steps(self) -> int:
         """Sequential steps this run still needs (its generations one after another; the
@@ -133,8 +133,7 @@ class Writer:
         db = self._dbs.get(db_path)
         if db is None:
             db = self._dbs[db_path] = RunDatabase(db_path)
-        db.commit_generation(record.generation, record.rows, record.population_ids, record.stats, timing)
-        R.save_checkpoint(checkpoint_dir, record.generation, state)
+        R.write_generation(db, checkpoint_dir, record, timing, state)
         self.busy_seconds += time.perf_counter() - t0
 
     def close(self) -> None:
@@ -207,7 +206,7 @@ class Stream:
 
     def __init__(self, runs: list[StreamRun], progress: StreamProgress | None = None, writer: Writer | None = None):
         self.runs = runs
-        self.backends = list({id(r.backend): r.backend for r in runs}.values())
+        self.backends = _distinct([r.backend for r in runs])
         self.progress = progress
         self.writer = writer  # None: write in the main thread (`run.commit_generation`)
         self.steps = 0
@@ -317,6 +316,11 @@ def _compiles(backend) -> int:
     return int(getattr(backend, "compiles", 0))
 
 
+def _distinct(backends: list) -> list:
+    """Each backend once, in first-seen order (several runs share one)."""
+    return list({id(b): b for b in backends}.values())
+
+
 # ---- building a stream from run configs ------------------------------------------------------------
 
 
@@ -368,7 +372,7 @@ def run_stream(entries: list[tuple[R.RunConfig, Path]], resume: bool = True, wor
         for (cfg, folder), name in zip(entries, resolved):
             states.append(R.RunState(cfg, folder, resume, name))
         backends = make_stream_backends([s.cfg for s in states], workers, devices, quiet, resolved)
-        for backend in {id(b): b for b in backends}.values():
+        for backend in _distinct(backends):
             # A template only grows: the newest of its runs' checkpoints holds every earlier one.
             saved = [s.checkpoint for s, b in zip(states, backends) if b is backend and s.checkpoint is not None]
             R.restore_backend(backend, max(saved, key=lambda c: int(c.get("template_growths", 0)), default=None))
@@ -384,7 +388,7 @@ def run_stream(entries: list[tuple[R.RunConfig, Path]], resume: bool = True, wor
             print(f"[stream] {stream.steps:,} steps, {stream.evaluations:,} evaluations; seconds: {spent}; writer {writer.busy_seconds:.1f} "
                   f"(background); compiles {max(_compiles(b) for b in stream.backends)}", file=sys.stderr, flush=True)  # MJX counts per process
     finally:
-        for backend in {id(b): b for b in backends}.values():
+        for backend in _distinct(backends):
             backend.close()
         for s in states:
             s.db.close()

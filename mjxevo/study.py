@@ -356,7 +356,7 @@ def _import_ray():
 
 
 def _connect_ray(address: str, quiet: bool) -> tuple:
-    """(ray, cluster resources, GPUs, task options: one GPU each, or cpus_per_group CPUs)."""
+    """(ray, cluster resources, GPUs in the cluster), connected to ``address``."""
     ray = _import_ray()
     if not ray.is_initialized():
         try:

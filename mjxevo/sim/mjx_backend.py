@@ -94,6 +94,13 @@ class HostBatch:
         return len(self.set_slot)
 
 
+def padded_rows(arrays: list[np.ndarray], size: int) -> np.ndarray:
+    """The arrays' rows in order, padded to ``size`` rows by repeating the first row (a
+    template backend's padding worlds: evaluated, never read)."""
+    out = arrays[0] if len(arrays) == 1 else np.concatenate(arrays)
+    return out if len(out) == size else np.concatenate([out, out[np.zeros(size - len(out), int)]])
+
+
 def _unify_static(m: mujoco.MjModel) -> None:
     """Clear flags MuJoCo derives from values, which MJX would treat as structure."""
     m.body_sameframe[:] = 0
@@ -231,6 +238,16 @@ class TemplateHost:
     def host_batch(self, bodies: list[Body], terrain: TerrainConfig | None = None, verify: bool = False):
         raise NotImplementedError
 
+    def _check_parts(self, parts: list, size: int) -> int:
+        """The bodies of ``parts`` (host rows for `device_batch`), checked to fill 1..``size``
+        rows of the current template."""
+        n = sum(len(p) for p in parts)
+        if not 1 <= n <= size:
+            raise ValueError(f"batch of {n} bodies: allowed 1..{size}")
+        if any(p.growth != self.template_growths for p in parts):
+            raise ValueError("host rows were written for an older template; write them again")
+        return n
+
     def device_batch(self, parts: list, size: int):
         raise NotImplementedError
 
@@ -285,25 +302,16 @@ class MjxSimulator(TemplateHost):
 
     def device_batch(self, parts: list[HostBatch], size: int) -> Batch:
         """One device Batch of ``size`` rows: the parts' rows in order, padded with the first row."""
-        n = sum(len(p) for p in parts)
-        if not 1 <= n <= size:
-            raise ValueError(f"batch of {n} bodies: allowed 1..{size}")
-        if any(p.growth != self.template_growths for p in parts):
-            raise ValueError("host rows were written for an older template; write them again")
-        pad = np.zeros(size - n, int)
-
-        def rows(arrays: list[np.ndarray]) -> np.ndarray:
-            out = arrays[0] if len(arrays) == 1 else np.concatenate(arrays)
-            return np.concatenate([out, out[pad]]) if len(pad) else out
-
+        n = self._check_parts(parts, size)
         ref_leaves, treedef, _ = self._reference_leaves
         stacked = [
-            np.broadcast_to(np.asarray(ref), (size,) + np.shape(ref)) if parts[0].leaves[k] is None else rows([p.leaves[k] for p in parts])
+            np.broadcast_to(np.asarray(ref), (size,) + np.shape(ref)) if parts[0].leaves[k] is None else padded_rows([p.leaves[k] for p in parts], size)
             for k, ref in enumerate(ref_leaves)
         ]
         model = jax.tree.unflatten(treedef, stacked)
         arrays = sharding.put_batched(
-            (model, rows([p.set_slot for p in parts]), rows([p.hinge_active for p in parts]), rows([p.neighbours for p in parts])),
+            (model, padded_rows([p.set_slot for p in parts], size), padded_rows([p.hinge_active for p in parts], size),
+             padded_rows([p.neighbours for p in parts], size)),
             self.sharding,
         )
         return Batch(*arrays, n_bodies=n)

@@ -33,7 +33,7 @@ import numpy as np
 import warp as wp
 
 from mjxevo.body.genotype import Body
-from mjxevo.sim.mjx_backend import PARKED_MARGIN, TemplateHost, _parked
+from mjxevo.sim.mjx_backend import PARKED_MARGIN, TemplateHost, _parked, padded_rows
 from mjxevo.sim.template import Template
 
 wp.config.log_level = max(wp.config.log_level, wp.LOG_WARNING)  # no line per loaded kernel module
@@ -453,22 +453,15 @@ class WarpSimulator(TemplateHost):
     def device_batch(self, parts: list[WarpBatch], size: int) -> WarpBatch:
         """One batch of ``size`` worlds: the parts' rows in order, padded with the first row
         (the program for ``size`` worlds loads it on its first rollout)."""
-        n = sum(len(p) for p in parts)
-        if not 1 <= n <= size:
-            raise ValueError(f"batch of {n} bodies: allowed 1..{size}")
-        if any(p.growth != self.template_growths or p.template != self.template for p in parts):
+        n = self._check_parts(parts, size)
+        if any(p.template != self.template for p in parts):
             raise ValueError("host rows were written for an older template; write them again")
         if len(parts) == 1 and n == size:
             return parts[0]
-        pad = np.zeros(size - n, int)
-
-        def rows(arrays: list[np.ndarray]) -> np.ndarray:
-            out = np.concatenate(arrays)
-            return np.concatenate([out, out[pad]])
-
         return WarpBatch(
-            self.template, {f: rows([p.rows[f] for p in parts]) for f in parts[0].rows},
-            rows([p.set_slot for p in parts]), rows([p.hinge_active for p in parts]), rows([p.neighbours for p in parts]),
+            self.template, {f: padded_rows([p.rows[f] for p in parts], size) for f in parts[0].rows},
+            padded_rows([p.set_slot for p in parts], size), padded_rows([p.hinge_active for p in parts], size),
+            padded_rows([p.neighbours for p in parts], size),
             n_bodies=n, token=next(_TOKENS), growth=self.template_growths,
         )
 
