@@ -129,6 +129,11 @@ class Body:
     core: Module
     n_controllers: int = 1
     controller_genes: np.ndarray | None = None
+    # What other modules derive from the morphology (its layout, its template arrays), kept
+    # with the body so that validating, preparing and re-writing it compute them once:
+    # (what, parameters) -> (morphology_key() it was computed for, value).  An entry whose
+    # key no longer matches (the tree was edited in place) is recomputed by its owner.
+    derived: dict = field(default_factory=dict, repr=False, compare=False)
 
     # ---- traversal -----------------------------------------------------------------
     def placed(self) -> list[PlacedModule]:
@@ -179,9 +184,9 @@ class Body:
         if len(set(cells)) != len(cells):
             return False
         if geometry is not None:
-            from mjxevo.body.layout import layout, rest_overlaps  # layout imports this module
+            from mjxevo.body.layout import cached_layout, rest_overlaps  # layout imports this module
 
-            if rest_overlaps(layout(self, geometry)):
+            if rest_overlaps(cached_layout(self, geometry)):
                 return False
         if self.core.type != CORE or any(m.type == CORE for m in list(self.modules())[1:]):
             return False
@@ -220,8 +225,9 @@ class Body:
 
     def hinge_set_slots(self) -> np.ndarray:
         """For each hinge (DFS order) the position of its set among used_controller_sets()."""
-        used = self.used_controller_sets()
-        return np.array([used.index(p.module.controller) for p in self.hinges()], dtype=np.int32)
+        controllers = [m.controller for m in self.modules() if m.type == HINGE]  # DFS order, as placed()
+        position = {c: k for k, c in enumerate(sorted(set(controllers)))}
+        return np.array([position[c] for c in controllers], dtype=np.int32)
 
     def neighbour_matrix(self, max_distance: int = 2) -> np.ndarray:
         """[h, h] bool: other hinges within grid Manhattan distance ``max_distance``."""
@@ -256,7 +262,33 @@ class Body:
         return Body.from_dict(json.loads(text))
 
     def copy(self) -> "Body":
-        return copy.deepcopy(self)
+        """A deep copy of the genotype; the derived values stay behind (a copy is usually
+        edited next, and they are cheap to recompute once)."""
+        return Body(copy.deepcopy(self.core), self.n_controllers,
+                    None if self.controller_genes is None else self.controller_genes.copy())
+
+    def morphology_key(self) -> tuple:
+        """Hashable key of the morphology alone (types, rotations, faces; no controllers),
+        cheap enough to check a cached derived value against on every use: the modules in
+        depth-first order, each as (face, type, rotation, number of children)."""
+        out = []
+        stack = [("", self.core)]
+        while stack:
+            face, m = stack.pop()
+            out.append((face, m.type, m.rotation, len(m.children)))
+            stack.extend((f, m.children[f]) for f in reversed(CHILD_FACES[m.type]) if f in m.children)
+        return tuple(out)
+
+    def derive(self, what, compute, key: tuple | None = None):
+        """``compute(self)``, kept in `derived` under ``what`` for this morphology (``key``:
+        `morphology_key()`, when the caller has it already)."""
+        key = self.morphology_key() if key is None else key
+        hit = self.derived.get(what)
+        if hit is not None and hit[0] == key:
+            return hit[1]
+        value = compute(self)
+        self.derived[what] = (key, value)
+        return value
 
     def structure_key(self) -> str:
         """Canonical string of the morphology alone (no controller indices or genes)."""
@@ -321,12 +353,13 @@ def add_random_module(body: Body, rng: np.random.Generator, brick_probability: f
 
 def _fits_at_rest(body: Body, path: tuple[str, ...], face: str, module: Module, geometry) -> bool:
     """Whether ``module`` at (path, face) leaves the body free of interpenetration at rest."""
-    from mjxevo.body.layout import layout, rest_overlaps  # layout imports this module
+    from mjxevo.body.layout import cached_layout, rest_overlaps  # layout imports this module
 
     parent = body.module_at(path)
     parent.children[face] = module
     try:
-        return not rest_overlaps(layout(body, geometry))
+        # Cached: when this add is the one made, the body keeps the layout it now has.
+        return not rest_overlaps(cached_layout(body, geometry))
     finally:
         del parent.children[face]
 

@@ -131,6 +131,12 @@ def layout(body: Body, geometry: ModuleGeometry) -> BodyLayout:
     )
 
 
+def cached_layout(body: Body, geometry: ModuleGeometry) -> BodyLayout:
+    """`layout`, computed once per morphology and kept with the body (`Body.derive`): the
+    layout made while validating a body serves its simulation too.  Callers never edit it."""
+    return body.derive(("layout", geometry), lambda b: layout(b, geometry))
+
+
 # Depth (m) above which two boxes of separate rigid parts count as interpenetrating at rest.
 # Face-to-face neighbours touch at depth 0 (to rounding); real overlaps are millimetres to
 # centimetres deep (a hinge is 0.0837 m from slot to slot, longer than a 0.0603 m grid cell).
@@ -186,4 +192,4 @@ def rot_to_quat(r: np.ndarray) -> np.ndarray:
     return q
 
 
-__all__ = ["OVERLAP_TOLERANCE", "BodyLayout", "Cluster", "GeomSpec", "colliding_clusters", "layout", "rest_overlaps", "rot_to_quat", "total_mass"]
+__all__ = ["OVERLAP_TOLERANCE", "BodyLayout", "Cluster", "GeomSpec", "cached_layout", "colliding_clusters", "layout", "rest_overlaps", "rot_to_quat", "total_mass"]

@@ -11,6 +11,8 @@ piecewise-linear heightfield is exact for them too.
 
 from __future__ import annotations
 
+from functools import lru_cache
+
 import numpy as np
 
 from mjxevo.config import TerrainConfig
@@ -20,12 +22,16 @@ def is_flat(cfg: TerrainConfig) -> bool:
     return cfg.name == "flat" or cfg.hill_height == 0
 
 
+@lru_cache(maxsize=64)
 def ridge_centres(cfg: TerrainConfig) -> np.ndarray:
+    """Ridge crests along x (read-only: computed once per terrain, it sits in every spawn)."""
     half = cfg.length / 2
     n = int(np.ceil((half - cfg.first_ridge) / cfg.hill_period)) + 1
     ahead = cfg.first_ridge + cfg.hill_period * np.arange(n)
     ahead = ahead[ahead < half]
-    return np.concatenate([-ahead[::-1], ahead])
+    out = np.concatenate([-ahead[::-1], ahead])
+    out.flags.writeable = False
+    return out
 
 
 def height_at(cfg: TerrainConfig, x: np.ndarray) -> np.ndarray:
@@ -40,15 +46,36 @@ def height_at(cfg: TerrainConfig, x: np.ndarray) -> np.ndarray:
     return cfg.hill_height * u
 
 
+@lru_cache(maxsize=64)
 def heightfield_columns(cfg: TerrainConfig) -> np.ndarray:
+    """Grid columns along x (read-only, computed once per terrain)."""
     n = int(round(cfg.length / cfg.grid_step)) + 1
-    return np.linspace(-cfg.length / 2, cfg.length / 2, n)
+    out = np.linspace(-cfg.length / 2, cfg.length / 2, n)
+    out.flags.writeable = False
+    return out
 
 
 def max_height_between(cfg: TerrainConfig, x0: float, x1: float) -> float:
-    xs = np.concatenate([[x0, x1], heightfield_columns(cfg)])
-    xs = xs[(xs >= x0) & (xs <= x1)]
-    return float(height_at(cfg, xs).max())
+    return float(max_heights_between(cfg, np.array([x0]), np.array([x1]))[0])
+
+
+def max_heights_between(cfg: TerrainConfig, x0: np.ndarray, x1: np.ndarray) -> np.ndarray:
+    """[n] highest terrain point over each [x0, x1]: the profile is piecewise linear between
+    grid columns, so its maximum is at an end or at a column inside."""
+    x0, x1 = np.asarray(x0, float), np.asarray(x1, float)
+    if is_flat(cfg):
+        return np.zeros(len(x0))
+    columns = heightfield_columns(cfg)
+    inside = (columns >= x0[:, None]) & (columns <= x1[:, None])
+    at_columns = np.where(inside, _column_heights(cfg), -np.inf).max(axis=1, initial=-np.inf)
+    return np.maximum(np.maximum(height_at(cfg, x0), height_at(cfg, x1)), at_columns)
+
+
+@lru_cache(maxsize=64)
+def _column_heights(cfg: TerrainConfig) -> np.ndarray:
+    out = height_at(cfg, heightfield_columns(cfg))
+    out.flags.writeable = False
+    return out
 
 
 RIDGE_BOX_THICKNESS = 0.4  # m: deep enough that every slope box's underside stays underground

@@ -1,8 +1,8 @@
 """MJX backend: many different bodies, one compiled, vmapped 30-s rollout.
 
-Every body of a batch is written into the same `Template` (mjxevo.sim.template), compiled
-by MuJoCo on the host (so masses, inertias and all derived constants are exact), moved to
-MJX and stacked with NumPy along a batch axis.  The rollout is jitted once per
+Every body of a batch is written into the same `Template` (mjxevo.sim.template) on the host
+(`TemplateHost`: values written into the template's compiled model, constants recomputed by
+MuJoCo), moved to MJX and stacked with NumPy along a batch axis.  The rollout is jitted once per
 (template, batch size); it takes the stacked model as an *argument*, so a new generation
 of bodies is new data, not a new compilation.  `compile_count()` counts traces.
 """
@@ -18,15 +18,12 @@ import mujoco
 import numpy as np
 from mujoco import mjx
 
-from mjxevo.body.genotype import Body, add_random_module
-from mjxevo.body.layout import layout
-from mjxevo.body.mjcf import build_xml, spawn_height
-from mjxevo.body.terrain import has_ridges, is_flat, ridge_centres
-from mjxevo.config import BodyConfig, ControlConfig, FitnessConfig, PhysicsConfig, TerrainConfig
+from mjxevo.body.genotype import Body
+from mjxevo.config import TerrainConfig
 from mjxevo.control import control_step, decode_genes
 from mjxevo.linalg import plain_cholesky_in_jax_scipy
 from mjxevo.sim import sharding
-from mjxevo.sim import template as tmpl
+from mjxevo.sim.template_host import RowField, TemplateHost, distinct, padded_rows
 
 # Parked geoms (the transparent ones) are switched off in MJX by their per-body values:
 PARKED_MARGIN = -1e3  # a geom with this margin can never be in contact (MJX-NOTES)
@@ -94,164 +91,6 @@ class HostBatch:
         return len(self.set_slot)
 
 
-def padded_rows(arrays: list[np.ndarray], size: int) -> np.ndarray:
-    """The arrays' rows in order, padded to ``size`` rows by repeating the first row (a
-    template backend's padding worlds: evaluated, never read)."""
-    out = arrays[0] if len(arrays) == 1 else np.concatenate(arrays)
-    return out if len(out) == size else np.concatenate([out, out[np.zeros(size - len(out), int)]])
-
-
-def _unify_static(m: mujoco.MjModel) -> None:
-    """Clear flags MuJoCo derives from values, which MJX would treat as structure."""
-    m.body_sameframe[:] = 0
-    m.geom_sameframe[:] = 0
-    m.site_sameframe[:] = 0
-    m.body_simple[:] = 0
-    m.dof_simplenum[:] = 0
-
-
-class TemplateHost:
-    """Host side of a template backend (MJX-JAX and MuJoCo Warp share it): the growing
-    template, and each body written into it and compiled by MuJoCo C on the host.
-    Subclasses move the compiled bodies onto their device (``_template_changed`` drops
-    whatever they built for the previous template)."""
-
-    def __init__(
-        self,
-        body_cfg: BodyConfig,
-        terrain: TerrainConfig,
-        physics: PhysicsConfig,
-        control: ControlConfig,
-        fitness: FitnessConfig,
-        batch_size: int,
-        max_sets: int = 8,
-        geom_headroom: int = 1,
-        geom_headroom_factor: float = 1.0,
-        lookahead_adds: int = 2,
-        max_templates: int = 8,
-        world: TerrainConfig | None = None,
-    ):
-        self.body_cfg, self.terrain, self.physics = body_cfg, terrain, physics
-        # Box-built hills whose ridges every flat world in this template carries parked, so
-        # that bodies on both terrains share one structure (one compile); None: one terrain.
-        if world is not None and not has_ridges(world):
-            raise ValueError("world: expected box-built hills (terrain hills with hill_geometry boxes)")
-        self.world = world
-        self.control, self.fitness = control, fitness
-        self.batch_size = batch_size
-        self.max_sets = max_sets
-        self.geom_headroom = geom_headroom
-        self.geom_headroom_factor = geom_headroom_factor
-        self.lookahead_adds = lookahead_adds
-        self.max_templates = max_templates
-        self._tight: tmpl.Template | None = None
-        self.template: tmpl.Template | None = None
-        self.template_growths = 0
-
-    def _template_changed(self) -> None:
-        """The template grew: device state built for the old one is stale."""
-
-    # ---- host side: templates and stacking --------------------------------------------
-    def fits(self, body: Body) -> bool:
-        return self._hosts(layout(body, self.body_cfg.geometry))
-
-    def _hosts(self, lay) -> bool:
-        return self.template is not None and tmpl.embed(self.template, lay) is not None
-
-    def fit(self, bodies: list[Body], context: list[Body] = ()) -> list[int]:
-        """Grow the template (within the compile budget) to host ``bodies``.
-
-        ``context`` (the current populations) is folded into a growth together with a
-        look-ahead of each context body after ``lookahead_adds`` random add-mutations,
-        so that one growth covers the next generations too.  Returns the indices of the
-        bodies that still do not fit (only once ``max_templates`` is spent).
-        """
-        geometry = self.body_cfg.geometry
-        own = [layout(b, geometry) for b in bodies]  # laid out once, checked before and after growth
-        missing = [i for i, lay in enumerate(own) if not self._hosts(lay)]
-        if not missing or self.template_growths >= self.max_templates:
-            return missing
-        rng = np.random.default_rng(self.template_growths)  # deterministic look-ahead
-        lays = [own[i] for i in missing] + [layout(b, geometry) for b in context]
-        for b in context:
-            grown = b.copy()
-            for _ in range(self.lookahead_adds):
-                if grown.n_modules < self.body_cfg.max_modules:
-                    add_random_module(grown, rng, self.body_cfg.brick_probability)
-            lays.append(layout(grown, geometry))
-        self._tight = tmpl.union(self._tight, lays)
-        # Geom headroom from the tight union (not compounded over growths).
-        slots = tuple(int(np.ceil(g * self.geom_headroom_factor)) + self.geom_headroom for g in self._tight.geom_slots)
-        self.template = tmpl.Template(self._tight.parents, slots)
-        self.template_growths += 1
-        self._template_changed()
-        return [i for i, lay in enumerate(own) if not self._hosts(lay)]
-
-    def body_model(self, body: Body, terrain: TerrainConfig | None = None) -> tuple[mujoco.MjModel, np.ndarray, np.ndarray, np.ndarray]:
-        """The body written into the template on ``terrain`` (default: the simulator's):
-        (MjModel, set_slot[H], active[H], neighbours[H,H])."""
-        terrain = self.terrain if terrain is None else terrain
-        lay = layout(body, self.body_cfg.geometry)
-        mapping = tmpl.embed(self.template, lay)
-        if mapping is None:
-            raise ValueError("body does not fit the current template; call fit() first")
-        nodes = tmpl.template_nodes(self.template, lay, mapping)
-        parked = None
-        if self.world is not None and is_flat(terrain):
-            parked = self.world
-        elif self.world is not None and not (has_ridges(terrain) and len(ridge_centres(terrain)) == len(ridge_centres(self.world))):
-            raise ValueError("terrain: a template world with ridge boxes hosts flat worlds and box hills with as many ridges only")
-        xml = build_xml(nodes, spawn_height(lay, terrain, self.fitness.spawn_clearance), self.body_cfg, terrain, self.physics, parked)
-        m = mujoco.MjModel.from_xml_string(xml)
-        _unify_static(m)
-        n_h = self.template.n_hinges
-        slots = tmpl.hinge_slots(self.template, mapping)
-        set_slot = np.zeros(n_h, np.int32)
-        active = np.zeros(n_h, bool)
-        set_slot[slots] = body.hinge_set_slots()
-        active[slots] = True
-        neighbours = np.zeros((n_h, n_h), bool)
-        own = body.neighbour_matrix(self.control.neighbour_distance)
-        neighbours[np.ix_(slots, slots)] = own
-        return m, set_slot, active, neighbours
-
-    def distinct_models(self, bodies: list[Body], terrain: TerrainConfig | None = None) -> tuple[list, list[int]]:
-        """``body_model`` of each distinct body on ``terrain`` (repeats share one), and each
-        body's index into that list.  Every body must fit the template (see ``fit``)."""
-        unique: dict[int, int] = {}
-        order = [unique.setdefault(id(b), len(unique)) for b in bodies]
-        distinct = [None] * len(unique)
-        for b in bodies:
-            distinct[unique[id(b)]] = b
-        return [self.body_model(b, terrain) for b in distinct], order
-
-    def stack(self, bodies: list[Body], context: list[Body] = (), verify: bool = False):
-        """Stack bodies (repeats allowed) into one batch of ``batch_size`` (padded with body 0),
-        growing the template first if needed.  ``verify`` also checks, per body, that the
-        device model shares the template's structure."""
-        if not bodies or len(bodies) > self.batch_size:
-            raise ValueError(f"batch of {len(bodies)} bodies: allowed 1..{self.batch_size}")
-        if self.fit(bodies, context):
-            raise ValueError("some bodies do not fit the template and the template budget is spent")
-        return self.device_batch([self.host_batch(bodies, verify=verify)], self.batch_size)
-
-    def host_batch(self, bodies: list[Body], terrain: TerrainConfig | None = None, verify: bool = False):
-        raise NotImplementedError
-
-    def _check_parts(self, parts: list, size: int) -> int:
-        """The bodies of ``parts`` (host rows for `device_batch`), checked to fill 1..``size``
-        rows of the current template."""
-        n = sum(len(p) for p in parts)
-        if not 1 <= n <= size:
-            raise ValueError(f"batch of {n} bodies: allowed 1..{size}")
-        if any(p.growth != self.template_growths for p in parts):
-            raise ValueError("host rows were written for an older template; write them again")
-        return n
-
-    def device_batch(self, parts: list, size: int):
-        raise NotImplementedError
-
-
 class MjxSimulator(TemplateHost):
     def __init__(self, *args, unroll: int = 1, devices: int | None = None, **kwargs):
         super().__init__(*args, **kwargs)  # the template parameters: see TemplateHost
@@ -273,40 +112,38 @@ class MjxSimulator(TemplateHost):
         self._data0 = None
         self._reference = None
 
-    def host_batch(self, bodies: list[Body], terrain: TerrainConfig | None = None, verify: bool = False) -> HostBatch:
+    def host_batch(self, bodies: list[Body], terrain: TerrainConfig | None = None, verify: bool = False,
+                   compiled: bool = False) -> HostBatch:
         """The bodies (repeats allowed; all must fit the template) on ``terrain``, as host rows.
 
-        MuJoCo compiles every distinct body on the host; its dynamic MJX fields are read
-        straight from the MjModel (put_model runs once per template, for the structure).
-        ``verify`` also runs put_model per body and checks the MJX structure is shared.
-        """
-        built, order = self.distinct_models(bodies, terrain)
+        Each distinct body is written into the template's model (``compiled``: through
+        MJCF and the compiler, the oracle); its per-body MJX leaves are read straight off
+        that MjModel (put_model runs once per template, for the structure).  ``verify``
+        also compiles every body and checks that its rows equal the written ones and that
+        put_model of it has the template's MJX structure."""
         if self._reference is None:
-            self._reference = self._make_reference(built[0][0])
-            self._data0 = sharding.put_replicated(mjx.make_data(self._reference), self.sharding)
-        ref_leaves, treedef, getters = self._reference_leaves
-        per_body = [[get(m) for get in getters] for m, *_ in built]
+            self._make_reference(self.written_model(bodies[0], terrain)[0])
+        columns, (set_slot, active, nb) = self.body_rows(bodies, terrain, self._row_fields, compiled)
         if verify:
-            for i, (m, *_) in enumerate(built):
-                if jax.tree.structure(self._put(m)) != treedef:
+            oracle, *_ = self.body_rows(bodies, terrain, self._row_fields, compiled=True)
+            for f in self._row_fields:
+                for i, (a, b) in enumerate(zip(columns[f.key], oracle[f.key])):
+                    if not np.allclose(a, b, rtol=1e-5, atol=1e-6):
+                        raise RuntimeError(f"body {i}: written leaf {f.key} differs from the compiler's")
+            _, treedef, _ = self._reference_leaves
+            for i, b in enumerate(distinct(bodies)[0]):
+                if jax.tree.structure(self._put(self.compiled_model(b, terrain)[0])) != treedef:
                     raise RuntimeError(f"body {i} has a different MJX structure than the template's reference")
-        idx = np.asarray(order)
-        leaves = []
-        for k, ref in enumerate(ref_leaves):
-            if per_body[0][k] is None:  # not a per-body quantity: broadcast the reference
-                leaves.append(None)
-            else:
-                values = np.stack([np.asarray(v[k], dtype=np.asarray(ref).dtype).reshape(np.shape(ref)) for v in per_body])
-                leaves.append(values[idx])
-        return HostBatch(leaves, *(np.stack([b[j] for b in built])[idx] for j in (1, 2, 3)), growth=self.template_growths)
+        leaves = [None if spec is None else columns[spec.key] for spec in self._leaf_specs]
+        return HostBatch(leaves, set_slot, active, nb, growth=self.template_growths)
 
     def device_batch(self, parts: list[HostBatch], size: int) -> Batch:
         """One device Batch of ``size`` rows: the parts' rows in order, padded with the first row."""
         n = self._check_parts(parts, size)
         ref_leaves, treedef, _ = self._reference_leaves
         stacked = [
-            np.broadcast_to(np.asarray(ref), (size,) + np.shape(ref)) if parts[0].leaves[k] is None else padded_rows([p.leaves[k] for p in parts], size)
-            for k, ref in enumerate(ref_leaves)
+            np.broadcast_to(ref, (size,) + np.shape(ref)) if parts[0].leaves[k] is None else padded_rows([p.leaves[k] for p in parts], size)
+            for k, ref in enumerate(self._reference_host)
         ]
         model = jax.tree.unflatten(treedef, stacked)
         arrays = sharding.put_batched(
@@ -330,12 +167,24 @@ class MjxSimulator(TemplateHost):
         """The template's MJX model, and for each leaf how to read it off a body's MjModel."""
         ref = self._put(m)
         paths, treedef = jax.tree_util.tree_flatten_with_path(ref)
-        getters, leaves = [], []
+        getters, leaves, names = [], [], []
         for path, leaf in paths:
-            names = [getattr(k, "name", getattr(k, "key", None)) for k in path]
+            path_names = [getattr(k, "name", getattr(k, "key", None)) for k in path]
             leaves.append(leaf)
-            getters.append(_field_getter(names))
+            names.append(".".join(str(n) for n in path_names))
+            getters.append(_field_getter(path_names))
         self._reference_leaves = (leaves, treedef, getters)
+        self._reference_host = [np.asarray(leaf) for leaf in leaves]  # template-wide leaves, read once
+        # How to read each per-body leaf (dtype and shape fixed here: no device reads per body).
+        self._leaf_specs = [
+            None if get(m) is None else RowField(
+                name, name.split(".")[0], functools.partial(_read_leaf, get=get, dtype=np.dtype(leaf.dtype), shape=tuple(leaf.shape)),
+                np.dtype(leaf.dtype), tuple(leaf.shape), name if name in _PLAIN_FIELDS else None)
+            for name, get, leaf in zip(names, getters, leaves)
+        ]
+        self._row_fields = [f for f in self._leaf_specs if f is not None]
+        self._reference = ref
+        self._data0 = sharding.put_replicated(mjx.make_data(ref), self.sharding)
         return ref
 
     # ---- device side ------------------------------------------------------------------
@@ -364,6 +213,16 @@ class MjxSimulator(TemplateHost):
             fit.append(np.asarray(f)[: len(chunk)])
             bad.append(np.asarray(nf)[: len(chunk)])
         return np.concatenate(fit), np.concatenate(bad)
+
+
+def _read_leaf(m: mujoco.MjModel, get, dtype: np.dtype, shape: tuple) -> np.ndarray:
+    """A per-body MJX leaf of a (written or compiled) model, copied."""
+    return np.array(get(m), dtype=dtype).reshape(shape)
+
+
+# Leaves read off the MjModel as they are (`_field_getter`'s last case): every top-level
+# model field but the ones it transforms.
+_PLAIN_FIELDS = frozenset(f for f in dir(mujoco.MjModel) if not f.startswith("_") and f not in ("geom_rbound", "geom_margin", "opt", "stat"))
 
 
 def _field_getter(names: list[str]):

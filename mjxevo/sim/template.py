@@ -17,6 +17,7 @@ old one and the bodies that did not fit, plus headroom (see docs/design.md).
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
@@ -70,8 +71,24 @@ def _from_template(t: Template) -> _Node:
     return _from_parents(t.parents, t.geom_slots)
 
 
-def _from_layout(lay: BodyLayout) -> _Node:
-    return _from_parents([c.parent for c in lay.clusters], [len(c.geoms) for c in lay.clusters])
+class ClusterTree(NamedTuple):
+    """What a template must host of a body: its cluster tree and each cluster's geom count."""
+
+    parents: tuple[int, ...]
+    geoms: tuple[int, ...]
+
+
+def cluster_tree(lay: BodyLayout) -> ClusterTree:
+    return ClusterTree(tuple(c.parent for c in lay.clusters), tuple(len(c.geoms) for c in lay.clusters))
+
+
+def _tree(lay: BodyLayout | ClusterTree) -> ClusterTree:
+    return lay if isinstance(lay, ClusterTree) else cluster_tree(lay)
+
+
+def _from_layout(lay: BodyLayout | ClusterTree) -> _Node:
+    tree = _tree(lay)
+    return _from_parents(tree.parents, tree.geoms)
 
 
 def _to_template(root: _Node) -> Template:
@@ -143,11 +160,11 @@ def _copy(n: _Node) -> _Node:
     return _Node(n.geoms, [_copy(c) for c in n.children])
 
 
-def union(template: Template | None, layouts: list[BodyLayout], geom_headroom: int = 0) -> Template:
+def union(template: Template | None, layouts: list[BodyLayout | ClusterTree], geom_headroom: int = 0) -> Template:
     """The smallest-we-can-greedily-find template hosting ``template`` and every layout."""
     root = _from_template(template) if template is not None else _Node(0, [])
-    for lay in sorted(layouts, key=lambda l: -len(l.clusters)):
-        _merge(root, _from_layout(lay), _Matcher())
+    for tree in sorted(map(_tree, layouts), key=lambda t: -len(t.parents)):
+        _merge(root, _from_layout(tree), _Matcher())
     if geom_headroom:
         stack = [root]
         while stack:
@@ -157,13 +174,13 @@ def union(template: Template | None, layouts: list[BodyLayout], geom_headroom: i
     return _to_template(root)
 
 
-def embed(template: Template, lay: BodyLayout) -> list[int] | None:
+def embed(template: Template, lay: BodyLayout | ClusterTree) -> list[int] | None:
     """Map each cluster of the body to a template node, or None when it does not fit."""
     t_root, b_root = _from_template(template), _from_layout(lay)
     matcher = _Matcher()
     if matcher.match(t_root, b_root) is None:
         return None
-    mapping = [-1] * len(lay.clusters)
+    mapping = [-1] * b_root.size()
 
     def assign(t: _Node, b: _Node):
         mapping[b.index] = t.index

@@ -1,7 +1,7 @@
 """MuJoCo Warp backend: the MJX backend's templates, stepped by MuJoCo Warp in captured graphs.
 
-Bodies are written into the same growing `Template` as for MJX (`TemplateHost`): MuJoCo C
-compiles every body on the host, so masses, inertias and every derived constant are exact.
+Bodies are written into the same growing `Template` as for MJX (`TemplateHost`: values
+written into the template's compiled model, constants recomputed by MuJoCo C).
 MuJoCo Warp (bundled in mujoco-mjx as `mujoco.mjx.third_party.mujoco_warp`) does not vmap a
 model: a Model field whose spec starts with ``"*"`` may carry a leading world axis (kernels
 read row ``worldid % rows``).  A `_Program` is one template at one number of worlds: its
@@ -24,7 +24,9 @@ simulator reports (`last_overflow`) instead of dropping contacts silently.
 
 from __future__ import annotations
 
+import copy
 import dataclasses
+import functools
 import itertools
 from dataclasses import dataclass
 
@@ -33,8 +35,9 @@ import numpy as np
 import warp as wp
 
 from mjxevo.body.genotype import Body
-from mjxevo.sim.mjx_backend import PARKED_MARGIN, TemplateHost, _parked, padded_rows
+from mjxevo.sim.mjx_backend import PARKED_MARGIN, _parked
 from mjxevo.sim.template import Template
+from mjxevo.sim.template_host import RowField, TemplateHost, distinct, padded_rows
 
 wp.config.log_level = max(wp.config.log_level, wp.LOG_WARNING)  # no line per loaded kernel module
 
@@ -109,6 +112,7 @@ class _Layout:
     fields: tuple[str, ...]
     shapes: dict  # field -> shape of one world's row (vector components included)
     shared: object  # mjw.Model of the reference on the CPU (for `verify`)
+    row_fields: list  # how `TemplateHost.body_rows` reads each field
 
 
 @dataclass(frozen=True, eq=False)
@@ -420,33 +424,36 @@ class WarpSimulator(TemplateHost):
 
     # ---- host side ----------------------------------------------------------------------
     def _make_layout(self, ref: mujoco.MjModel) -> _Layout:
+        ref = copy.copy(ref)  # the writer's model changes with every body written into it
         with wp.ScopedDevice("cpu"):
             shared = mjw.put_model(ref)
         fields = per_body_fields(ref)
         shapes = {f: tuple(getattr(shared, f).numpy().shape[1:]) for f in fields}
-        return _Layout(ref, fields, shapes, shared)
+        row_fields = [RowField(f, f, functools.partial(body_value, name=f, shape=shapes[f]), np.dtype(np.float32), shapes[f],
+                               None if f == "geom_margin" else f) for f in fields]
+        return _Layout(ref, fields, shapes, shared, row_fields)
 
-    def host_batch(self, bodies: list[Body], terrain=None, verify: bool = False) -> WarpBatch:
+    def host_batch(self, bodies: list[Body], terrain=None, verify: bool = False, compiled: bool = False) -> WarpBatch:
         """The bodies (repeats allowed; all must fit the template) on ``terrain``, as host rows
-        (one world each).
+        (one world each); ``compiled``: written through MJCF and the compiler (the oracle).
 
-        ``verify`` also builds each body's own MuJoCo Warp model and checks that every field
-        the batch shares equals the template's, and every per-body row equals that model's.
-        """
-        built, order = self.distinct_models(bodies, terrain)
+        ``verify`` also compiles each body, builds its own MuJoCo Warp model and checks that
+        every field the batch shares equals the template's, and every per-body row equals
+        that model's and the written one."""
         if self.template not in self._layouts:
-            self._layouts[self.template] = self._make_layout(built[0][0])
+            self._layouts[self.template] = self._make_layout(self.written_model(bodies[0], terrain)[0])
         layout = self._layouts[self.template]
+        columns, (set_slot, active, nb) = self.body_rows(bodies, terrain, layout.row_fields, compiled)
         if verify:
-            for i, (m, *_) in enumerate(built):
+            for i, b in enumerate(distinct(bodies)[0]):
+                m = self.compiled_model(b, terrain)[0]
                 _verify(layout, m, i)
-        idx = np.asarray(order)
-        rows = {f: np.stack([body_value(m, f, layout.shapes[f]) for m, *_ in built])[idx] for f in layout.fields}
+                for f in layout.fields:
+                    if not np.allclose(columns[f][i], body_value(m, f, layout.shapes[f]), rtol=1e-5, atol=1e-6):
+                        raise RuntimeError(f"body {i}: written field {f} differs from the compiler's")
         return WarpBatch(
-            self.template, rows,
-            np.stack([built[i][1] for i in idx]).astype(np.int32),
-            np.stack([built[i][2] for i in idx]).astype(np.float32),
-            np.stack([built[i][3] for i in idx]).astype(np.int32),
+            self.template, {f: columns[f] for f in layout.fields},
+            set_slot.astype(np.int32), active.astype(np.float32), nb.astype(np.int32),
             n_bodies=len(bodies), token=next(_TOKENS), growth=self.template_growths,
         )
 
