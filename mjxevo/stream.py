@@ -32,6 +32,7 @@ evaluates everything pending.
 from __future__ import annotations
 
 import sys
+import threading
 import time
 from collections import deque
 from concurrent.futures import Future, ThreadPoolExecutor
@@ -74,6 +75,7 @@ class StreamRun:
     state: R.RunState
     backend: object
     flight: _Flight | None = None
+    deferred: bool = False  # its next generation starts beside the next rollout (`Stream._slack`)
 
     @property
     def evals_per_body(self) -> int:
@@ -87,6 +89,16 @@ class StreamRun:
         if self.flight is not None:
             left -= min(self.evals_per_body, self.flight_steps_done())
         return left
+
+    def remaining_generations(self) -> int:
+        return max(0, self.state.cfg.generations + 1 - self.state.next_generation)
+
+    def width(self) -> int:
+        """Bodies it has in a step: its generation's chunks (all of generation 0 at once)."""
+        if self.flight is not None:
+            return sum(len(c.bodies) for c in self.flight.chunks if c.outcomes is None)
+        cfg = self.state.cfg.evolve
+        return cfg.population if self.state.next_generation == 0 else cfg.offspring
 
     def flight_steps_done(self) -> int:
         return max((c.steps for c in self.flight.chunks), default=0) if self.flight else 0
@@ -152,13 +164,15 @@ class Writer:
 
 
 class StreamProgress:
-    """One line for the whole study every ``interval`` seconds (and when a run finishes):
-    runs done / in flight, steps, evaluations per second and an ETA from the recent rate.
+    """One line for the whole study: runs done / in flight, steps, evaluations per second,
+    how busy the device was, and an ETA; every ``interval`` seconds (from a ticker thread,
+    so lines come while a long first step or a compile is under way too) and whenever a run
+    finishes.
 
-    ETA: the larger of (evaluations left / recent evaluations per second) and (the longest
-    run's sequential steps left x recent seconds per step).  The first bounds a
-    throughput-bound backend (MuJoCo C: a step's time grows with its bodies), the second a
-    latency-bound one (a GPU: a step costs about the same whatever its batch).
+    ETA: every live run's remaining sequential steps (one more per generation for a run
+    whose generations start beside the rollouts), each step costing what the measured
+    steps say a step of that many bodies costs (a line fitted to the recent steps' bodies
+    and seconds: a GPU's cost is nearly flat in the bodies, MuJoCo C's grows with them).
     """
 
     def __init__(self, quiet: bool, interval: float = PROGRESS_INTERVAL, window: float = 120.0):
@@ -166,6 +180,12 @@ class StreamProgress:
         self.start = time.perf_counter()
         self.last_print = -np.inf
         self.history: deque[tuple[float, int, int]] = deque()  # (time, steps, evaluations)
+        self.step_costs: deque[tuple[int, float]] = deque(maxlen=200)  # (bodies, seconds) of recent steps
+        self._ticker: threading.Thread | None = None
+        self._stop = threading.Event()
+        self._lock = threading.Lock()
+        self.stream: "Stream | None" = None  # None while the study is being set up
+        self.setup = "setting up"  # what the set-up is doing (before there is a stream)
 
     def rates(self) -> tuple[float, float]:
         """(evaluations per second, seconds per step) over the recent window."""
@@ -175,88 +195,211 @@ class StreamProgress:
         dt = max(t1 - t0, 1e-9)
         return (e1 - e0) / dt, dt / max(s1 - s0, 1)
 
+    def step_done(self, stream: "Stream", bodies: int, seconds: float) -> None:
+        self.step_costs.append((bodies, seconds))
+        self.update(stream)
+
     def update(self, stream: "Stream", force: bool = False) -> str | None:
         now = time.perf_counter()
         self.history.append((now, stream.steps, stream.evaluations))
         while len(self.history) > 2 and now - self.history[1][0] > self.window:
             self.history.popleft()
-        if self.quiet or (not force and now - self.last_print < self.interval):
-            return None
-        self.last_print = now
-        line = self.line(stream, now)
+        return self._maybe_print(stream, force)
+
+    def _maybe_print(self, stream: "Stream | None", force: bool = False) -> str | None:
+        with self._lock:
+            now = time.perf_counter()
+            if self.quiet or (not force and now - self.last_print < self.interval):
+                return None
+            self.last_print = now
+            line = self.line(stream, now) if stream is not None else f"[stream] {self.setup} | elapsed {R._hms(now - self.start)}"
         print(line, file=sys.stderr, flush=True)
         return line
+
+    def start_ticker(self) -> None:
+        """A line at least every ``interval`` seconds, whatever the main thread is doing (the
+        set-up, a compile, a long first step)."""
+        if self.quiet or self._ticker is not None:
+            return
+        self.last_print = time.perf_counter() - self.interval + min(self.interval, 5.0)  # the first line within 5 s
+
+        def tick():
+            while not self._stop.wait(min(1.0, self.interval / 4)):
+                self._maybe_print(self.stream)
+
+        self._ticker = threading.Thread(target=tick, name="progress", daemon=True)
+        self._ticker.start()
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._ticker is not None:
+            self._ticker.join()
+
+    def step_cost(self, bodies: float) -> float | None:
+        """Seconds of a step of ``bodies`` bodies, from the recent steps (None: none yet)."""
+        if not self.step_costs:
+            return None
+        n, t = np.array(self.step_costs, float).T
+        if len(n) < 3 or np.ptp(n) == 0:
+            return float(t.mean())
+        slope, icpt = np.polyfit(n, t, 1)
+        slope = max(slope, 0.0)
+        icpt = float(np.mean(t - slope * n))  # the line through the mean, slope kept >= 0
+        return max(icpt + slope * bodies, 0.0)
+
+    def eta(self, stream: "Stream") -> float | None:
+        """Seconds left: the remaining steps replayed with the measured cost per step size."""
+        runs = [r for r in stream.runs if not r.state.done]
+        if self.step_cost(1) is None:
+            return None
+        # Each run: its steps left (one more a generation when its generations start beside
+        # the rollouts) and the bodies it has in each of them (on average).
+        spans = []
+        for r in runs:
+            steps = r.remaining_steps()
+            if steps <= 0:
+                continue
+            span = steps + (r.remaining_generations() if r.deferred else 0)
+            spans.append((span, r.state.cfg.evolve.offspring * steps / span))
+        if not spans:
+            return 0.0
+        spans.sort()
+        seconds, done = 0.0, 0
+        bodies = sum(w for _, w in spans)
+        for span, w in spans:
+            if span > done:
+                seconds += (span - done) * self.step_cost(bodies)
+                done = span
+            bodies -= w
+        return seconds
 
     def line(self, stream: "Stream", now: float) -> str:
         evals_per_s, s_per_step = self.rates()
         live = [r for r in stream.runs if not r.state.done]
-        evals_left = sum(r.remaining_evaluations() for r in live)
-        steps_left = max((r.remaining_steps() for r in live), default=0)
-        eta = max(evals_left / evals_per_s if evals_per_s > 0 else 0.0, steps_left * s_per_step)
         done = len(stream.runs) - len(live)
+        eta = self.eta(stream)
+        elapsed = max(now - self.start, 1e-9)
+        busy = f"device busy {100 * stream.device_seconds / elapsed:.0f} %"
+        doing = stream.doing()
         return (
             f"[stream] runs {done}/{len(stream.runs)} done, {len(live)} in flight | step {stream.steps:,} "
             f"({s_per_step:.2f} s/step, {stream.last_rows} bodies) | evals {stream.evaluations:,} ({evals_per_s:,.1f}/s) "
-            f"| elapsed {R._hms(now - self.start)} | ETA {R._hms(eta) if evals_per_s > 0 else '?'}"
+            f"| {busy} | elapsed {R._hms(now - self.start)} | ETA {R._hms(eta) if eta is not None else '?'}"
+            + (f" | now: {doing}" if doing else "")
         )
 
 
 class Stream:
-    """Every run of a study in flight; one `evaluate_many` per backend per step."""
+    """Every run of a study in flight; one `submit` per backend per step.
 
-    def __init__(self, runs: list[StreamRun], progress: StreamProgress | None = None, writer: Writer | None = None):
+    A step: the generations that must start now are planned and prepared; every pending
+    chunk is submitted (one rollout per backend); while the device runs, the runs with
+    slack plan and prepare their next generation (`_slack`); then the results are read,
+    each chunk's learner advances, and finished generations are committed (the writer
+    thread writes them).  Which run starts when is a function of the runs' states alone,
+    never of timing, so a run computes what it computes in any stream of the same runs.
+    """
+
+    def __init__(self, runs: list[StreamRun], progress: StreamProgress | None = None, writer: Writer | None = None,
+                 overlap: bool = True):
         self.runs = runs
         self.backends = _distinct([r.backend for r in runs])
         self.progress = progress
         self.writer = writer  # None: write in the main thread (`run.commit_generation`)
+        self.overlap = overlap  # runs with slack start their generations beside the rollouts
         self.steps = 0
         self.evaluations = 0
         self.last_rows = 0
+        self.device_seconds = 0.0  # how long the backends' devices (or pools) were busy
+        self._phase = "starting"
+        self._in_flight: list = []  # the submissions of the step under way
         # Seconds by kind, reported at the end: planning (EA), preparing bodies, learning (BO
-        # propose/tell), evaluating (the backend calls), committing (recording; the writer's
-        # time is its own).
-        self.seconds = dict.fromkeys(("plan", "prepare", "learn", "evaluate", "commit"), 0.0)
+        # propose/tell), evaluating (waiting for the backends), committing (recording; the
+        # writer's time is its own); "beside" is planning and preparing while a rollout ran.
+        self.seconds = dict.fromkeys(("plan", "prepare", "learn", "evaluate", "commit", "beside"), 0.0)
+
+    def doing(self) -> str:
+        """What the step under way is doing (for progress lines during long steps)."""
+        if self._in_flight:
+            done = sum(s.evaluated() for s in self._in_flight)
+            total = sum(s.bodies for s in self._in_flight)
+            return f"{self._phase}, {done:,}/{total:,} bodies evaluated"
+        return self._phase
 
     # ---- one step ---------------------------------------------------------------------------
     def step(self) -> bool:
-        """Start what can start, evaluate everything pending once, commit what finished.
-        Returns False when every run is done."""
-        self._start_generations()
+        """Start what must start, evaluate everything pending once (starting the runs with
+        slack meanwhile), commit what finished.  Returns False when every run is done."""
+        t_step = time.perf_counter()
+        self._phase = "planning and preparing generations"
+        self._start_generations([r for r in self.runs if r.flight is None and not r.state.done and not r.deferred])
         live = [r for r in self.runs if r.flight is not None]
         if not live:
+            if any(r.deferred and not r.state.done for r in self.runs):  # only deferred runs are left
+                for r in self.runs:
+                    r.deferred = False
+                return self.step()
             return False
         rows = 0
+        self._phase = f"step {self.steps + 1:,}"
+        t0 = time.perf_counter()
+        submitted = []
         for backend in self.backends:
             pending = [c for r in live if r.backend is backend for c in r.flight.chunks if c.request is not None]
-            if not pending:
-                continue
-            t0 = time.perf_counter()
-            results = backend.evaluate_many([(c.handle, c.request) for c in pending])
-            t1 = time.perf_counter()
-            self.seconds["evaluate"] += t1 - t0
+            if pending:
+                submitted.append((pending, backend.submit([(c.handle, c.request) for c in pending])))
+        self._in_flight = [s for _, s in submitted]
+        t1 = time.perf_counter()
+        beside = [r for r in self.runs if r.flight is None and not r.state.done and r.deferred]
+        if beside:  # host work while the devices run
+            self._start_generations(beside)
+            for r in beside:
+                r.deferred = False
+        t2 = time.perf_counter()
+        self.seconds["beside"] += t2 - t1
+        for pending, sub in submitted:
+            t3 = time.perf_counter()
+            results = sub.result()
+            t4 = time.perf_counter()
+            self.seconds["evaluate"] += t4 - t3
+            self.device_seconds += sub.device_seconds
             for c, result in zip(pending, results):
                 rows += len(c.request)
                 self._advance(c, result)
-            self.seconds["learn"] += time.perf_counter() - t1
+            self.seconds["learn"] += time.perf_counter() - t4
+        self.seconds["evaluate"] += t1 - t0
+        self._in_flight = []
         self.steps += 1
         self.evaluations += rows
         self.last_rows = rows
-        for r in live:
-            if all(c.outcomes is not None for c in r.flight.chunks):
-                self._commit(r)
+        finished = [r for r in live if all(c.outcomes is not None for c in r.flight.chunks)]
+        for r in finished:
+            self._commit(r)
+        for r in finished:
+            r.deferred = self.overlap and not r.state.done and self._slack(r)
+        self._phase = "between steps"
         if self.progress is not None:
-            self.progress.update(self)
+            self.progress.step_done(self, rows, time.perf_counter() - t_step)
         return True
 
+    def _slack(self, run: StreamRun) -> bool:
+        """Whether ``run`` can start its next generations one step late (planned and prepared
+        beside a rollout) without becoming the stream's longest chain: its remaining steps,
+        one more per remaining generation, stay within the longest remaining chain."""
+        chain = max((r.remaining_steps() for r in self.runs if not r.state.done), default=0)
+        return run.remaining_steps() + run.remaining_generations() <= chain
+
     def run(self) -> None:
+        if self.progress is not None:
+            self.progress.stream = self
+            self.progress.start_ticker()
         while self.step():
             pass
 
     # ---- pieces -----------------------------------------------------------------------------
-    def _start_generations(self) -> None:
+    def _start_generations(self, starting: list[StreamRun]) -> None:
         from mjxevo.lifetime import chunk_learning, chunk_slices
 
-        starting = [r for r in self.runs if r.flight is None and not r.state.done]
         if not starting:
             return
         t0 = time.perf_counter()
@@ -367,27 +510,35 @@ def run_stream(entries: list[tuple[R.RunConfig, Path]], resume: bool = True, wor
     """Run (or resume) every run in ``entries`` (config, run folder) in one stream."""
     states: list[R.RunState] = []
     backends: list = []
+    stream_started = time.perf_counter()
+    progress = StreamProgress(quiet, PROGRESS_INTERVAL if progress_interval is None else progress_interval)
+    progress.start_ticker()
     try:
         resolved = resolve_stream_backends([cfg for cfg, _ in entries], quiet)
         for (cfg, folder), name in zip(entries, resolved):
+            progress.setup = f"opening runs: {len(states)}/{len(entries)}"
             states.append(R.RunState(cfg, folder, resume, name))
+        progress.setup = "making the backends"
         backends = make_stream_backends([s.cfg for s in states], workers, devices, quiet, resolved)
         for backend in _distinct(backends):
             # A template only grows: the newest of its runs' checkpoints holds every earlier one.
             saved = [s.checkpoint for s, b in zip(states, backends) if b is backend and s.checkpoint is not None]
             R.restore_backend(backend, max(saved, key=lambda c: int(c.get("template_growths", 0)), default=None))
         writer = Writer()
-        stream = Stream([StreamRun(s, b) for s, b in zip(states, backends)],
-                        StreamProgress(quiet, PROGRESS_INTERVAL if progress_interval is None else progress_interval), writer)
+        stream = Stream([StreamRun(s, b) for s, b in zip(states, backends)], progress, writer)
         try:
             stream.run()
         finally:
             writer.close()
         if not quiet:
             spent = ", ".join(f"{k} {v:.1f}" for k, v in stream.seconds.items())
-            print(f"[stream] {stream.steps:,} steps, {stream.evaluations:,} evaluations; seconds: {spent}; writer {writer.busy_seconds:.1f} "
-                  f"(background); compiles {max(_compiles(b) for b in stream.backends)}", file=sys.stderr, flush=True)  # MJX counts per process
+            wall = time.perf_counter() - stream_started
+            print(f"[stream] {stream.steps:,} steps, {stream.evaluations:,} evaluations in {R._hms(wall)}; device busy "
+                  f"{100 * stream.device_seconds / max(wall, 1e-9):.0f} % ({stream.device_seconds:.1f} s); seconds: {spent}; writer "
+                  f"{writer.busy_seconds:.1f} (background); compiles {max(_compiles(b) for b in stream.backends)}",
+                  file=sys.stderr, flush=True)  # MJX counts per process
     finally:
+        progress.stop()
         for backend in _distinct(backends):
             backend.close()
         for s in states:

@@ -131,10 +131,11 @@ def layout(body: Body, geometry: ModuleGeometry) -> BodyLayout:
     )
 
 
-def cached_layout(body: Body, geometry: ModuleGeometry) -> BodyLayout:
-    """`layout`, computed once per morphology and kept with the body (`Body.derive`): the
-    layout made while validating a body serves its simulation too.  Callers never edit it."""
-    return body.derive(("layout", geometry), lambda b: layout(b, geometry))
+def cached_layout(body: Body, geometry: ModuleGeometry, key: tuple | None = None) -> BodyLayout:
+    """`layout`, computed once per morphology and kept with the body (`Body.derive`; ``key``:
+    its `morphology_key`, if the caller has it): the layout made while validating a body
+    serves its simulation too.  Callers never edit it."""
+    return body.derive(("layout", geometry), lambda b: layout(b, geometry), key)
 
 
 # Depth (m) above which two boxes of separate rigid parts count as interpenetrating at rest.

@@ -38,6 +38,7 @@ from __future__ import annotations
 
 import dataclasses
 import os
+import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -49,7 +50,7 @@ from mjxevo.control import hinge_genes
 from mjxevo.sim.cpu import CpuJob, CpuPool
 
 BACKENDS = ("auto", "mjx", "warp", "mujoco")
-TEMPLATE_BACKENDS = ("mjx", "warp")  # many bodies in one template (`mjx_backend.TemplateHost`)
+TEMPLATE_BACKENDS = ("mjx", "warp")  # many bodies in one template (`template_host.TemplateHost`)
 
 # What `auto` weighs: 30-s evaluations per second by bodies per BO step on one GPU, and MuJoCo
 # C per host core.  PROVISIONAL: raw 20-module hills body, `fast` preset, H200 (issue 11's
@@ -144,8 +145,42 @@ class Backend:
     def evaluate_many(self, requests: list[tuple[object, np.ndarray]]) -> list[tuple[np.ndarray, np.ndarray]]:
         return [self.evaluate(handle, learned) for handle, learned in requests]
 
+    def submit(self, requests: list[tuple[object, np.ndarray]]) -> "Submitted":
+        """`evaluate_many`, started: the device (or the pool) works while the caller goes on
+        until it asks `Submitted.result()`.  This default evaluates here and now."""
+        t0 = time.perf_counter()
+        out = self.evaluate_many(requests)
+        return Submitted.finished(out, time.perf_counter() - t0, sum(len(h) for h, _ in requests))
+
     def close(self) -> None:
         pass
+
+
+class Submitted:
+    """Evaluations in flight (`Backend.submit`).  ``result()`` waits for them and returns what
+    `evaluate_many` returns; ``device_seconds`` then holds how long the device (or MuJoCo C's
+    pool) worked on them; ``evaluated()`` counts the bodies done so far, for progress lines."""
+
+    def __init__(self, finish, bodies: int, evaluated=None):
+        self._finish, self.bodies, self._evaluated = finish, bodies, evaluated
+        self.device_seconds = 0.0
+        self._out = None
+
+    @staticmethod
+    def finished(out, seconds: float, bodies: int) -> "Submitted":
+        done = Submitted(lambda: out, bodies)
+        done.device_seconds = seconds
+        return done
+
+    def evaluated(self) -> int:
+        if self._out is not None or self._evaluated is None:
+            return self.bodies if self._out is not None else 0
+        return self._evaluated()
+
+    def result(self):
+        if self._out is None:
+            self._out = self._finish()
+        return self._out
 
 
 def split_results(fitness: np.ndarray, nonfinite: np.ndarray, sizes: list[int]) -> list[tuple[np.ndarray, np.ndarray]]:
@@ -176,16 +211,28 @@ class MujocoBackend(Backend):
 
     def evaluate_many(self, requests):
         """Every body of every request in one map over the pool (load-balanced)."""
+        return self.submit(requests).result()
+
+    def submit(self, requests):
         jobs = [job for handle, learned in requests for job in self._jobs(handle, learned)]
-        return split_results(*self.pool.map(jobs), [len(handle) for handle, _ in requests])
+        run = self.pool.submit(jobs)
+        sizes = [len(handle) for handle, _ in requests]
+
+        def finish():
+            out = split_results(*run.result(), sizes)
+            submitted.device_seconds = run.seconds
+            return out
+
+        submitted = Submitted(finish, len(jobs), lambda: run.evaluated)
+        return submitted
 
     def close(self) -> None:
         self.pool.close()
 
 
-class _MjxHandle:
-    """Bodies prepared for MJX: template rows (rewritten when the template grows) and the
-    rare bodies that did not fit, prepared for the MuJoCo C fallback."""
+class _TemplateHandle:
+    """Bodies prepared for a template backend: template rows (rewritten when the template
+    grows) and the rare bodies that did not fit, prepared for the MuJoCo C fallback."""
 
     def __init__(self, bodies, terrain, on_mjx, host, on_cpu, cpu):
         self.bodies, self.terrain = bodies, terrain
@@ -204,36 +251,22 @@ def bucket_sizes(capacity: int, n_devices: int, count: int = 4) -> tuple[int, ..
     return tuple(sorted({-(-max(1, -(-capacity // 2**k)) // n_devices) * n_devices for k in range(count)}))
 
 
-class MjxBackend(Backend):
-    """MJX for every body that fits the template; once the template budget is spent, the
-    rare body that does not fit is simulated by MuJoCo C on the host (counted).
+class TemplateBackend(Backend):
+    """What MJX and MuJoCo Warp share (`mjxevo.sim.template_host.TemplateHost` on the host):
+    every body that fits the template goes into the simulator's rollouts; once the template
+    budget is spent, the rare body that does not fit is simulated by MuJoCo C on the host
+    (counted).  A subclass makes ``self.sim`` (its simulator) and ``self.buckets``.
 
     ``world`` (box-built hills): the template carries its ridge boxes in every world, parked
     for flat ones, so runs on flat ground and on these hills share rollouts."""
 
-    name = "mjx"
-
-    def __init__(self, settings: SimSettings, batch_size: int, max_templates: int = 8, workers: int | None = None,
-                 devices: int | None = None, world: TerrainConfig | None = None):
-        from mjxevo.sim import sharding
-        from mjxevo.sim.mjx_backend import MjxSimulator
-
-        s = settings
+    def __init__(self, settings: SimSettings, batch_size: int, sim, buckets: tuple[int, ...], workers: int | None = None):
         self.s = settings
-        # Every device gets an equal share of the batch (padding repeats body 0).
-        local = sharding.local_devices(devices)
-        self.batch_size = sharding.round_up_batch(batch_size, local)
-        self.buckets = bucket_sizes(self.batch_size, len(local))
-        self.sim = MjxSimulator(s.body, s.terrain, s.physics, s.control, s.fitness, self.batch_size, max_templates=max_templates,
-                                devices=devices, world=world)
+        self.batch_size = batch_size
+        self.sim = sim
+        self.buckets = buckets
         self.fallback = MujocoBackend(settings, batch_size, workers)
         self.fallback_bodies = 0
-
-    @property
-    def compiles(self) -> int:
-        from mjxevo.sim.mjx_backend import compile_count
-
-        return compile_count()
 
     def prepare(self, bodies: list[Body], context: list[Body] = (), terrain: TerrainConfig | None = None):
         terrain = self.s.terrain if terrain is None else terrain
@@ -243,15 +276,15 @@ class MjxBackend(Backend):
         on_cpu = sorted(missing)
         host = self.sim.host_batch([bodies[i] for i in on_mjx], terrain) if on_mjx else None
         cpu = self.fallback.prepare([bodies[i] for i in on_cpu], terrain=terrain) if on_cpu else None
-        return _MjxHandle(bodies, terrain, on_mjx, host, on_cpu, cpu)
+        return _TemplateHandle(bodies, terrain, on_mjx, host, on_cpu, cpu)
 
-    def _current(self, handle: _MjxHandle) -> None:
+    def _current(self, handle: _TemplateHandle) -> None:
         """Rewrite the handle's rows if the template grew since they were written."""
         if handle.host is not None and handle.host.growth != self.sim.template_growths:
             handle.host = self.sim.host_batch([handle.bodies[i] for i in handle.on_mjx], handle.terrain)
             handle.device = None
 
-    def evaluate(self, handle: _MjxHandle, learned: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def evaluate(self, handle: _TemplateHandle, learned: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         self._current(handle)
         fitness = np.zeros(len(handle))
         bad = np.zeros(len(fitness), bool)
@@ -269,9 +302,12 @@ class MjxBackend(Backend):
         return fitness, bad
 
     def evaluate_many(self, requests):
+        return self.submit(requests).result()
+
+    def submit(self, requests):
         """The template rows of all requests in rollouts of the largest bucket (padded up to
-        the smallest bucket that holds the last one); fallback bodies in one CPU map while
-        the device runs."""
+        the smallest bucket that holds the last one), started on the device; fallback bodies
+        in one background map over the CPU pool while the device runs."""
         groups, rows = [[]], 0  # requests packed whole into rollouts of <= buckets[-1] rows
         for k, (handle, _) in enumerate(requests):
             self._current(handle)
@@ -284,7 +320,8 @@ class MjxBackend(Backend):
             if n:
                 groups[-1].append(k)
                 rows += n
-        launched = []
+        before = self._before()
+        launched, results = [], []
         for group in groups:
             if not group:
                 continue
@@ -293,32 +330,75 @@ class MjxBackend(Backend):
             batch = self.sim.device_batch([requests[k][0].host for k in group], size)
             x = np.zeros((size, requests[group[0]][1].shape[1]), np.float32)
             x[:n] = np.concatenate([requests[k][1][requests[k][0].on_mjx] for k in group])
-            launched.append((group, self.sim.rollout(batch, x)))  # asynchronous: the device runs while the host goes on
+            if launched and not self.sim.concurrent_launches:  # the next launch would overwrite it
+                results.append(self.sim.collect(launched[-1][1]))
+            launched.append((group, self.sim.launch(batch, x)))  # the device runs while the host goes on
         cpu = [k for k, (handle, _) in enumerate(requests) if handle.cpu is not None]
-        cpu_out = self.fallback.evaluate_many([(requests[k][0].cpu, requests[k][1][requests[k][0].on_cpu]) for k in cpu]) if cpu else []
-        out = [(np.zeros(len(h)), np.zeros(len(h), bool)) for h, _ in requests]
-        for group, (f, nf) in launched:
-            f, nf = np.asarray(f, dtype=float), np.asarray(nf)
-            start = 0
-            for k in group:
-                handle = requests[k][0]
-                n = len(handle.on_mjx)
-                out[k][0][handle.on_mjx], out[k][1][handle.on_mjx] = f[start : start + n], nf[start : start + n]
-                start += n
-        for k, (f, nf) in zip(cpu, cpu_out):
-            handle = requests[k][0]
-            out[k][0][handle.on_cpu], out[k][1][handle.on_cpu] = f, nf
-        return out
+        cpu_run = self.fallback.submit([(requests[k][0].cpu, requests[k][1][requests[k][0].on_cpu]) for k in cpu]) if cpu else None
+
+        def finish():
+            out = [(np.zeros(len(h)), np.zeros(len(h), bool)) for h, _ in requests]
+            collected = results + [self.sim.collect(job) for _, job in launched[len(results):]]
+            for (group, job), (f, nf) in zip(launched, collected):
+                f, nf = np.asarray(f, dtype=float), np.asarray(nf)
+                start = 0
+                for k in group:
+                    handle = requests[k][0]
+                    n = len(handle.on_mjx)
+                    out[k][0][handle.on_mjx], out[k][1][handle.on_mjx] = f[start : start + n], nf[start : start + n]
+                    start += n
+            if cpu_run is not None:
+                for k, (f, nf) in zip(cpu, cpu_run.result()):
+                    handle = requests[k][0]
+                    out[k][0][handle.on_cpu], out[k][1][handle.on_cpu] = f, nf
+            device = sum(job.seconds or 0.0 for _, job in launched)
+            submitted.device_seconds = max(device, cpu_run.device_seconds) if cpu_run is not None else device
+            self._finished(before)
+            return out
+
+        submitted = Submitted(finish, sum(len(h) for h, _ in requests))
+        return submitted
+
+    def _before(self):
+        """What `_finished` compares against once a submission's results are in."""
+        return None
+
+    def _finished(self, before) -> None:
+        pass
 
     def close(self) -> None:
         self.fallback.close()
 
 
-class WarpBackend(MjxBackend):
-    """MuJoCo Warp for every body that fits the template (`mjxevo.sim.warp_backend`): the same
-    host side, handles, bucketed `evaluate_many`, template budget and MuJoCo C fallback as
-    MJX; one device, no sharding.  Contact/constraint buffer overflows (MuJoCo Warp flags
-    them per world) are counted and warned about once."""
+class MjxBackend(TemplateBackend):
+    """MJX-JAX (`mjxevo.sim.mjx_backend`): the template's rollout vmapped over the batch,
+    sharded over ``devices``."""
+
+    name = "mjx"
+
+    def __init__(self, settings: SimSettings, batch_size: int, max_templates: int = 8, workers: int | None = None,
+                 devices: int | None = None, world: TerrainConfig | None = None):
+        from mjxevo.sim import sharding
+        from mjxevo.sim.mjx_backend import MjxSimulator
+
+        s = settings
+        # Every device gets an equal share of the batch (padding repeats body 0).
+        local = sharding.local_devices(devices)
+        batch_size = sharding.round_up_batch(batch_size, local)
+        sim = MjxSimulator(s.body, s.terrain, s.physics, s.control, s.fitness, batch_size, max_templates=max_templates,
+                           devices=devices, world=world)
+        super().__init__(settings, batch_size, sim, bucket_sizes(batch_size, len(local)), workers)
+
+    @property
+    def compiles(self) -> int:
+        from mjxevo.sim.mjx_backend import compile_count
+
+        return compile_count()
+
+
+class WarpBackend(TemplateBackend):
+    """MuJoCo Warp (`mjxevo.sim.warp_backend`): one device, no sharding.  Contact/constraint
+    buffer overflows (MuJoCo Warp flags them per world) are counted and warned about once."""
 
     name = "warp"
 
@@ -327,13 +407,9 @@ class WarpBackend(MjxBackend):
         from mjxevo.sim.warp_backend import WarpSimulator
 
         s = settings
-        self.s = settings
-        self.batch_size = batch_size
-        self.buckets = bucket_sizes(batch_size, 1)
-        self.sim = WarpSimulator(s.body, s.terrain, s.physics, s.control, s.fitness, batch_size, max_templates=max_templates,
-                                 device=device, world=world)
-        self.fallback = MujocoBackend(settings, batch_size, workers)
-        self.fallback_bodies = 0
+        sim = WarpSimulator(s.body, s.terrain, s.physics, s.control, s.fitness, batch_size, max_templates=max_templates,
+                            device=device, world=world)
+        super().__init__(settings, batch_size, sim, bucket_sizes(batch_size, 1), workers)
 
     @property
     def compiles(self) -> int:
@@ -352,11 +428,11 @@ class WarpBackend(MjxBackend):
         self._report_overflow(before)
         return out
 
-    def evaluate_many(self, requests):
-        before = self.overflow_evaluations
-        out = super().evaluate_many(requests)
+    def _before(self) -> int:
+        return self.overflow_evaluations
+
+    def _finished(self, before: int) -> None:
         self._report_overflow(before)
-        return out
 
     def _report_overflow(self, before: int) -> None:
         n = self.overflow_evaluations - before

@@ -17,6 +17,7 @@ import os
 import signal
 import sys
 import threading
+import time
 from collections import OrderedDict
 from dataclasses import dataclass
 
@@ -204,6 +205,11 @@ class CpuPool:
         nonfinite = np.array([o[1] for o in out], dtype=bool)
         return fitness, nonfinite
 
+    def submit(self, jobs: list[CpuJob]) -> "PoolRun":
+        """`map` in the background: the workers run while the caller goes on (without worker
+        processes, the jobs run here and now).  ``PoolRun.result()`` waits for them."""
+        return PoolRun(self, jobs)
+
     def close(self) -> None:
         if self._pool is not None:
             self._pool.terminate()
@@ -215,3 +221,44 @@ class CpuPool:
 
     def __exit__(self, *exc):
         self.close()
+
+
+class PoolRun:
+    """Jobs in flight on a `CpuPool`: ``evaluated`` counts those done, ``seconds`` is the time
+    from submission to the last one, ``result()`` waits and returns (fitness, nonfinite)."""
+
+    def __init__(self, pool: CpuPool, jobs: list[CpuJob]):
+        self.evaluated, self.seconds = 0, 0.0
+        self._out: list = [None] * len(jobs)
+        self._error: BaseException | None = None
+        t0 = time.perf_counter()
+        workers = pool._ensure() if jobs else None
+        if workers is None:  # no worker processes: here and now
+            if jobs:
+                _init_worker(pool.settings)
+            for i, job in enumerate(jobs):
+                self._out[i] = _run_job(job)
+                self.evaluated += 1
+            self.seconds, self._thread = time.perf_counter() - t0, None
+            return
+        chunk = max(1, len(jobs) // (4 * pool.workers))
+
+        def consume():
+            try:
+                for i, out in enumerate(workers.imap(_run_job, jobs, chunksize=chunk)):
+                    self._out[i] = out
+                    self.evaluated += 1
+            except BaseException as e:  # re-raised by result(), in the caller's thread
+                self._error = e
+            self.seconds = time.perf_counter() - t0
+
+        self._thread = threading.Thread(target=consume, name="mujoco-pool", daemon=True)
+        self._thread.start()
+
+    def result(self) -> tuple[np.ndarray, np.ndarray]:
+        if self._thread is not None:
+            self._thread.join()
+        if self._error is not None:
+            raise self._error
+        return (np.array([o[0] for o in self._out], dtype=float).reshape(-1),
+                np.array([o[1] for o in self._out], dtype=bool).reshape(-1))

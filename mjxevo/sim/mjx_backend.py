@@ -10,6 +10,8 @@ of bodies is new data, not a new compilation.  `compile_count()` counts traces.
 from __future__ import annotations
 
 import functools
+import threading
+import time
 from dataclasses import dataclass
 
 import jax
@@ -24,9 +26,9 @@ from mjxevo.control import control_step, decode_genes
 from mjxevo.linalg import plain_cholesky_in_jax_scipy
 from mjxevo.sim import sharding
 from mjxevo.sim.template_host import RowField, TemplateHost, distinct, padded_rows
+from mjxevo.sim.writer import PARKED_MARGIN, parked as _parked
 
 # Parked geoms (the transparent ones) are switched off in MJX by their per-body values:
-PARKED_MARGIN = -1e3  # a geom with this margin can never be in contact (MJX-NOTES)
 PARKED_CULL_RADIUS = 1e6  # a negative bounding radius ranks its pairs last in max_geom_pairs
 # With `max_contact_points` MJX keeps the deepest contact candidates.  A parked geom is a
 # 2 mm box inside the robot (a lattice point near its node's origin, in servo1 or the core:
@@ -50,11 +52,6 @@ def terrain_box_cull_group(m: mujoco.MjModel) -> np.ndarray:
     terrain_boxes = (m.geom_bodyid == 0) & (m.geom_type == mujoco.mjtGeom.mjGEOM_BOX)
     dataid[terrain_boxes] = TERRAIN_BOX_DATAID
     return dataid
-
-
-def _parked(m: mujoco.MjModel) -> np.ndarray:
-    """[ngeom] bool: the template's parked geoms (written transparent by build_xml)."""
-    return m.geom_rgba[:, 3] == 0
 
 
 _COMPILES = {"count": 0}
@@ -201,6 +198,18 @@ class MjxSimulator(TemplateHost):
                 genes_per_set=self.control.genes_per_set, substeps=self.physics.substeps(self.control.control_dt), unroll=self.unroll, record=record,
             )
 
+    concurrent_launches = True  # every launch has buffers of its own
+
+    def launch(self, batch: Batch, learned) -> "_Launched":
+        """`rollout`, started: JAX dispatches it and returns; `collect` waits for the results."""
+        return _Launched(self.rollout(batch, learned))
+
+    @staticmethod
+    def collect(launched: "_Launched") -> tuple[np.ndarray, np.ndarray]:
+        out = tuple(np.asarray(x) for x in launched.outputs)
+        launched.watcher.join()
+        return out
+
     def evaluate(self, bodies: list[Body], learned: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Convenience: any number of (body, learned vector) pairs, in batches of batch_size."""
         fit, bad = [], []
@@ -213,6 +222,22 @@ class MjxSimulator(TemplateHost):
             fit.append(np.asarray(f)[: len(chunk)])
             bad.append(np.asarray(nf)[: len(chunk)])
         return np.concatenate(fit), np.concatenate(bad)
+
+
+class _Launched:
+    """A dispatched rollout; a watcher thread notes when the device has finished it, so that
+    ``seconds`` is the device's time whenever the host asks for the results."""
+
+    def __init__(self, outputs):
+        self.outputs, self.seconds = outputs, None
+        t0 = time.perf_counter()
+
+        def watch():
+            jax.block_until_ready(outputs)
+            self.seconds = time.perf_counter() - t0
+
+        self.watcher = threading.Thread(target=watch, name="mjx-rollout", daemon=True)
+        self.watcher.start()
 
 
 def _read_leaf(m: mujoco.MjModel, get, dtype: np.dtype, shape: tuple) -> np.ndarray:

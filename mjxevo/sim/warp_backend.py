@@ -28,6 +28,7 @@ import copy
 import dataclasses
 import functools
 import itertools
+import time
 from dataclasses import dataclass
 
 import mujoco
@@ -35,9 +36,10 @@ import numpy as np
 import warp as wp
 
 from mjxevo.body.genotype import Body
-from mjxevo.sim.mjx_backend import PARKED_MARGIN, _parked
 from mjxevo.sim.template import Template
 from mjxevo.sim.template_host import RowField, TemplateHost, distinct, padded_rows
+from mjxevo.sim.writer import PARKED_MARGIN
+from mjxevo.sim.writer import parked as _parked
 
 wp.config.log_level = max(wp.config.log_level, wp.LOG_WARNING)  # no line per loaded kernel module
 
@@ -483,19 +485,55 @@ class WarpSimulator(TemplateHost):
         self._programs[key] = program
         return program
 
+    concurrent_launches = False  # a program's buffers hold one rollout's results at a time
+
     def rollout(self, batch: WarpBatch, learned, record: bool = False):
         """learned [batch_size, 5 * max_sets] -> (fitness [B], nonfinite [B]) as NumPy; with
         ``record`` also the core position [B, T, 3] and the active contact count [B, T]
         after each tick."""
+        return self.collect(self.launch(batch, learned, record))
+
+    def launch(self, batch: WarpBatch, learned, record: bool = False) -> "_Launched":
+        """Start a rollout (on a GPU the graphs run while the host goes on); `collect` waits
+        for it.  The next launch of the same program overwrites its results: collect first."""
         program = self.program(batch.template, len(batch.set_slot), record)
         program.load([batch])
+        timed = program.device.is_cuda
+        start = end = None
+        if timed:  # events on the program's stream, around its graphs
+            start, end = wp.Event(program.device, enable_timing=True), wp.Event(program.device, enable_timing=True)
+            wp.get_stream(program.device).record_event(start)
+        t0 = time.perf_counter()
         program.run(learned)
+        if timed:
+            wp.get_stream(program.device).record_event(end)
+        return _Launched(program, batch.n_bodies, record, start, end, None if timed else time.perf_counter() - t0)
+
+    def collect(self, launched: "_Launched"):
+        """The results of a `launch` as NumPy (see `rollout`); ``launched.seconds`` then holds
+        the device time it took."""
+        program = launched.program
         self.last_overflow = program.overflow()
-        self.overflowed_bodies += int(np.count_nonzero(self.last_overflow[: batch.n_bodies]))
+        self.overflowed_bodies += int(np.count_nonzero(self.last_overflow[: launched.n_bodies]))
         out = (_host(program.fitness).astype(float), _host(program.nonfinite).astype(bool))
-        if record:
+        if launched.start is not None:
+            launched.seconds = wp.get_event_elapsed_time(launched.start, launched.end) / 1e3
+        if launched.record:
             return (*out, _host(program.trajectory), _host(program.contacts))
         return out
+
+
+@dataclass(eq=False)
+class _Launched:
+    """A rollout in flight: its program, and how its device time is measured (CUDA events
+    on a GPU; on Warp's CPU device the launch itself ran it)."""
+
+    program: _Program
+    n_bodies: int
+    record: bool
+    start: object
+    end: object
+    seconds: float | None
 
 
 def _host(a: wp.array) -> np.ndarray:

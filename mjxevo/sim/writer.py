@@ -12,9 +12,11 @@ with every node parked, and a body is written into that model in place:
   geometry, computed once per morphology and kept with the body);
 - what the compiler computes from them is computed as it does: a body's inertial frame
   from its geoms (`mjCBody::InertiaFromGeom`: parallel-axis sum, principal axes by
-  `mju_eig3`), box AABBs and bounding radii (closed form);
-- `mj_setConst` recomputes everything MuJoCo derives at qpos0 (subtree masses,
-  invweight0, dof_M0, actuator_acc0 / length0, the model statistics);
+  `mju_eig3`);
+- `mj_setConst` recomputes what MuJoCo derives from them (geom AABBs and bounding radii,
+  subtree masses, invweight0, dof_M0, actuator_acc0 / length0), and the model statistics
+  (``stat``, dof_length) are computed as MuJoCo's `setStat` does (4.0.1's mj_setConst
+  leaves them as compiled);
 - the value-derived flags MJX would read as structure are cleared, as for a compiled body.
 
 The compiler stays the oracle: `TemplateHost.compiled_model` builds the same body through
@@ -38,12 +40,23 @@ from mjxevo.sim import template as tmpl
 IDENTITY_QUAT = np.array([1.0, 0.0, 0.0, 0.0])
 # build_xml's colours: the written model carries them too (a parked geom is the transparent one).
 ROOT_RGBA, LIMB_RGBA, PARKED_RGBA = (0.9, 0.9, 0.2, 1.0), (0.3, 0.5, 0.9, 1.0), (0.0, 0.0, 0.0, 0.0)
+# A parked geom's margin: it can never be in contact (MJX-NOTES; MuJoCo Warp's plane and box
+# culls drop every pair whose distance exceeds the summed margins).  Both backends switch
+# parked geoms off through it.
+PARKED_MARGIN = -1e3
+
+
+def parked(m: mujoco.MjModel) -> np.ndarray:
+    """[ngeom] bool: the template's parked geoms (the transparent ones, as build_xml and the
+    writer colour them)."""
+    return m.geom_rgba[:, 3] == 0
+
+
 # The model fields a body's values go into (mj_setConst derives the rest from them).
 WRITTEN_FIELDS = ("body_pos", "body_quat", "body_ipos", "body_iquat", "body_inertia", "body_mass", "geom_size", "geom_pos",
-                  "geom_quat", "geom_aabb", "geom_rbound", "geom_rgba", "site_pos", "actuator_gainprm", "actuator_biasprm", "qpos0",
-                  "qpos_spring")
+                  "geom_quat", "geom_rgba", "site_pos", "actuator_gainprm", "actuator_biasprm", "qpos0", "qpos_spring")
 # What mj_setConst derives from them (every field it sets that a body's values change).
-DERIVED_FIELDS = ("body_subtreemass", "body_invweight0", "dof_invweight0", "dof_M0", "actuator_acc0", "actuator_length0",
+DERIVED_FIELDS = ("geom_aabb", "geom_rbound", "body_subtreemass", "body_invweight0", "dof_invweight0", "dof_M0", "actuator_acc0", "actuator_length0",
                   "cam_pos0", "cam_poscom0", "cam_mat0", "light_pos0", "light_poscom0", "light_dir0", "tendon_length0",
                   "tendon_invweight0")
 # What `_Model.statistics` computes after it (MuJoCo 4.0.1's mj_setConst leaves it as compiled).
@@ -91,7 +104,7 @@ _QUATS: dict[bytes, np.ndarray] = {}  # quarter-turn rotation -> quaternion (24 
 
 
 def _quat(rot: np.ndarray) -> np.ndarray:
-    key = np.round(rot).astype(np.int8).tobytes()
+    key = rot.tobytes()  # exact small integers: the same rotation, the same bytes (up to -0.0)
     q = _QUATS.get(key)
     if q is None:
         q = _QUATS[key] = rot_to_quat(rot)
@@ -111,33 +124,40 @@ def origin_inertia(pos: np.ndarray, rot: np.ndarray, diag: np.ndarray, mass: np.
         (pos * pos).sum(1)[:, None, None] * np.eye(3) - pos[:, :, None] * pos[:, None, :])
 
 
-def _arrays(body: Body, geometry: ModuleGeometry) -> BodyArrays:
-    lay = cached_layout(body, geometry)
-    geoms = [(ci, k, g) for ci, c in enumerate(lay.clusters) for k, g in enumerate(c.geoms)]
-    touch = np.zeros((len(lay.clusters), 3))
-    for ci, c in enumerate(lay.clusters):
+def _arrays(body: Body, geometry: ModuleGeometry, key: tuple | None = None) -> BodyArrays:
+    lay = cached_layout(body, geometry, key)
+    clusters = lay.clusters
+    cluster, rank, half, pos, rot, quat, mass = [], [], [], [], [], [], []
+    for ci, c in enumerate(clusters):
+        for k, g in enumerate(c.geoms):
+            cluster.append(ci)
+            rank.append(k)
+            half.append(g.half_size)
+            pos.append(g.pos)
+            rot.append(g.rot)
+            quat.append(_quat(g.rot))
+            mass.append(g.mass)
+    touch = np.zeros((len(clusters), 3))
+    for ci, c in enumerate(clusters):
         if c.hinge_index >= 0:
             touch[ci] = lay.touch_pos[c.hinge_index]
-    cluster = np.array([ci for ci, _, _ in geoms], np.intp)
-    half = np.array([g.half_size for *_, g in geoms], float)
-    pos = np.array([g.pos for *_, g in geoms], float)
-    mass = np.array([g.mass for *_, g in geoms], float)
+    cluster, half, pos, mass = np.array(cluster, np.intp), np.array(half), np.array(pos), np.array(mass)
     diag = box_inertia(half, mass)
-    first = np.searchsorted(cluster, np.arange(len(lay.clusters)))
+    first = np.searchsorted(cluster, np.arange(len(clusters)))
     return BodyArrays(
         tree=tmpl.cluster_tree(lay),
-        cluster_pos=np.array([c.pos for c in lay.clusters], float),
-        cluster_quat=np.array([_quat(c.rot) for c in lay.clusters]),
+        cluster_pos=np.array([c.pos for c in clusters], float),
+        cluster_quat=np.array([_quat(c.rot) for c in clusters]),
         touch_pos=touch,
         geom_cluster=cluster,
-        geom_rank=np.array([k for _, k, _ in geoms], np.intp),
+        geom_rank=np.array(rank, np.intp),
         geom_half=half,
         geom_pos=pos,
-        geom_quat=np.array([_quat(g.rot) for *_, g in geoms]),
+        geom_quat=np.array(quat),
         geom_diag=diag,
         cluster_mass=np.add.reduceat(mass, first),
         cluster_moment=np.add.reduceat(mass[:, None] * pos, first),
-        cluster_inertia=np.add.reduceat(origin_inertia(pos, np.array([g.rot for *_, g in geoms], float), diag, mass), first),
+        cluster_inertia=np.add.reduceat(origin_inertia(pos, np.array(rot), diag, mass), first),
         cluster_first_geom=first,
         bbox_min=np.asarray(lay.bbox_min, float),
         bbox_max=np.asarray(lay.bbox_max, float),
@@ -146,14 +166,17 @@ def _arrays(body: Body, geometry: ModuleGeometry) -> BodyArrays:
 
 def body_arrays(body: Body, geometry: ModuleGeometry, key: tuple | None = None) -> BodyArrays:
     """The body's `BodyArrays`, computed once per morphology and kept with the body."""
-    return body.derive(("template arrays", geometry), lambda b: _arrays(b, geometry), key)
+    key = body.morphology_key() if key is None else key
+    return body.derive(("template arrays", geometry), lambda b: _arrays(b, geometry, key), key)
 
 
 def neighbours(body: Body, geometry: ModuleGeometry, max_distance: int, key: tuple | None = None) -> np.ndarray:
     """`Body.neighbour_matrix`, from the hinge cells of the body's kept layout, and kept too."""
 
+    key = body.morphology_key() if key is None else key
+
     def compute(b: Body) -> np.ndarray:
-        cells = cached_layout(b, geometry).hinge_cells
+        cells = cached_layout(b, geometry, key).hinge_cells
         dist = np.abs(cells[:, None, :] - cells[None, :, :]).sum(-1)
         return (dist <= max_distance) & ~np.eye(len(cells), dtype=bool)
 
@@ -390,9 +413,7 @@ class TemplateWriter:
         plan = self._plan([  # (field, where in it, [n, ...] values): every value a body sets
             ("body_pos", b, node_pos), ("body_quat", b, node_quat), ("body_ipos", b, ipos), ("body_iquat", b, iquat),
             ("body_inertia", b, inertia), ("body_mass", b, body_mass),
-            ("geom_size", gid, half), ("geom_pos", gid, pos), ("geom_quat", gid, quat),
-            ("geom_aabb", (gid, slice(3, 6)), half),  # a box's AABB: centred on its frame, its half sizes
-            ("geom_rbound", gid, rbound), ("geom_rgba", gid, rgba),
+            ("geom_size", gid, half), ("geom_pos", gid, pos), ("geom_quat", gid, quat), ("geom_rgba", gid, rgba),
             ("site_pos", site, touch[:, 1:]),
             ("actuator_gainprm", (p, 0), self.kp * on), ("actuator_biasprm", (p, 1), -self.kp * on),
             ("actuator_gainprm", (v, 0), self.kv * on), ("actuator_biasprm", (v, 2), -self.kv * on),
@@ -483,4 +504,4 @@ class TemplateWriter:
         return ipos, iquat, principal, total_mass
 
 
-__all__ = ["STATISTICS", "VARIABLE_FIELDS", "BodyArrays", "TemplateWriter", "body_arrays", "neighbours", "parked_nodes", "unify_static"]
+__all__ = ["PARKED_MARGIN", "STATISTICS", "parked", "VARIABLE_FIELDS", "BodyArrays", "TemplateWriter", "body_arrays", "neighbours", "parked_nodes", "unify_static"]

@@ -111,7 +111,7 @@ def padded(request):
 def test_template_pads_bodies(padded):
     sim, bodies = padded["sim"], padded["bodies"]
     assert sim.template.n_hinges >= max(b.n_hinges for b in bodies)
-    assert sim.template.n_geoms >= max(int((sim.body_model(b)[0].geom_bodyid > 0).sum()) for b in bodies)
+    assert sim.template.n_geoms >= max(int((sim.compiled_model(b)[0].geom_bodyid > 0).sum()) for b in bodies)
 
 
 def test_padded_equals_own_model_and_dead_actuators_fail(padded):
@@ -228,7 +228,7 @@ def _contacts_at_rest(sim, body, sink, physics=CONVERGED):
     qpos = np.asarray(mx.qpos0).copy()
     qpos[2] -= sink
     d = jax.jit(mjx.forward)(mx, d.replace(qpos=qpos))
-    m = sim.body_model(body)[0]
+    m = sim.compiled_model(body)[0]
     c = d._impl.contact
     geom, dist, active = np.asarray(c.geom), np.asarray(c.dist), np.asarray(c.dist < c.includemargin)
     robot, parked = m.geom_bodyid > 0, _parked(m)

@@ -91,7 +91,8 @@ def test_kill9_resume_progress_and_report_while_running(streamed, tmp_path):
     assert 2 <= done["hills-b3/c2-s0"] < 9, done
     assert reports and all(found == 8 and incomplete >= 1 for found, incomplete in reports), reports
     lines = [l for l in log.read_text().splitlines() if l.startswith("[stream] runs")]
-    pattern = r"\[stream\] runs (\d+)/8 done, (\d+) in flight \| step [\d,]+ .* \| evals [\d,]+ \([\d,.]+/s\) \| elapsed \S+ \| ETA \S+"
+    pattern = (r"\[stream\] runs (\d+)/8 done, (\d+) in flight \| step [\d,]+ .* \| evals [\d,]+ \([\d,.]+/s\) \| device busy \d+ % "
+               r"\| elapsed \S+ \| ETA \S+( \| now: .*)?")
     assert lines and all(re.fullmatch(pattern, l) for l in lines), lines[-3:]
     assert study.main([str(MIXED), "--out", str(out), "--resume", "--quiet"]) == 0
     for name in RUNS:
@@ -109,32 +110,60 @@ def test_resume_needs_a_study_folder(tmp_path, capsys):
 
 
 class _Run:
-    def __init__(self, steps_left, evals_left, done=False):
-        self.state = type("State", (), {"done": done})()
-        self._steps, self._evals = steps_left, evals_left
+    def __init__(self, steps_left, generations_left=1, offspring=10, deferred=False, done=False):
+        evolve = type("Evolve", (), {"offspring": offspring})()
+        self.state = type("State", (), {"done": done, "cfg": type("Cfg", (), {"evolve": evolve})()})()
+        self._steps, self._gens, self.deferred = steps_left, generations_left, deferred
 
     def remaining_steps(self):
         return self._steps
 
-    def remaining_evaluations(self):
-        return self._evals
+    def remaining_generations(self):
+        return self._gens
 
 
-def test_eta_is_bound_by_the_longest_run_or_by_throughput():
-    """ETA = max(evaluations left / recent evaluations per second, longest run's steps left x
-    recent seconds per step).  Catches an ETA from the evaluation rate alone, which on a
-    latency-bound GPU (a step costs the same with fewer bodies) promises the end far too
-    early once the short runs finish, and one from steps alone, wrong for MuJoCo C."""
+def test_eta_replays_the_remaining_steps_at_their_measured_cost():
+    """ETA = each remaining step at the cost measured for a step of its bodies (a line through
+    the recent steps), the runs ending one after another.  Catches an ETA from the recent
+    rate alone (it jumped 4x between lines on the GPU study: the steps of generation 0 hold
+    4,500 bodies, later ones 900), one that ignores how a step's cost grows with its
+    bodies, and one that forgets the extra step per generation of a run whose generations
+    start beside the rollouts."""
     from mjxevo.stream import StreamProgress
 
     progress = StreamProgress(quiet=True)
-    progress.history.extend([(0.0, 0, 0), (100.0, 100, 10_000)])  # 1 s per step, 100 evaluations/s
-    stream = type("S", (), {"steps": 100, "evaluations": 10_000, "last_rows": 100})()
-    stream.runs = [_Run(5_000, 50_000), _Run(0, 0, done=True)]  # latency-bound: 5,000 steps > 500 s of evaluations
+    progress.start = 0.0
+    progress.step_costs.extend([(900, 6.0), (300, 4.0), (600, 5.0)])  # 3 s + 1 s per 300 bodies
+    stream = type("S", (), {"steps": 3, "evaluations": 1800, "last_rows": 600, "device_seconds": 9.0, "doing": lambda self: ""})()
+    stream.runs = [_Run(100), _Run(50), _Run(0, 0, done=True)]  # 50 steps of 20 bodies, then 50 of 10
+    expected = 50 * (3 + 20 / 300) + 50 * (3 + 10 / 300)
+    assert progress.eta(stream) == pytest.approx(expected)
     line = progress.line(stream, 100.0)
-    assert "runs 1/2 done, 1 in flight" in line and "ETA 1h23m20s" in line and "(100.0/s)" in line, line
-    stream.runs = [_Run(50, 900_000), _Run(10, 100_000)]  # throughput-bound: 1,000,000 evaluations at 100/s
-    assert "ETA 2h46m40s" in progress.line(stream, 100.0)
+    assert "runs 1/3 done, 2 in flight" in line and "device busy 9 %" in line and "ETA 5m0" in line, line
+    # A run whose 10 generations start one step late: 10 more steps, its bodies spread over them.
+    stream.runs = [_Run(100), _Run(50, 10, deferred=True)]
+    expected = 60 * (3 + (10 + 10 * 50 / 60) / 300) + 40 * (3 + 10 / 300)
+    assert progress.eta(stream) == pytest.approx(expected)
+
+
+def test_a_long_step_still_prints_progress():
+    """The ticker prints a line every interval while the main thread waits on a long step or
+    sets the study up (the paper's first step of 4,500 bodies on 2 cores takes minutes).
+    Catches progress printed only between steps."""
+    import io
+    from contextlib import redirect_stderr
+
+    from mjxevo.stream import StreamProgress
+
+    progress = StreamProgress(quiet=False, interval=0.2)
+    err = io.StringIO()
+    with redirect_stderr(err):
+        progress.setup = "opening runs: 3/90"
+        progress.start_ticker()
+        time.sleep(1.0)  # the main thread busy elsewhere
+        progress.stop()
+    lines = [l for l in err.getvalue().splitlines() if l.startswith("[stream]")]
+    assert len(lines) >= 3 and all("opening runs: 3/90" in l for l in lines), lines
 
 
 def test_ray_split_deals_every_run_once_and_balances_the_load():
