@@ -270,11 +270,12 @@ class TemplateBackend(Backend):
 
     def prepare(self, bodies: list[Body], context: list[Body] = (), terrain: TerrainConfig | None = None):
         terrain = self.s.terrain if terrain is None else terrain
-        missing = set(self.sim.fit(bodies, list(context)))
+        keys = [b.morphology_key() for b in bodies]  # once for fitting and writing
+        missing = set(self.sim.fit(bodies, list(context), keys))
         self.fallback_bodies += len(missing)
         on_mjx = [i for i in range(len(bodies)) if i not in missing]
         on_cpu = sorted(missing)
-        host = self.sim.host_batch([bodies[i] for i in on_mjx], terrain) if on_mjx else None
+        host = self.sim.host_batch([bodies[i] for i in on_mjx], terrain, keys=[keys[i] for i in on_mjx]) if on_mjx else None
         cpu = self.fallback.prepare([bodies[i] for i in on_cpu], terrain=terrain) if on_cpu else None
         return _TemplateHandle(bodies, terrain, on_mjx, host, on_cpu, cpu)
 

@@ -110,7 +110,7 @@ class MjxSimulator(TemplateHost):
         self._reference = None
 
     def host_batch(self, bodies: list[Body], terrain: TerrainConfig | None = None, verify: bool = False,
-                   compiled: bool = False) -> HostBatch:
+                   compiled: bool = False, keys: list[tuple] | None = None) -> HostBatch:
         """The bodies (repeats allowed; all must fit the template) on ``terrain``, as host rows.
 
         Each distinct body is written into the template's model (``compiled``: through
@@ -120,7 +120,7 @@ class MjxSimulator(TemplateHost):
         put_model of it has the template's MJX structure."""
         if self._reference is None:
             self._make_reference(self.written_model(bodies[0], terrain)[0])
-        columns, (set_slot, active, nb) = self.body_rows(bodies, terrain, self._row_fields, compiled)
+        columns, (set_slot, active, nb) = self.body_rows(bodies, terrain, self._row_fields, compiled, keys)
         if verify:
             oracle, *_ = self.body_rows(bodies, terrain, self._row_fields, compiled=True)
             for f in self._row_fields:

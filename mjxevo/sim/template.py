@@ -82,6 +82,29 @@ def cluster_tree(lay: BodyLayout) -> ClusterTree:
     return ClusterTree(tuple(c.parent for c in lay.clusters), tuple(len(c.geoms) for c in lay.clusters))
 
 
+def body_cluster_tree(body) -> ClusterTree:
+    """`cluster_tree` of a body's layout from its module tree alone (no geometry): the core
+    and the bricks and hinge frames of a cluster are its geoms, a hinge's moving link (two
+    servo boxes) starts a new cluster, clusters numbered as `layout` numbers them (hinges in
+    depth-first order).  For growing templates over many bodies at once."""
+    from mjxevo.body.genotype import BRICK, CHILD_FACES, HINGE
+
+    parents, geoms = [-1], [1]
+    stack = [(body.core, 0)]  # (module, cluster its geoms go into), depth first as Body.placed()
+    while stack:
+        m, cluster = stack.pop()
+        own = cluster
+        if m.type == BRICK:
+            geoms[cluster] += 1
+        elif m.type == HINGE:
+            geoms[cluster] += 1  # the frame, fixed to the parent's cluster
+            own = len(parents)
+            parents.append(cluster)
+            geoms.append(2)  # servo1 + servo2
+        stack.extend((m.children[f], own) for f in reversed(CHILD_FACES[m.type]) if f in m.children)
+    return ClusterTree(tuple(parents), tuple(geoms))
+
+
 def _tree(lay: BodyLayout | ClusterTree) -> ClusterTree:
     return lay if isinstance(lay, ClusterTree) else cluster_tree(lay)
 

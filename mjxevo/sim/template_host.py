@@ -125,27 +125,27 @@ class TemplateHost:
     def fits(self, body: Body) -> bool:
         return self.mapping(self.arrays(body).tree) is not None
 
-    def fit(self, bodies: list[Body], context: list[Body] = ()) -> list[int]:
+    def fit(self, bodies: list[Body], context: list[Body] = (), keys: list[tuple] | None = None) -> list[int]:
         """Grow the template (within the compile budget) to host ``bodies``.
 
         ``context`` (the current populations) is folded into a growth together with a
         look-ahead of each context body after ``lookahead_adds`` random add-mutations,
         so that one growth covers the next generations too.  Returns the indices of the
-        bodies that still do not fit (only once ``max_templates`` is spent).
+        bodies that still do not fit (only once ``max_templates`` is spent).  ``keys``: the
+        bodies' `Body.morphology_key`, if the caller has them.
         """
-        own = [self.arrays(b).tree for b in bodies]
+        own = [self.arrays(b, k).tree for b, k in zip(bodies, keys or [None] * len(bodies))]
         missing = [i for i, tree in enumerate(own) if self.mapping(tree) is None]
         if not missing or self.template_growths >= self.max_templates:
             return missing
-        geometry = self.body_cfg.geometry
         rng = np.random.default_rng(self.template_growths)  # deterministic look-ahead
-        trees = [own[i] for i in missing] + [self.arrays(b).tree for b in context]
+        trees = [own[i] for i in missing] + [tmpl.body_cluster_tree(b) for b in context]
         for b in context:
             grown = b.copy()
             for _ in range(self.lookahead_adds):
                 if grown.n_modules < self.body_cfg.max_modules:
                     add_random_module(grown, rng, self.body_cfg.brick_probability)
-            trees.append(tmpl.cluster_tree(layout(grown, geometry)))
+            trees.append(tmpl.body_cluster_tree(grown))
         self._tight = tmpl.union(self._tight, trees)
         # Geom headroom from the tight union (not compounded over growths).
         slots = tuple(int(np.ceil(g * self.geom_headroom_factor)) + self.geom_headroom for g in self._tight.geom_slots)
@@ -176,8 +176,8 @@ class TemplateHost:
         nb[np.ix_(slots, slots)] = own_neighbours
         return set_slot, active, nb
 
-    def _placed(self, body: Body) -> tuple[W.BodyArrays, list[int], tuple]:
-        key = body.morphology_key()
+    def _placed(self, body: Body, key: tuple | None = None) -> tuple[W.BodyArrays, list[int], tuple]:
+        key = body.morphology_key() if key is None else key
         arrays = self.arrays(body, key)
         mapping = self.mapping(arrays.tree)
         if mapping is None:
@@ -206,12 +206,13 @@ class TemplateHost:
         W.unify_static(m)
         return (m, *self.controller_rows(body, mapping, body.neighbour_matrix(self.control.neighbour_distance)))
 
-    def body_rows(self, bodies: list[Body], terrain: TerrainConfig | None, fields: list[RowField], compiled: bool = False):
+    def body_rows(self, bodies: list[Body], terrain: TerrainConfig | None, fields: list[RowField], compiled: bool = False,
+                  keys: list[tuple] | None = None):
         """The ``fields`` of the bodies (repeats allowed) written into the template, as one
         array [bodies, ...] each (``compiled``: through the compiler instead, the oracle), and
         their controller rows (set_slot, active, neighbours).  A repeated body is written
         once; a field no body changes (`writer.VARIABLE_FIELDS`) is read once and broadcast
-        (read-only)."""
+        (read-only).  ``keys``: the bodies' morphology keys, if the caller has them."""
         terrain = self.terrain if terrain is None else terrain
         unique, order = distinct(bodies)
         n = len(unique)
@@ -221,7 +222,8 @@ class TemplateHost:
             columns = {f.key: expand(np.stack([f.read(m) for m, *_ in built])) for f in fields}
             controllers = [ctrl for _, *ctrl in built]
         else:
-            placed = [self._placed(b) for b in unique]
+            key_of = {id(b): k for b, k in zip(bodies, keys)} if keys is not None else {}
+            placed = [self._placed(b, key_of.get(id(b))) for b in unique]
             parked = self.parked_ridges(terrain)
             target = self.writer.model(terrain, parked)
             variable = [f for f in fields if f.field in W.VARIABLE_FIELDS]
@@ -261,7 +263,8 @@ class TemplateHost:
             raise ValueError("some bodies do not fit the template and the template budget is spent")
         return self.device_batch([self.host_batch(bodies, verify=verify)], self.batch_size)
 
-    def host_batch(self, bodies: list[Body], terrain: TerrainConfig | None = None, verify: bool = False, compiled: bool = False):
+    def host_batch(self, bodies: list[Body], terrain: TerrainConfig | None = None, verify: bool = False, compiled: bool = False,
+                   keys: list[tuple] | None = None):
         raise NotImplementedError
 
     def _check_parts(self, parts: list, size: int) -> int:

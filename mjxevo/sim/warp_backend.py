@@ -435,7 +435,7 @@ class WarpSimulator(TemplateHost):
                                None if f == "geom_margin" else f) for f in fields]
         return _Layout(ref, fields, shapes, shared, row_fields)
 
-    def host_batch(self, bodies: list[Body], terrain=None, verify: bool = False, compiled: bool = False) -> WarpBatch:
+    def host_batch(self, bodies: list[Body], terrain=None, verify: bool = False, compiled: bool = False, keys: list[tuple] | None = None) -> WarpBatch:
         """The bodies (repeats allowed; all must fit the template) on ``terrain``, as host rows
         (one world each); ``compiled``: written through MJCF and the compiler (the oracle).
 
@@ -445,7 +445,7 @@ class WarpSimulator(TemplateHost):
         if self.template not in self._layouts:
             self._layouts[self.template] = self._make_layout(self.written_model(bodies[0], terrain)[0])
         layout = self._layouts[self.template]
-        columns, (set_slot, active, nb) = self.body_rows(bodies, terrain, layout.row_fields, compiled)
+        columns, (set_slot, active, nb) = self.body_rows(bodies, terrain, layout.row_fields, compiled, keys)
         if verify:
             for i, b in enumerate(distinct(bodies)[0]):
                 m = self.compiled_model(b, terrain)[0]

@@ -83,3 +83,13 @@ def test_size_pressure_growth_is_bounded_and_the_cap_counts_fallbacks():
     capped, fallback = _simulate(150, lambda b, rng: b.n_hinges + rng.random(), max_templates=3)
     assert capped.template_growths == 3
     assert 0 < fallback < 50 + 150 * 10  # the bodies outside the capped template are counted
+
+
+def test_cluster_tree_from_the_module_tree_equals_the_layouts():
+    """`body_cluster_tree` (what template growth reads of the populations) against the
+    layout's clusters: catches a numbering of clusters other than the layout's (bodies would
+    be embedded into the wrong nodes), or a geom miscounted (a frame, a brick)."""
+    rng = np.random.default_rng(5)
+    for i in range(200):
+        b = random_body(rng, int(rng.integers(1, 31)), 3, geometry=BodyConfig().geometry if i % 2 else None)
+        assert tm.body_cluster_tree(b) == tm.cluster_tree(layout(b, BodyConfig().geometry)), b.to_json()
