@@ -14,6 +14,8 @@ import json
 import sqlite3
 from pathlib import Path
 
+import numpy as np
+
 
 def run_rows(study: Path) -> list[dict]:
     rows = []
@@ -29,10 +31,31 @@ def run_rows(study: Path) -> list[dict]:
     return rows
 
 
+def progress_from_log(text: str) -> dict:
+    """From a study's progress lines: when the first came, the largest gap between two, and
+    the device's busy share and the stream's rate on the last one."""
+    import re
+
+    lines = [l for l in text.splitlines() if l.startswith("[stream]")]
+    elapsed = []
+    for l in lines:
+        m = re.search(r"elapsed (?:(\d+)h)?(\d+)m(\d+)s", l)
+        if m:
+            elapsed.append(int(m.group(1) or 0) * 3600 + int(m.group(2)) * 60 + int(m.group(3)))
+    out: dict = {"progress_lines": len(lines)}
+    if elapsed:
+        out.update(first_line_s=elapsed[0], largest_gap_s=int(np.diff(elapsed).max()) if len(elapsed) > 1 else None)
+    busy = [float(m.group(1)) for l in lines if (m := re.search(r"device busy (\d+) %", l))]
+    if busy:
+        out["device_busy_percent_last_line"] = busy[-1]
+    return out
+
+
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("study", type=Path)
     p.add_argument("--seconds", type=float, required=True, help="wall time the slice ran")
+    p.add_argument("--log", type=Path, help="the study's stderr: its last progress line gives the device's busy share")
     p.add_argument("--out", type=Path)
     a = p.parse_args()
     rows = run_rows(a.study)
@@ -44,6 +67,8 @@ def main() -> int:
         print(f"{r['run']:28s} {r['generations']:5d} {r['evaluations']:7d} {g0:>8s} {st:>12s}")
     summary = dict(runs=len(rows), runs_with_a_generation=sum(r["generations"] > 0 for r in rows), evaluations=evaluations,
                    seconds=a.seconds, committed_evaluations_per_s=evaluations / a.seconds)
+    if a.log is not None and a.log.exists():
+        summary.update(progress_from_log(a.log.read_text()))
     print(json.dumps(summary))
     if a.out:
         a.out.write_text(json.dumps(dict(summary=summary, runs=rows), indent=1))

@@ -331,7 +331,6 @@ class Stream:
         """Start what must start, evaluate everything pending once (starting the runs with
         slack meanwhile), commit what finished.  Returns False when every run is done."""
         t_step = time.perf_counter()
-        self._phase = "planning and preparing generations"
         self._start_generations([r for r in self.runs if r.flight is None and not r.state.done and not r.deferred])
         live = [r for r in self.runs if r.flight is not None]
         if not live:
@@ -403,7 +402,10 @@ class Stream:
         if not starting:
             return
         t0 = time.perf_counter()
-        plans = [R.plan_generation(r.state) for r in starting]
+        plans = []
+        for r in starting:
+            self._phase = f"planning generations: {len(plans)}/{len(starting)} runs"
+            plans.append(R.plan_generation(r.state))
         t1 = time.perf_counter()
         self.seconds["plan"] += t1 - t0
         # What a template backend grows for: every population it serves, and the initial
@@ -412,7 +414,8 @@ class Stream:
         for r, plan in zip(starting, plans):
             if plan.generation == 0:
                 context[id(r.backend)].extend(plan.bodies)
-        for r, plan in zip(starting, plans):
+        for k, (r, plan) in enumerate(zip(starting, plans)):
+            self._phase = f"preparing bodies: {k}/{len(starting)} runs"
             size = r.state.cfg.evolve.offspring  # the chunk a run has alone: see the module docstring
             chunks = []
             for part in chunk_slices(len(plan.bodies), size):

@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from mjxevo.body.genotype import Body
-from mjxevo.body.layout import BodyLayout, layout, rot_to_quat
+from mjxevo.body.layout import BodyLayout, cached_layout, rot_to_quat
 from mjxevo.body.terrain import max_height_between, terrain_xml
 from mjxevo.config import BodyConfig, PhysicsConfig, TerrainConfig
 
@@ -173,5 +173,5 @@ def body_to_mjcf(
     clearance: float = 0.1,
 ) -> str:
     """MJCF of one body on one terrain, unpadded (what the MuJoCo C backend and viewers load)."""
-    lay = layout(body, body_cfg.geometry)
+    lay = cached_layout(body, body_cfg.geometry)  # the layout kept from the body's validation
     return build_xml(nodes_from_layout(lay), spawn_height(lay, terrain, clearance), body_cfg, terrain, physics)
