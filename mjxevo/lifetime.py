@@ -11,6 +11,7 @@ path) and `mjxevo.stream` can keep the chunks of many runs in flight at once.
 from __future__ import annotations
 
 import dataclasses
+import functools
 from dataclasses import dataclass
 from typing import Generator
 
@@ -50,8 +51,15 @@ def body_keys(seed: int, generation: int, n: int) -> np.ndarray:
     One call per body cost ~1.3 ms of host dispatch, i.e. seconds per generation of a
     large lockstep group; the values are the same.
     """
+    return np.asarray(_body_keys(np.uint32(seed), np.uint32(generation), n))
+
+
+@functools.partial(jax.jit, static_argnums=2)
+def _body_keys(seed, generation, n: int):
+    # Jitted: traced once per n (a run has two: its population and its offspring), where the
+    # eager vmap traced it again at every call (~25 ms of every generation's planning).
     base = jax.random.fold_in(jax.random.PRNGKey(seed), generation)
-    return np.asarray(jax.vmap(lambda i: jax.random.fold_in(base, i))(jnp.arange(n, dtype=jnp.uint32)))
+    return jax.vmap(lambda i: jax.random.fold_in(base, i))(jnp.arange(n, dtype=jnp.uint32))
 
 
 def bo_config(cfg: LearnConfig) -> bo.BOConfig:

@@ -14,7 +14,6 @@ Conventions (SPEC 1):
 
 from __future__ import annotations
 
-import copy
 import json
 from dataclasses import dataclass, field
 from typing import Iterator
@@ -95,6 +94,11 @@ class Module:
             # Face order is fixed by CHILD_FACES so that JSON is canonical.
             d["children"] = {f: self.children[f].to_dict() for f in CHILD_FACES[self.type] if f in self.children}
         return d
+
+    def copy(self) -> "Module":
+        """A deep copy of the subtree (what copy.deepcopy gives, ~10x faster: the EA copies
+        every parent it varies)."""
+        return Module(self.type, self.rotation, self.controller, {f: c.copy() for f, c in self.children.items()})
 
     @staticmethod
     def from_dict(d: dict) -> "Module":
@@ -264,7 +268,7 @@ class Body:
     def copy(self) -> "Body":
         """A deep copy of the genotype; the derived values stay behind (a copy is usually
         edited next, and they are cheap to recompute once)."""
-        return Body(copy.deepcopy(self.core), self.n_controllers,
+        return Body(self.core.copy(), self.n_controllers,
                     None if self.controller_genes is None else self.controller_genes.copy())
 
     def morphology_key(self) -> tuple:
