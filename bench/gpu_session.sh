@@ -40,7 +40,7 @@ for step in "$@"; do
       tail -25 "$OUT/slice-log.txt" | tee -a "$OUT/log.txt"
       python3 bench/slice_summary.py /tmp/slice --seconds ${SLICE_S:-300} --log "$OUT/slice-log.txt" --out "$OUT/slice.json" 2>&1 | tee -a "$OUT/log.txt" ;;
     prepare)  # issue 19: host work of the warp backend per new body and per template growth (one process, one core)
-      log prepare; timeout ${PREPARE_BOX:-300} python3 bench/bench_prepare.py --backends ${PREPARE_BACKENDS:-warp} --out "$OUT/prepare.json" 2>&1 | grep -v -i "^warp\|^module " | tee -a "$OUT/log.txt" ;;
+      log prepare; timeout ${PREPARE_BOX:-300} python3 bench/bench_prepare.py --backends ${PREPARE_BACKENDS:-warp} ${PREPARE_ARGS:-} --out "$OUT/prepare.json" 2>&1 | grep -v -i "^warp\|^module " | tee -a "$OUT/log.txt" ;;
     cache) tar czf "$OUT/warp-cache.tgz" -C /tmp warp-cache && ls -la "$OUT/warp-cache.tgz" ;;
     sim) log sim; timeout 330 python3 bench/bench_sim.py --batches 1,1024,8192,32768 --envs flat,hills --duration 1 --distinct 256 --cpu-workers 16 --time-budget 290 --out "$OUT/sim.json" 2>&1 | grep -v -i warp | tee -a "$OUT/log.txt" ;;
     sim2) log sim2; timeout 540 python3 bench/bench_sim.py --batches 1,1024,8192,32768 --envs flat,hills --duration 1 --distinct 256 --cpu-workers 16 --cpu-evals 256 --cpu-duration 30 --time-budget 480 --out "$OUT/sim2.json" 2>&1 | grep -v -i warp | tee -a "$OUT/log.txt" ;;

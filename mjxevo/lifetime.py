@@ -156,7 +156,7 @@ def chunk_learning(bodies: list[Body], keys: np.ndarray, cfg: LearnConfig, size:
     else:
         config = bo_config(cfg)
         all_keys = np.concatenate([keys, np.repeat(keys[:1], size - n_real, axis=0)])
-        state = bo.init_from_keys(jnp.asarray(all_keys), jnp.asarray(dim_mask), config)
+        state = bo.init_from_keys_jit(jnp.asarray(all_keys), jnp.asarray(dim_mask), config)
         if cfg.lamarckian and config.budget > 1:
             # The inherited (written-back) controller is the body's first sample.
             first = _inherited_batch(bodies, dims, size)

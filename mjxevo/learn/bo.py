@@ -205,6 +205,9 @@ def result(state: BOState) -> LearnResult:
 
 propose_jit = jax.jit(propose, static_argnums=1)
 tell_jit = jax.jit(tell)
+# Compiled once per (batch, budget): eager, its vmap was traced again for every chunk that
+# starts learning (~16-20 ms of host work per chunk, bench/RESULTS.md); the same values.
+init_from_keys_jit = jax.jit(init_from_keys, static_argnums=2)
 
 
 @functools.partial(jax.jit, static_argnums=(0, 3))
