@@ -1,4 +1,4 @@
-"""A study's wall time: groups in sequence versus one stream (issue 12).
+"""A study's wall time: groups in sequence versus one stream (issues 12 and 19).
 
 Measures, for each backend given, the pieces of one step of either schedule at the batch
 sizes that schedule actually has, then projects the study's wall time by replaying both
@@ -14,17 +14,51 @@ times that during generation 0).
 Measured (best of --reps after a warm-up call, which also compiles):
   * sim: one step's rollout at those batches (`--duration` simulated seconds; scaled to
     the study's 30 s: steps are sequential physics steps, latency and work both scale);
-    MJX on the stream's bucketed sizes;
+    template backends on the stream's bucketed sizes.  With ``--gpu-figures FILE`` the
+    rollouts are not measured here: they come from FILE (a bench_stream JSON measured on a
+    GPU, its ``sim`` entries of the backend named by ``--gpu-backend``);
   * learn: BO propose + tell per step for a chunk of 10 (the stream: one state per run)
-    and of 150 (a lockstep group), random (B=1) and GP-UCB phases;
-  * host per generation of one run: EA offspring, preparing its 10 bodies, recording the
-    generation, the database transaction and the checkpoint (the stream writes the last
-    two on a background thread: a step costs max(main thread, writer));
-  * identity: the stream's mixed rollout against each handle evaluated on its own, and
-    (MuJoCo C) against the groups' lockstep rollout of the same bodies.
+    and of 150 (a lockstep group), random (B=1) and GP-UCB phases (with ``--gpu-figures``
+    taken from FILE, and the chunk of 10 also measured here, for reference);
+  * host work, measured here on the backend named (warp: Warp's CPU device; its host side
+    is the GPU host's), with real runs (`run.RunState`, real EA offspring):
+      - per run that starts a generation: planning (EA; generation 0: the initial
+        population), preparing its chunks of 10 bodies (`backend.prepare`), starting each
+        chunk's learner (`lifetime.chunk_learning`: the BO state and its first proposal);
+      - per run that commits: recording (`run.record_generation` + `run.backend_state`);
+      - per step: joining the step's template rows into its rollouts (`device_batch`, the
+        part of the GPU figures' rollout that is host work: taken out of the rollout and
+        counted here instead);
+      - template growths: the first (over every initial population) and one forced later,
+        with the rewrite of 900 live rows it causes (`_current`); the template budget
+        (``max_templates``) bounds how many a study can have;
+      - the background writer: the database transaction and the checkpoint per commit (the
+        stream writes them on its own thread: a step costs max(main thread, writer));
+  * identity (when rollouts are measured): the stream's mixed rollout against each handle
+    evaluated on its own, and against the groups' lockstep rollout of the same bodies.
+
+The stream's schedule, replayed (`project_stream`), with ``--overlap on`` (the default
+prints both): a run whose generation commits at step k, *if it has slack*, plans and
+prepares its next generation during step k+1's rollout (off the critical path; a step
+costs max(0, that host work - its rollout) extra) and its chunks join step k+2; a run
+without slack starts before step k+1's launch (its plan + prepare on the critical path)
+and joins step k+1, as every run does with ``--overlap off``.  Slack: the run's remaining
+sequential steps, counting one extra step for each of its remaining generations, stay
+within the longest remaining chain among the live runs (each run's remaining steps at the
+immediate schedule).  The learner (propose + tell per chunk per step), recording, the
+step's batch and template rewrites stay on the critical path in both.
+
+The host part on the critical path, per phase (bodies per step), is reported with the
+rollout seconds and their ratio.  ``--seeds`` measures on a subset of the runs (e.g. 0:
+18 of paper.toml's 90) to keep it short; the projection always replays every run of each
+``--study`` with those figures (costs per run, chunk and step; the first template growth
+scaled to the study's initial bodies; rollouts at the study's own batch sizes, built from
+the measured runs' handles where the subset has fewer).
 
     python bench/bench_stream.py --backends mujoco --out bench/stream-cpu.json
-    python bench/bench_stream.py --backends mjx,mujoco --workers 16 --out /tmp/out/stream-gpu.json   # GPU host
+    python bench/bench_stream.py --backends warp,mujoco --workers 16 --out /tmp/out/stream-gpu.json   # GPU host
+    WARP_CACHE_PATH=/tmp/warp-cache nice -n 5 python bench/bench_stream.py --backends warp --seeds 0 --reps 1 \
+        --gpu-figures bench/gpu/stream-h200-2026-12-16.json --out bench/stream-host-cpu.json   # CPU host, GPU rollouts
 
 Prints tables and writes JSON.
 """
@@ -35,6 +69,7 @@ import argparse
 import json
 import os
 import platform
+import shutil
 import sys
 import tempfile
 import time
@@ -81,58 +116,80 @@ def initial_bodies(cfg: R.RunConfig) -> list:
     return initial_population(R.generation_rng(cfg.seed, 0), cfg.evolve.population, cfg.body, cfg.control.n_controllers)
 
 
+def stand_ins(full: list, measured: list) -> list:
+    """For each run of the study, the measured run that stands in for it: the same terrain,
+    budget and controller count (a --seeds subset has one per seed), else the same terrain
+    and budget, else the same budget."""
+    mine = {id(m) for m in measured}
+
+    def pick(c):
+        if id(c) in mine:
+            return c
+        for key in (lambda x: (x.terrain.name, x.learn.budget, x.control.n_controllers), lambda x: (x.terrain.name, x.learn.budget),
+                    lambda x: x.learn.budget):
+            same = [m for m in measured if key(m) == key(c)]
+            if same:
+                return same[c.seed % len(same)]
+        raise ValueError(f"no measured run with budget {c.learn.budget}")
+
+    return [pick(c) for c in full]
+
+
 # ---- measurements --------------------------------------------------------------------------------
 
 
-def measure_sim(configs, workers, reps, log) -> dict:
-    """Rollout seconds per step: lockstep groups of 150 per terrain, the stream's batches.
+def measure_sim(full, measured, workers, reps, log) -> dict:
+    """Rollout seconds per step: lockstep groups of 150 per terrain, the stream's batches
+    (the study's own sizes: the runs of ``full``, each evaluated as the bodies of its
+    stand-in among the ``measured`` runs).
 
     Every case is warmed up (``first_s``: compiles included), then timed in ``reps``
     interleaved rounds (one call of each case per round: a shared machine's load hits all
     cases alike), ``s`` the best.  ``host_s``: the part of ``s`` that does not grow with the
-    simulated duration, where it can be isolated (MJX: writing the step's rows into one
-    device batch; see `scaled`)."""
+    simulated duration, where it can be isolated (template backends: joining the step's
+    rows into one batch; see `scaled`)."""
     import jax
 
     from mjxevo import config as C
     from mjxevo.sim import SimSettings, make_backend
 
     out = {"groups": {}, "stream": {}, "identity": {}}
-    bodies = {id(c): initial_bodies(c) for c in configs}
+    bodies = {id(c): initial_bodies(c) for c in measured}
+    of = stand_ins(full, measured)
     rng = np.random.default_rng(0)
-    x_of = {id(c): rng.random((c.evolve.offspring, 40)).astype(np.float32) for c in configs}
+    x_of = [rng.random((c.evolve.offspring, 40)).astype(np.float32) for c in full]
     cases = []  # (part, name, rows, call)
     # Groups: one backend per terrain, as run_group makes it (the settings of its first run).
-    smallest = min(c.learn.budget for c in configs)
+    smallest = min(c.learn.budget for c in full)
     group_backends, group_members = [], {}
-    for env in sorted({c.terrain.name for c in configs}):
-        members = group_members[env] = [c for c in configs if c.terrain.name == env and c.learn.budget == smallest]
-        first = members[0]
+    for env in sorted({c.terrain.name for c in full}):
+        members = group_members[env] = [i for i, c in enumerate(full) if c.terrain.name == env and c.learn.budget == smallest]
+        first = full[members[0]]
         backend = make_backend(first.backend, SimSettings(first.body, first.terrain, C.physics_preset(first.physics), first.control, first.fitness),
                                batch_size=first.evolve.offspring * len(members), workers=workers)
         group_backends.append(backend)
-        chunk = [b for c in members for b in bodies[id(c)][: c.evolve.offspring]]
-        x = np.concatenate([x_of[id(c)] for c in members])
+        chunk = [b for i in members for b in bodies[id(of[i])][: full[i].evolve.offspring]]
+        x = np.concatenate([x_of[i] for i in members])
         t0 = time.perf_counter()
-        handle = backend.prepare(chunk, [b for c in members for b in bodies[id(c)]])
+        handle = backend.prepare(chunk, [b for i in members for b in bodies[id(of[i])]])
         out["groups"][env] = {"batch": len(chunk), "host_s": 0.0, "prepare_s": time.perf_counter() - t0}
         cases.append(("groups", env, len(chunk), lambda backend=backend, handle=handle, x=x: backend.evaluate(handle, x)))  # device batch cached in the handle
-    # The stream: one backend for every run (make_stream_backends), handles of 10 per run.
-    backends = make_stream_backends(configs, workers=workers, quiet=True)
+    # The stream: one backend for every run (make_stream_backends), handles of 10 per measured run.
+    backends = make_stream_backends(full, workers=workers, quiet=True)
     stream_backend = backends[0]
     assert all(b is stream_backend for b in backends), "this study needs several stream backends; the bench assumes one"
-    context = [b for c in configs for b in bodies[id(c)]]
+    context = [b for c in measured for b in bodies[id(c)]]
     t0 = time.perf_counter()
-    handles = {id(c): stream_backend.prepare(bodies[id(c)][: c.evolve.offspring], context, c.terrain) for c in configs}
+    handles = {id(c): stream_backend.prepare(bodies[id(c)][: c.evolve.offspring], context, c.terrain) for c in measured}
     out["stream_prepare_s"] = time.perf_counter() - t0
-    largest = max(c.learn.budget for c in configs)
-    batches = {"all runs": configs, "B>1 runs": [c for c in configs if c.learn.budget > 1],
-               f"B={largest} runs": [c for c in configs if c.learn.budget == largest]}
+    largest = max(c.learn.budget for c in full)
+    batches = {"all runs": list(range(len(full))), "B>1 runs": [i for i, c in enumerate(full) if c.learn.budget > 1],
+               f"B={largest} runs": [i for i, c in enumerate(full) if c.learn.budget == largest]}
     buckets = getattr(stream_backend, "buckets", None)
-    if buckets:  # MJX: every bucket the stream can pad to (steps of fewer bodies use the smaller ones)
+    if buckets:  # template backends: every bucket the stream can pad to (steps of fewer bodies use the smaller ones)
         for size in buckets[:-1]:
-            batches[f"{size // configs[0].evolve.offspring} runs"] = configs[: max(1, size // configs[0].evolve.offspring)]
-    requests_of = {name: [(handles[id(c)], x_of[id(c)]) for c in members] for name, members in batches.items()}
+            batches[f"{size // full[0].evolve.offspring} runs"] = list(range(max(1, size // full[0].evolve.offspring)))
+    requests_of = {name: [(handles[id(of[i])], x_of[i]) for i in members] for name, members in batches.items()}
     for name, requests in requests_of.items():
         cases.append(("stream", name, sum(len(x) for _, x in requests), lambda requests=requests: stream_backend.evaluate_many(requests)))
     c0 = [b.compiles for b in group_backends] + [stream_backend.compiles]
@@ -163,17 +220,18 @@ def measure_sim(configs, workers, reps, log) -> dict:
         v = out[part][name]
         log(f"  {part} {name}: {rows} bodies, {v['s']:.3f} s per step (host part {v['host_s']:.3f} s; first {v['first_s']:.1f} s)")
     # Identity: each handle alone (as a run alone) against the mixed step; and against the groups.
-    all_results = dict(zip((id(c) for c in configs), results[("stream", "all runs")]))
-    alone = configs[:: max(1, len(configs) // 6)]
-    d_alone = max(float(np.abs(stream_backend.evaluate(handles[id(c)], x_of[id(c)])[0] - all_results[id(c)][0]).max()) for c in alone)
+    all_results = results[("stream", "all runs")]
+    alone = list(range(0, len(full), max(1, len(full) // 6)))
+    d_alone = max(float(np.abs(stream_backend.evaluate(handles[id(of[i])], x_of[i])[0] - all_results[i][0]).max()) for i in alone)
     d_groups = 0.0
     for env, members in group_members.items():
         f = results[("groups", env)][0]
-        for k, c in enumerate(members):
-            d_groups = max(d_groups, float(np.abs(f[k * c.evolve.offspring : (k + 1) * c.evolve.offspring] - all_results[id(c)][0]).max()))
+        for k, i in enumerate(members):
+            n = full[i].evolve.offspring
+            d_groups = max(d_groups, float(np.abs(f[k * n : (k + 1) * n] - all_results[i][0]).max()))
     out["identity"] = {"max_abs_fitness_diff_stream_vs_handle_alone": d_alone, "handles_checked": len(alone),
                        "max_abs_fitness_diff_stream_vs_groups": d_groups,
-                       "group_bodies_checked": sum(c.evolve.offspring for m in group_members.values() for c in m)}
+                       "group_bodies_checked": sum(full[i].evolve.offspring for m in group_members.values() for i in m)}
     log(f"  identity: stream vs each handle alone max |dfitness| = {d_alone:.3g}; stream vs groups = {d_groups:.3g}")
     out["fallback_bodies"] = int(getattr(stream_backend, "fallback_bodies", 0))
     for b in group_backends:
@@ -227,41 +285,165 @@ def measure_learn(sizes: list[int], reps: int) -> dict:
     return out
 
 
-def measure_host_generation(configs, backend, reps: int) -> dict:
-    """Host seconds of one run's generation (10 offspring), per budget of the study: a real
-    run folder, generation 0 committed first, then ``reps`` + 1 generations (median of all
-    but the first)."""
+def _outcomes(bodies, budget: int, rng) -> list:
     from mjxevo.lifetime import BodyOutcome
 
-    out = {}
+    dims = [b.learn_dimension(5) for b in bodies]
+    return [BodyOutcome(float(rng.random()), rng.random(d), rng.random((budget, d)), rng.random(budget), 0) for d in dims]
+
+
+def _non_fitting_body(sim, cfg, rng):
+    """A random body of the most modules allowed that the current template cannot host."""
+    from mjxevo.body.genotype import random_body
+
+    for _ in range(200):
+        b = random_body(rng, cfg.body.max_modules, cfg.control.n_controllers, cfg.body.brick_probability, geometry=cfg.body.geometry)
+        if not sim.fits(b):
+            return b
+    return None
+
+
+def measure_host(full, measured, backend, reps: int, generations: int, log) -> dict:
+    """The host work of the stream, measured with real runs (the ``measured`` ones) on the
+    stream's backend (made for ``full``, the study).
+
+    Generation 0 of every measured run first, as the stream starts it: plans (initial
+    populations), one prepare over the context of all of them (the first template growth),
+    the other chunks prepared, each chunk's learner started; then ``generations`` more
+    generations of every run (the first a warm-up, not counted), each planned, prepared,
+    its learner started, recorded, written (transaction, checkpoint).  Then the step's
+    batch (`device_batch`) at every bucket, and one forced template growth with the
+    rewrite of ``sum(offspring)`` live rows.  Per budget: medians."""
+    from mjxevo.lifetime import chunk_learning, chunk_slices
+
     rng = np.random.default_rng(1)
     tmp = Path(tempfile.mkdtemp(prefix="bench-stream-"))
-    for budget in sorted({c.learn.budget for c in configs}):
-        cfg = next(c for c in configs if c.learn.budget == budget)
-        state = R.RunState(cfg, tmp / f"b{budget}", resume=False, resolved_backend=backend.name)
-        parts = {"plan": [], "prepare": [], "record": [], "transaction": [], "checkpoint": []}
-        for g in range(reps + 2):
-            context = [m.body for m in state.population]
+    states = [R.RunState(c, tmp / f"{c.terrain.name}-b{c.learn.budget}-c{c.control.n_controllers}-s{c.seed}", resume=False,
+                         resolved_backend=backend.name) for c in measured]
+    budgets = sorted({c.learn.budget for c in measured})
+    samples = {b: {k: [] for k in ("plan0", "prepare0", "learn_start0", "plan", "prepare", "learn_start", "record", "transaction", "checkpoint")}
+               for b in budgets}
+    sim = getattr(backend, "sim", None)
+    growths = lambda: int(getattr(sim, "template_growths", 0))  # noqa: E731
+    out: dict = {"measured_runs": len(measured), "study_runs": len(full)}
+
+    def start(state, plan, key: str) -> list:
+        """Prepare the plan's chunks and start their learners; returns the handles."""
+        cfg, b = state.cfg, state.cfg.learn.budget
+        handles = []
+        for part in chunk_slices(len(plan.bodies), cfg.evolve.offspring):
+            bodies = plan.bodies[part]
             t0 = time.perf_counter()
-            p = R.plan_generation(state)
+            handles.append(backend.prepare(bodies, context, cfg.terrain))
             t1 = time.perf_counter()
-            if g:
-                backend.prepare(p.bodies, context, cfg.terrain)
+            learning = chunk_learning(bodies, plan.keys[part], cfg.learn, cfg.evolve.offspring)
+            next(learning)
             t2 = time.perf_counter()
-            dims = [b.learn_dimension(5) for b in p.bodies]
-            outs = [BodyOutcome(float(rng.random()), rng.random(d), rng.random((budget, d)), rng.random(budget), 0) for d in dims]
-            t2b = time.perf_counter()
-            rec = R.record_generation(state, p, outs, backend.name)
-            t3 = time.perf_counter()
-            state.db.commit_generation(rec.generation, rec.rows, rec.population_ids, rec.stats, {"wall_s": 0.0, "evals_per_s": 0.0, "compiles": 0})
-            t4 = time.perf_counter()
-            R.save_checkpoint(state.checkpoint_dir, rec.generation, R.backend_state(backend, rec.generation))
-            t5 = time.perf_counter()
-            if g >= 2:  # generation 0 is the initial population; generation 1 warms up
-                for k, v in zip(parts, (t1 - t0, t2 - t1, t3 - t2b, t4 - t3, t5 - t4)):
-                    parts[k].append(v)
-        state.db.close()
-        out[budget] = {k: float(np.median(v)) for k, v in parts.items()}
+            samples[b]["prepare" + key].append(t1 - t0)
+            samples[b]["learn_start" + key].append(t2 - t1)
+        return handles
+
+    def commit(state, plan, counted: bool) -> None:
+        b = state.cfg.learn.budget
+        outs = _outcomes(plan.bodies, b, rng)
+        t0 = time.perf_counter()
+        rec = R.record_generation(state, plan, outs, backend.name)
+        snapshot = R.backend_state(backend, rec.generation)
+        t1 = time.perf_counter()
+        state.db.commit_generation(rec.generation, rec.rows, rec.population_ids, rec.stats, {"wall_s": 0.0, "evals_per_s": 0.0, "compiles": 0})
+        t2 = time.perf_counter()
+        R.save_checkpoint(state.checkpoint_dir, rec.generation, snapshot)
+        t3 = time.perf_counter()
+        if counted:
+            for k, v in zip(("record", "transaction", "checkpoint"), (t1 - t0, t2 - t1, t3 - t2)):
+                samples[b][k].append(v)
+
+    # Generation 0, as `Stream._start_generations` does it for every run at once.
+    plans = []
+    for s in states:
+        t0 = time.perf_counter()
+        plans.append(R.plan_generation(s))
+        samples[s.cfg.learn.budget]["plan0"].append(time.perf_counter() - t0)
+    context = [b for p in plans for b in p.bodies]
+    g0 = growths()
+    t0 = time.perf_counter()
+    first = backend.prepare(plans[0].bodies[: states[0].cfg.evolve.offspring], context, states[0].cfg.terrain)
+    out["initial_growth_s"] = time.perf_counter() - t0
+    out["initial_growths"] = growths() - g0
+    out["initial_context_bodies"] = len(context)
+    out["study_initial_bodies"] = sum(c.evolve.population for c in full)
+    del first
+    handles0 = [h for s, p in zip(states, plans) for h in start(s, p, "0")]
+    log(f"  generation 0 of {len(states)} runs: plans {sum(sum(v['plan0']) for v in samples.values()):.1f} s, first prepare "
+        f"(template growth over {len(context)} bodies) {out['initial_growth_s']:.2f} s, {len(handles0)} chunks prepared")
+    for s, p in zip(states, plans):
+        commit(s, p, counted=False)
+    # Later generations: real offspring of every measured run.
+    g1 = growths()
+    latest: list = []
+    for g in range(1, generations + 1):
+        counted = g > 1  # generation 1 warms up (first compiles of the learner's shapes, first offspring trees)
+        context = [m.body for s in states for m in s.population]
+        latest = []
+        for s in states:
+            t0 = time.perf_counter()
+            p = R.plan_generation(s)
+            t1 = time.perf_counter()
+            key = "" if counted else "_warmup"
+            if counted:
+                samples[s.cfg.learn.budget]["plan"].append(t1 - t0)
+            else:
+                samples[s.cfg.learn.budget].setdefault("plan_warmup", []).append(t1 - t0)
+                for k in ("prepare", "learn_start"):
+                    samples[s.cfg.learn.budget].setdefault(k + key, [])
+            latest += start(s, p, key)
+            commit(s, p, counted)
+    out["observed_growths"] = growths() - g1
+    out["observed_generations"] = generations * len(states)
+    out["per_budget"] = {str(b): {k: float(np.median(v)) if v else float("nan") for k, v in samples[b].items() if not k.endswith("_warmup")}
+                         for b in budgets}
+    out["samples"] = {str(b): {k: len(v) for k, v in samples[b].items()} for b in budgets}
+    # The step's rows joined into its rollouts, per bucket (template backends).
+    buckets = getattr(backend, "buckets", None)
+    live = sum(c.evolve.offspring for c in full)  # rows in flight while every run is
+    out["device_batch_s"] = {}
+    pool = [h for h in handles0 + latest if getattr(h, "host", None) is not None]
+    if buckets and sim is not None and pool:
+        for size in buckets:
+            parts, rows = [], 0
+            for h in pool:
+                if rows + len(h.host) > size:
+                    break
+                parts.append(h.host)
+                rows += len(h.host)
+            out["device_batch_s"][str(size)] = _best(lambda parts=parts, size=size: sim.device_batch(parts, size), reps + 3)[1]
+    # A template growth later in the study: one body that does not fit, then the rewrite of
+    # the live rows (`_current` of every handle in flight, at the next evaluate_many).
+    out["growth"] = None
+    if sim is not None and hasattr(backend, "_current") and pool:
+        big = _non_fitting_body(sim, measured[0], np.random.default_rng(7))
+        if big is None:
+            log("  no body found that the template cannot host: growth not measured")
+        elif growths() >= getattr(sim, "max_templates", 0):
+            log("  template budget spent: growth not measured")
+        else:
+            rewrite = pool[: -(-live // measured[0].evolve.offspring)]  # the handles in flight while every run is (distinct)
+            g2 = growths()
+            t0 = time.perf_counter()
+            backend.prepare([big], [m.body for s in states for m in s.population], measured[0].terrain)
+            t1 = time.perf_counter()
+            for h in rewrite:
+                backend._current(h)
+            t2 = time.perf_counter()
+            rows = sum(len(h.host) for h in rewrite)
+            out["growth"] = {"grew": growths() - g2, "growth_s": t1 - t0, "rewrite_s": t2 - t1, "rewrite_rows": rows,
+                             "rewrite_s_per_row": (t2 - t1) / max(rows, 1), "live_rows": live,
+                             "max_templates": int(getattr(sim, "max_templates", 0)), "growths_before": g2}
+            log(f"  forced template growth: {t1 - t0:.2f} s, rewrite of {rows} live rows {t2 - t1:.2f} s")
+    out["template_growths"] = growths()
+    for s in states:
+        s.db.close()
+    shutil.rmtree(tmp, ignore_errors=True)
     return out
 
 
@@ -275,176 +457,378 @@ def _bo_kind(budget: int, step_in_generation: int) -> str | None:
     return "design" if step_in_generation < max(1, budget // 10) else "ucb"
 
 
-def project(configs, sim: dict, learn: dict, host: dict, backend) -> dict:
-    """Projected wall time (h) of the study with the paper's 30-s evaluations (``s30`` of
-    each sim entry), both schedules replayed step by step."""
-    bo_s = {"random": lambda n: learn[f"random_{n}"], "design": lambda n: learn[f"random_{n}"], "ucb": lambda n: learn[f"ucb_{n}"]}
+def _bo_seconds(learn: dict) -> dict:
+    return {"random": lambda n: learn[f"random_{n}"], "design": lambda n: learn[f"random_{n}"], "ucb": lambda n: learn[f"ucb_{n}"]}
+
+
+def _kinds(configs):
     key = lambda c: (c.terrain.name, c.learn.budget, c.generations, c.evolve.population, c.evolve.offspring)  # noqa: E731
     kinds = sorted({key(c) for c in configs})
-    count = {k: sum(1 for c in configs if key(c) == k) for k in kinds}
+    return kinds, {k: sum(1 for c in configs if key(c) == k) for k in kinds}
 
-    # Groups in sequence: run_group, one chunk of offspring x runs per BO step, checkpoints
-    # and transactions in the main thread.
+
+def project_groups(configs, group_sim: dict, learn: dict, host: dict) -> dict:
+    """Groups in sequence (run_group): one chunk of offspring x runs per BO step, checkpoints
+    and transactions in the main thread; ``group_sim[env]``: seconds per 150-body step."""
+    bo_s = _bo_seconds(learn)
+    kinds, count = _kinds(configs)
     groups = {}
     for k in kinds:
         env, budget, generations, population, offspring = k
         n = count[k]
         width = offspring * n
         gen0_chunks = -(-population * n // width)
-        sim_step = sim["groups"][env]["s30"]
-        h = host[budget]
+        sim_step = group_sim[env]
+        h = host[str(budget)]
         per_gen_host = n * (h["plan"] + h["record"] + h["transaction"] + h["checkpoint"])
         seconds = 0.0
         for g in range(generations + 1):
             chunks = gen0_chunks if g == 0 else 1
             seconds += chunks * sum(sim_step + bo_s[_bo_kind(budget, s)](width) for s in range(budget))
-            seconds += per_gen_host + chunks * h["prepare"] * width / offspring  # prepare grows with bodies
+            plan = n * (h["plan0"] - h["plan"]) if g == 0 else 0.0
+            seconds += per_gen_host + plan + chunks * h["prepare"] * width / offspring  # prepare grows with bodies
         steady = sim_step + np.mean([bo_s[_bo_kind(budget, s)](width) for s in range(budget)]) + (per_gen_host + h["prepare"] * width / offspring) / budget
         groups[f"{env}-b{budget}"] = {"steps": (gen0_chunks + generations) * budget, "hours": seconds / 3600, "steady_s_per_step": float(steady), "width": width}
+    return {"groups": groups, "groups_hours": sum(g["hours"] for g in groups.values())}
 
-    # One stream: the run types (runs of one type move together) advanced step by step.
-    buckets = getattr(backend, "buckets", None)
-    points = sorted((v["batch"], v["s30"]) for v in sim["stream"].values())
-    if buckets:  # MJX: rollouts of the largest bucket, the last padded up to the smallest bucket that holds it
+
+def rollout_model(points: list[tuple[int, float]], buckets) -> "callable":
+    """Seconds of a step's rollouts by its rows.  Template backends (``buckets``): rollouts of
+    the largest bucket, the last padded up to the smallest bucket that holds it (each
+    bucket's best measured figure); MuJoCo C: linear through the measured points."""
+    if buckets:
         per_bucket: dict[int, float] = {}
         for rows, t in points:
             b = next(b for b in buckets if b >= rows)
             per_bucket[b] = min(t, per_bucket.get(b, np.inf))
 
-        def stream_sim(rows: int) -> float:
+        def f(rows: int) -> float:
             full, rest = divmod(rows, buckets[-1])
             b = next(b for b in buckets if b >= rest)
             return full * per_bucket[buckets[-1]] + (per_bucket.get(b, per_bucket[buckets[-1]]) if rest else 0.0)
-    else:  # MuJoCo C: a step's time grows with its bodies: linear through the measured points
-        xs, ys = zip(*points)
-        slope, icpt = np.polyfit(xs, ys, 1) if len(xs) > 1 else (ys[0] / xs[0], 0.0)
+        return f
+    xs, ys = zip(*points)
+    slope, icpt = np.polyfit(xs, ys, 1) if len(xs) > 1 else (ys[0] / xs[0], 0.0)
+    return lambda rows: max(0.0, icpt + slope * rows) if rows else 0.0
 
-        def stream_sim(rows: int) -> float:
-            return max(0.0, icpt + slope * rows) if rows else 0.0
 
-    live = {k: {"gen": 0, "step": 0} for k in kinds}
-    steps, seconds, writer_total = 0, 0.0, 0.0
-    phases: dict[int, int] = {}
-    phase_s: dict[int, float] = {}
-    while live:
-        rows, main, writer = 0, 0.0, 0.0
-        for k, st in live.items():
-            env, budget, generations, population, offspring = k
-            n = count[k]
-            chunks = (-(-population // offspring) if st["gen"] == 0 else 1) * n
-            if st["step"] == 0:  # a generation starts: EA + preparing its chunks
-                main += n * host[budget]["plan"] + chunks * host[budget]["prepare"]
-            rows += chunks * offspring
-            main += chunks * bo_s[_bo_kind(budget, st["step"])](10)
-        for k in list(live):
-            st, budget, generations = live[k], k[1], k[2]
+def batch_model(device_batch_s: dict, buckets) -> "callable":
+    """Host seconds of joining a step's rows into its rollouts (as `rollout_model` splits them)."""
+    if not buckets or not device_batch_s:
+        return lambda rows: 0.0
+    cost = {int(k): v for k, v in device_batch_s.items()}
+
+    def f(rows: int) -> float:
+        full, rest = divmod(rows, buckets[-1])
+        return full * cost[buckets[-1]] + (cost[next(b for b in buckets if b >= rest)] if rest else 0.0)
+    return f
+
+
+PIECES = ("learner", "start", "record", "batch", "growth")
+
+
+def project_stream(configs, rollout, batch_host, learn: dict, host: dict, overlap: bool) -> dict:
+    """One stream (`mjxevo.stream`) replayed step by step: run types (runs of one type move
+    together; the slack rule treats them alike) with the schedule rule of the module
+    docstring.  Per step: its rollout, the host work on the critical path (by piece), the
+    host work overlapped with the rollout and the writer's."""
+    bo_s = _bo_seconds(learn)
+    kinds, count = _kinds(configs)
+    per = host["per_budget"]
+    live_rows = sum(c.evolve.offspring for c in configs)
+    # Template growths: the first at step 0 (measured over the measured runs' initial bodies,
+    # scaled to the study's), then at most the rest of the template budget, each a growth and
+    # the rewrite of the live rows, spread over the study's steps (when they come is unknown).
+    first_growth = host["initial_growth_s"] * host["study_initial_bodies"] / max(host["initial_context_bodies"], 1)
+    g = host.get("growth")
+    later = 0.0
+    if g:
+        later_growths = max(0, g["max_templates"] - max(1, host.get("initial_growths", 1)))
+        later = later_growths * (g["growth_s"] + g["rewrite_s_per_row"] * live_rows)
+    chunks_of = lambda k, gen: (-(-k[3] // k[4]) if gen == 0 else 1) * count[k]  # noqa: E731
+
+    def start_cost(k, gen) -> float:
+        h = per[str(k[1])]
+        if gen == 0:
+            return count[k] * h["plan0"] + chunks_of(k, 0) * (h["prepare0"] + h["learn_start0"])
+        return count[k] * h["plan"] + chunks_of(k, gen) * (h["prepare"] + h["learn_start"])
+
+    state = {k: {"gen": 0, "step": 0, "join": 0} for k in kinds}
+    crit_start, over_start = set(kinds), set()  # types whose start is paid before this step's launch / during its rollout
+    deferrals = dict.fromkeys(kinds, 0)
+    records = []  # per step: rows, rollout, critical pieces, overlapped, writer
+    while state:
+        t = len(records)
+        pieces = dict.fromkeys(PIECES, 0.0)
+        pieces["start"] = sum(start_cost(k, state[k]["gen"]) for k in crit_start)
+        overlapped = sum(start_cost(k, state[k]["gen"]) for k in over_start)
+        pieces["growth"] = first_growth if t == 0 else 0.0
+        active = [k for k, st in state.items() if st["join"] <= t]
+        rows = 0
+        for k in active:
+            st = state[k]
+            chunks = chunks_of(k, st["gen"])
+            rows += chunks * k[4]
+            pieces["learner"] += chunks * bo_s[_bo_kind(k[1], st["step"])](k[4])
+        writer = 0.0
+        committed = []
+        for k in active:
+            st, budget, generations = state[k], k[1], k[2]
             st["step"] += 1
             if st["step"] == budget:  # committed: recorded in the main thread, written by the writer
-                main += count[k] * host[budget]["record"]
-                writer += count[k] * (host[budget]["transaction"] + host[budget]["checkpoint"])
+                h = per[str(budget)]
+                pieces["record"] += count[k] * h["record"]
+                writer += count[k] * (h["transaction"] + h["checkpoint"])
                 st["gen"], st["step"] = st["gen"] + 1, 0
                 if st["gen"] > generations:
-                    del live[k]
-        step_s = max(stream_sim(rows) + main, writer)
+                    del state[k]
+                else:
+                    committed.append(k)
+        longest = max(((k[2] + 1 - st["gen"]) * k[1] - st["step"] for k, st in state.items()), default=0)
+        crit_start, over_start = set(), set()
+        for k in committed:
+            st = state[k]
+            if overlap and (k[2] + 1 - st["gen"]) * (k[1] + 1) <= longest:  # slack: planned during the next rollout
+                st["join"] = t + 2
+                over_start.add(k)
+                deferrals[k] += 1
+            else:
+                st["join"] = t + 1
+                crit_start.add(k)
+        pieces["batch"] = batch_host(rows)
+        records.append((rows, rollout(rows), pieces, overlapped, writer))
+    steps = len(records)
+    later_per_step = later / max(steps, 1)
+    phases: dict[int, dict] = {}
+    seconds = writer_total = 0.0
+    for rows, roll, pieces, overlapped, writer in records:
+        pieces = dict(pieces, growth=pieces["growth"] + later_per_step)
+        excess = max(0.0, overlapped - roll)
+        critical = sum(pieces.values()) + excess
+        step_s = max(roll + critical, writer)
         seconds += step_s
         writer_total += writer
-        steps += 1
-        phases[rows] = phases.get(rows, 0) + 1
-        phase_s[rows] = phase_s.get(rows, 0.0) + step_s
-    seq = sum(g["hours"] for g in groups.values())
-    return {"groups": groups, "groups_hours": seq, "stream_hours": seconds / 3600, "stream_steps": steps,
-            "stream_writer_hours": writer_total / 3600,
-            "stream_steps_by_bodies": {str(k): v for k, v in sorted(phases.items(), key=lambda kv: -kv[1])[:6]},
-            "stream_steady_s_per_step": {str(k): phase_s[k] / v for k, v in sorted(phases.items(), key=lambda kv: -kv[1])[:3]},
-            "speedup": seq / max(seconds / 3600, 1e-12)}
+        p = phases.setdefault(rows, {"steps": 0, "rollout_s": 0.0, "host_critical_s": 0.0, "host_overlapped_s": 0.0, "overlap_excess_s": 0.0,
+                                     "writer_s": 0.0, "step_s": 0.0, **{f"critical_{k}_s": 0.0 for k in PIECES}})
+        p["steps"] += 1
+        for name, v in (("rollout_s", roll), ("host_critical_s", critical), ("host_overlapped_s", overlapped), ("overlap_excess_s", excess),
+                        ("writer_s", writer), ("step_s", step_s), *((f"critical_{k}_s", pieces[k]) for k in PIECES)):
+            p[name] += v
+    table = []
+    for rows, p in phases.items():
+        n = p["steps"]
+        entry = {"bodies": rows, "steps": n, "hours": p["step_s"] / 3600, **{k: v / n for k, v in p.items() if k not in ("steps",)}}
+        entry["ratio"] = entry["host_critical_s"] / entry["rollout_s"] if entry["rollout_s"] > 0 else float("inf")
+        table.append(entry)
+    table.sort(key=lambda e: -e["steps"])
+    rollout_total = sum(r[1] for r in records)
+    critical_total = sum(e["host_critical_s"] * e["steps"] for e in table)
+    return {"overlap": overlap, "stream_hours": seconds / 3600, "stream_steps": steps, "rollout_hours": rollout_total / 3600,
+            "host_critical_hours": critical_total / 3600, "stream_writer_hours": writer_total / 3600,
+            "device_busy": rollout_total / seconds if seconds else 0.0, "first_growth_s": first_growth,
+            "later_growths_s": later, "deferred_generations": {f"{k[0]}-b{k[1]}": v * count[k] for k, v in deferrals.items()},
+            "phases": table}
 
 
 # ---- driver ---------------------------------------------------------------------------------------
+
+
+def load_gpu_figures(path: Path, backend: str) -> dict:
+    """The rollouts (``sim``) and learner steps of one backend's result in a bench_stream JSON."""
+    data = json.loads(Path(path).read_text())
+    found = [r for r in data["results"] if r["backend"] == backend]
+    if not found:
+        raise SystemExit(f"--gpu-figures {path}: no result of backend {backend!r} (has {', '.join(r['backend'] for r in data['results'])})")
+    r = found[0]
+    return {"file": str(path), "backend": backend, "device": r["device"], "date": data.get("date"), "machine": data.get("machine"),
+            "argv": data.get("argv"), "runs": r["runs"], "sim": {"groups": r["sim"]["groups"], "stream": r["sim"]["stream"]},
+            "learn_s_per_step": r["learn_s_per_step"]}
 
 
 def bench_backend(name: str, a, log) -> dict:
     import jax
 
     t_start = time.perf_counter()
-    configs = plan(a.study, a.seeds, a.duration, name)
-    log(f"[{name}] {len(configs)} runs of {a.study.name}, {a.duration} s per evaluation (scaled to {STUDY_DURATION:.0f} s)")
-    sim = measure_sim(configs, a.workers, a.reps, log)
-    backend = sim.pop("_backend")
-    short = None
-    if name == "mujoco":  # no compiles: a second, very short measurement separates the fixed cost per step
-        log(f"[{name}] again at {SHORT_DURATION} s")
-        short = measure_sim(plan(a.study, a.seeds, SHORT_DURATION, name), a.workers, a.reps, log)
-        short.pop("_backend").close()
-    for part in ("groups", "stream"):
-        for k, v in sim[part].items():
-            v["s30"] = scaled(v, a.duration, None if short is None else dict(short[part][k], duration=SHORT_DURATION))
+    studies = a.study
+    full = plan(studies[0], None, a.duration, name)
+    measured = plan(studies[0], a.seeds, a.duration, name) if a.seeds is not None else full
+    # Host work: on the given seeds' runs, else on one run of each (terrain, budget, controllers).
+    first_seed = {}
+    for c in full:
+        first_seed.setdefault((c.terrain.name, c.learn.budget, c.control.n_controllers), c)
+    host_runs = measured if a.seeds is not None else list(first_seed.values())
+    log(f"[{name}] {len(measured)} of the {len(full)} runs of {studies[0].name} measured ({len(host_runs)} for the host work), "
+        f"{a.duration} s per evaluation (scaled to {STUDY_DURATION:.0f} s); load average {os.getloadavg()[0]:.1f}")
+    gpu = load_gpu_figures(a.gpu_figures, a.gpu_backend or name) if a.gpu_figures else None
+    sim = None
+    if gpu is None:
+        sim = measure_sim(full, measured, a.workers, a.reps, log)
+        backend = sim.pop("_backend")
+        short = None
+        if name == "mujoco":  # no compiles: a second, very short measurement separates the fixed cost per step
+            log(f"[{name}] again at {SHORT_DURATION} s")
+            full_short = plan(studies[0], None, SHORT_DURATION, name)
+            short = measure_sim(full_short, plan(studies[0], a.seeds, SHORT_DURATION, name) if a.seeds is not None else full_short,
+                                a.workers, a.reps, log)
+            short.pop("_backend").close()
+        for part in ("groups", "stream"):
+            for k, v in sim[part].items():
+                v["s30"] = scaled(v, a.duration, None if short is None else dict(short[part][k], duration=SHORT_DURATION))
+        rollouts = sim
+    else:
+        log(f"[{name}] rollouts and learner steps from {gpu['file']} ({gpu['backend']} on {gpu['device']}, {gpu['date']}); not measured here")
+        backend = make_stream_backends(full, workers=a.workers, quiet=True)[0]
+        rollouts = gpu["sim"]
     log(f"[{name}] learner steps")
-    width = max(c.evolve.offspring for c in configs) * max(
-        sum(1 for x in configs if (x.terrain.name, x.learn.budget) == (c.terrain.name, c.learn.budget)) for c in configs)
-    learn = measure_learn(sorted({max(c.evolve.offspring for c in configs), width}), a.reps)
-    log(f"[{name}] host work per generation")
-    host = measure_host_generation(configs, backend, a.reps)
-    proj = project(configs, sim, learn, host, backend)
+    width = max(c.evolve.offspring for c in full) * max(
+        sum(1 for x in full if (x.terrain.name, x.learn.budget) == (c.terrain.name, c.learn.budget)) for c in full)
+    offspring = max(c.evolve.offspring for c in full)
+    learn_here = measure_learn([offspring] if gpu else sorted({offspring, width}), a.reps)
+    learn = gpu["learn_s_per_step"] if gpu else learn_here
+    log(f"[{name}] host work of the stream")
+    load0 = os.getloadavg()[0]
+    host = measure_host(full, host_runs, backend, a.reps, max(2, a.host_generations), log)
+    host["load_average"] = [load0, os.getloadavg()[0]]  # 1-min load at its start and end (a shared machine)
+    host_device = str(getattr(getattr(backend, "sim", None), "device", "") or "")
+    buckets = getattr(backend, "buckets", None)
+    if gpu:
+        gpu_buckets = sorted({v["bucket"] for v in rollouts["stream"].values() if v.get("bucket")})
+        if buckets and gpu_buckets and tuple(gpu_buckets) != tuple(buckets):
+            log(f"  warning: the GPU figures' buckets {gpu_buckets} differ from this backend's {list(buckets)}; projecting with the GPU's")
+        buckets = tuple(gpu_buckets) or None
+    # The device part of each rollout: the GPU figures' (or this machine's) step less its
+    # measured batch-joining host part, which the projection counts as host work instead.
+    points = sorted((v["batch"], v["s30"] - v.get("host_s", 0.0)) for v in rollouts["stream"].values())
+    rollout = rollout_model(points, buckets)
+    batch_host = batch_model(host["device_batch_s"], buckets)
+    group_sim = {env: v["s30"] for env, v in rollouts["groups"].items()}
+    projections = {}
+    for study in studies:
+        configs = full if study == studies[0] else plan(study, None, a.duration, name)
+        entry = {"runs": len(configs), **project_groups(configs, group_sim, learn, host["per_budget"])}
+        for mode in a.overlap:
+            entry[f"overlap {mode}"] = project_stream(configs, rollout, batch_host, learn, host, mode == "on")
+        projections[study.stem] = entry
     backend.close()
+    sources = {
+        "rollout s per step (30-s evaluations)": (f"{gpu['file']}: {gpu['backend']} on {gpu['device']}, {gpu['date']} (its sim.stream s30 less host_s)"
+                                                  if gpu else f"measured here: {name}, {a.duration}-s rollouts scaled to 30 s"),
+        "learner propose + tell per chunk per step": (f"{gpu['file']} (learn_s_per_step, JAX on {gpu['device']})" if gpu
+                                                      else f"measured here (JAX on {jax.devices()[0].device_kind})"),
+        "plan, prepare, learner start, record, batch join, template growth, writer": (
+            f"measured here: {platform.node()}, {os.cpu_count()} cores (1-min load {host['load_average'][0]:.1f} -> {host['load_average'][1]:.1f}), "
+            f"backend {name}" + (f" on Warp's {host_device} device" if name == "warp" and host_device else "")),
+    }
     return {"backend": name, "device": str(jax.devices()[0].device_kind) if name != "mujoco" else f"{os.cpu_count()} CPU cores",
-            "jax_device": str(jax.devices()[0].device_kind), "workers": a.workers, "runs": len(configs), "duration": a.duration,
-            "sim": sim, "learn_s_per_step": learn, "host_s_per_generation": {str(k): v for k, v in host.items()},
-            "projection": proj, "bench_s": time.perf_counter() - t_start}
+            "jax_device": str(jax.devices()[0].device_kind), "workers": a.workers, "runs": len(full), "measured_runs": len(measured),
+            "duration": a.duration, "sources": sources, "gpu_figures": gpu, "sim": sim, "learn_s_per_step": learn,
+            "learn_s_per_step_here": learn_here, "host": host, "projections": projections,
+            "bench_s": time.perf_counter() - t_start}
 
 
 def print_tables(res: dict) -> None:
-    print(f"\n## {res['backend']} ({res['device']}; JAX on {res['jax_device']}), {res['runs']} runs, "
-          f"{res['duration']} s rollouts, projected to {STUDY_DURATION:.0f}-s evaluations")
-    print("\n| schedule | bodies per step | s per step (measured) | host part s | s per step at 30 s | first call s |")
+    gpu = res["gpu_figures"]
+    print(f"\n## {res['backend']} (host on {res['device']}; JAX on {res['jax_device']}), {res['measured_runs']} of {res['runs']} runs measured, "
+          f"projected to {STUDY_DURATION:.0f}-s evaluations")
+    print("\n| figures | from |\n|---|---|")
+    for k, v in res["sources"].items():
+        print(f"| {k} | {v} |")
+    sim = res["sim"] if res["sim"] is not None else gpu["sim"]
+    where = "measured here" if res["sim"] is not None else f"{gpu['device']}, from {Path(gpu['file']).name}"
+    print(f"\n| schedule ({where}) | bodies per step | s per step (measured) | host part s | s per step at 30 s | first call s |")
     print("|---|---|---|---|---|---|")
-    for env, v in res["sim"]["groups"].items():
+    for env, v in sim["groups"].items():
         print(f"| group {env} (lockstep) | {v['batch']} | {v['s']:.3f} | {v['host_s']:.3f} | {v['s30']:.2f} | {v['first_s']:.1f} |")
-    for name, v in res["sim"]["stream"].items():
+    for name, v in sim["stream"].items():
         bucket = f" (bucket {v['bucket']})" if v.get("bucket") else ""
         print(f"| stream, {name} | {v['batch']}{bucket} | {v['s']:.3f} | {v['host_s']:.3f} | {v['s30']:.2f} | {v['first_s']:.1f} |")
-    ident = res["sim"]["identity"]
-    print(f"\nidentity: max |dfitness| stream vs each handle alone {ident['max_abs_fitness_diff_stream_vs_handle_alone']:.3g} "
-          f"({ident['handles_checked']} handles); stream vs groups {ident['max_abs_fitness_diff_stream_vs_groups']:.3g} "
-          f"({ident['group_bodies_checked']} bodies); compiles during the stream's steps {res['sim']['stream_compiles']}, "
-          f"fallback bodies {res['sim']['fallback_bodies']}")
-    learn = res["learn_s_per_step"]
+    if res["sim"] is not None:
+        ident = res["sim"]["identity"]
+        print(f"\nidentity: max |dfitness| stream vs each handle alone {ident['max_abs_fitness_diff_stream_vs_handle_alone']:.3g} "
+              f"({ident['handles_checked']} handles); stream vs groups {ident['max_abs_fitness_diff_stream_vs_groups']:.3g} "
+              f"({ident['group_bodies_checked']} bodies); compiles during the stream's steps {res['sim']['stream_compiles']}, "
+              f"fallback bodies {res['sim']['fallback_bodies']}")
+    learn, here = res["learn_s_per_step"], res["learn_s_per_step_here"]
     sizes = sorted({int(k.split("_")[1]) for k in learn})
-    print("\n| learner step (propose + tell) | " + " | ".join(f"chunk {n}" for n in sizes) + " |\n|---|" + "---|" * len(sizes))
+    src = f"{gpu['device']}" if gpu else "here"
+    print(f"\n| learner step (propose + tell) | " + " | ".join(f"chunk {n} ({src})" for n in sizes)
+          + (" | chunk 10 (here, not used) |" if gpu else " |") + "\n|---|" + "---|" * (len(sizes) + bool(gpu)))
     for kind in ("random", "ucb"):
-        print(f"| {kind} | " + " | ".join(f"{learn[f'{kind}_{n}'] * 1e3:.1f} ms" for n in sizes) + " |")
-    print("\n| budget | plan ms | prepare 10 bodies ms | record ms | transaction ms | checkpoint ms |\n|---|---|---|---|---|---|")
-    for b, h in res["host_s_per_generation"].items():
-        print(f"| {b} | {h['plan'] * 1e3:.1f} | {h['prepare'] * 1e3:.1f} | {h['record'] * 1e3:.1f} | {h['transaction'] * 1e3:.1f} | {h['checkpoint'] * 1e3:.1f} |")
-    p = res["projection"]
-    print("\n| projection (30-s evaluations) | sequential steps | steady s per step (all included) | hours |\n|---|---|---|---|")
-    for g, v in p["groups"].items():
-        print(f"| group {g} ({v['width']} bodies) | {v['steps']:,} | {v['steady_s_per_step']:.2f} | {v['hours']:.1f} |")
-    print(f"| **groups in sequence** | {sum(v['steps'] for v in p['groups'].values()):,} | | **{p['groups_hours']:.1f}** |")
-    for rows, t in p["stream_steady_s_per_step"].items():
-        print(f"| stream while {rows} bodies per step | {p['stream_steps_by_bodies'][rows]:,} | {t:.2f} | |")
-    print(f"| **one stream** | {p['stream_steps']:,} | | **{p['stream_hours']:.1f}** |")
-    print(f"\nstream / groups: {p['speedup']:.2f}x faster; stream steps by bodies per step: {p['stream_steps_by_bodies']}; "
-          f"background writer busy {p['stream_writer_hours']:.2f} h; bench took {res['bench_s']:.0f} s", flush=True)
+        extra = f" | {here.get(f'{kind}_10', float('nan')) * 1e3:.1f} ms" if gpu else ""
+        print(f"| {kind} | " + " | ".join(f"{learn[f'{kind}_{n}'] * 1e3:.1f} ms" for n in sizes) + extra + " |")
+    h = res["host"]
+    print(f"\nhost work measured here ({h['measured_runs']} runs; medians), ms:\n")
+    print("| budget | gen 0: plan (50 bodies) | gen 0: prepare 10 | gen 0: learner start | plan (EA) | prepare 10 bodies | learner start "
+          "| record | transaction (writer) | checkpoint (writer) |\n|---|---|---|---|---|---|---|---|---|---|")
+    for b, v in h["per_budget"].items():
+        print(f"| {b} | " + " | ".join(f"{v[k] * 1e3:.1f}" for k in ("plan0", "prepare0", "learn_start0", "plan", "prepare", "learn_start", "record",
+                                                                       "transaction", "checkpoint")) + " |")
+    batch = ", ".join(f"{k} rows {v * 1e3:.1f} ms" for k, v in h["device_batch_s"].items()) or "none (no template)"
+    print(f"\nfirst template growth over {h['initial_context_bodies']} initial bodies {h['initial_growth_s']:.2f} s "
+          f"(study: {h['study_initial_bodies']} bodies); growths seen in {h['observed_generations']} later generations: {h['observed_growths']}; "
+          f"step's batch join: {batch}")
+    if h.get("growth"):
+        g = h["growth"]
+        print(f"forced growth: {g['growth_s']:.2f} s, then rewriting {g['rewrite_rows']} live rows {g['rewrite_s']:.2f} s "
+              f"({g['rewrite_s_per_row'] * 1e3:.2f} ms per row); template budget {g['max_templates']} growths")
+    for study, p in res["projections"].items():
+        print(f"\n### {study}: {p['runs']} runs, 30-s evaluations")
+        for mode in ("overlap off", "overlap on"):
+            if mode not in p:
+                continue
+            q = p[mode]
+            print(f"\n{mode}: one stream {q['stream_steps']:,} steps, **{q['stream_hours']:.1f} h** (rollouts {q['rollout_hours']:.1f} h, "
+                  f"host on the critical path {q['host_critical_hours']:.1f} h, device busy {q['device_busy'] * 100:.0f} %; "
+                  f"writer {q['stream_writer_hours']:.1f} h in the background)")
+            print("\n| bodies per step | steps | rollout s | host on critical path s | host / rollout | of which learner / start / record / "
+                  "batch / growth s | overlapped host s (hidden) | step s | hours |\n|---|---|---|---|---|---|---|---|---|")
+            shown = q["phases"][:6] + [e for e in q["phases"][6:] if e["bodies"] == 3300]
+            for e in shown:
+                parts = " / ".join(f"{e[f'critical_{k}_s']:.3f}" for k in PIECES)
+                print(f"| {e['bodies']} | {e['steps']:,} | {e['rollout_s']:.2f} | {e['host_critical_s']:.3f} | {e['ratio'] * 100:.1f} % | {parts} | "
+                      f"{e['host_overlapped_s']:.3f} | {e['step_s']:.2f} | {e['hours']:.1f} |")
+            if len(q["phases"]) > len(shown):
+                rest = [e for e in q["phases"] if e not in shown]
+                print(f"| {len(rest)} other sizes | {sum(e['steps'] for e in rest):,} | | | | | | | {sum(e['hours'] for e in rest):.1f} |")
+            if any(q["deferred_generations"].values()):
+                print(f"\ngenerations planned beside a rollout (slack): {q['deferred_generations']}")
+        print(f"\ngroups in sequence: {sum(v['steps'] for v in p['groups'].values()):,} steps, {p['groups_hours']:.1f} h", flush=True)
+        for mode in ("overlap off", "overlap on"):
+            if mode in p:
+                q = p[mode]
+                ratio = {e["bodies"]: e["ratio"] for e in q["phases"]}
+                print(f"{study}, {mode}: {q['stream_hours']:.1f} h; host / rollout at 900 bodies "
+                      f"{ratio.get(900, float('nan')) * 100:.1f} %, at 3300 {ratio.get(3300, float('nan')) * 100:.1f} %")
+    print(f"\nbench took {res['bench_s']:.0f} s", flush=True)
 
 
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--backends", default="mujoco", help="comma list of backends: mujoco, mjx (and any backend mjxevo.sim.make_backend knows)")
-    p.add_argument("--study", type=Path, default=ROOT / "experiments" / "paper.toml")
-    p.add_argument("--seeds", help="override the study's seeds (e.g. 0 for a third of the runs)")
+    p.add_argument("--backends", default="mujoco", help="comma list of backends: mujoco, mjx, warp (any backend mjxevo.sim.make_backend knows)")
+    p.add_argument("--study", type=Path, nargs="+", default=[ROOT / "experiments" / "paper.toml", ROOT / "experiments" / "paper-claims.toml"],
+                   help="study files to project (default paper.toml and paper-claims.toml); measured with the first one's runs")
+    p.add_argument("--seeds", help="measure on these seeds' runs only (e.g. 0: a fifth of paper.toml's); the projection replays every run")
     p.add_argument("--duration", type=float, default=1.0, help="simulated seconds per measured rollout (default 1)")
     p.add_argument("--reps", type=int, default=2, help="timed repetitions after the warm-up call (default 2)")
+    p.add_argument("--host-generations", type=int, default=3, help="generations of every measured run for the host figures, the first a warm-up (default 3)")
     p.add_argument("--workers", type=int, help="MuJoCo C worker processes (default all cores)")
+    p.add_argument("--gpu-figures", type=Path, help="a bench_stream JSON measured on a GPU: project with its rollouts and learner steps "
+                   "(not measured here), with the host work measured here")
+    p.add_argument("--gpu-backend", help="which backend's result of --gpu-figures to use (default: the backend measured)")
+    p.add_argument("--overlap", default="off,on", help="the stream's schedule rule: on (slack runs plan beside the rollout), off, or both (default off,on)")
     p.add_argument("--out", type=Path, default=ROOT / "bench" / "stream.json")
     a = p.parse_args()
+    a.overlap = [m.strip() for m in a.overlap.split(",")]
+    if not a.overlap or any(m not in ("on", "off") for m in a.overlap):
+        p.error(f"--overlap {','.join(a.overlap)}: allowed on, off or off,on")
     results = []
     for name in a.backends.split(","):
         res = bench_backend(name.strip(), a, lambda msg: print(msg, file=sys.stderr, flush=True))
         print_tables(res)
         results.append(res)
         a.out.parent.mkdir(parents=True, exist_ok=True)
-        a.out.write_text(json.dumps({"machine": platform.node(), "python": platform.python_version(), "argv": sys.argv[1:],
-                                     "date": time.strftime("%Y-%m-%d %H:%M"), "results": results}, indent=1, default=str))
+        a.out.write_text(json.dumps({"machine": platform.node(), "cpu_count": os.cpu_count(), "python": platform.python_version(),
+                                     "argv": sys.argv[1:], "date": time.strftime("%Y-%m-%d %H:%M"), "results": results}, indent=1, default=str))
     return 0
 
 
