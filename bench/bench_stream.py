@@ -45,8 +45,11 @@ without slack starts before step k+1's launch (its plan + prepare on the critica
 and joins step k+1, as every run does with ``--overlap off``.  Slack: the run's remaining
 sequential steps, counting one extra step for each of its remaining generations, stay
 within the longest remaining chain among the live runs (each run's remaining steps at the
-immediate schedule).  The learner (propose + tell per chunk per step), recording, the
-step's batch and template rewrites stay on the critical path in both.
+immediate schedule); when only deferred runs are left they start at once.  The host work
+beside a step hides under its rollouts where the backend's launches overlap (MJX, MuJoCo C),
+under its last rollout alone on MuJoCo Warp (`submit` waits for each rollout before it
+launches the next).  The learner (propose + tell per chunk per step), recording, the
+step's batch and template rewrites stay on the critical path in both (`mjxevo.stream`).
 
 The host part on the critical path, per phase (bodies per step), is reported with the
 rollout seconds and their ratio.  ``--seeds`` measures on a subset of the runs (e.g. 0:
@@ -492,10 +495,13 @@ def project_groups(configs, group_sim: dict, learn: dict, host: dict) -> dict:
     return {"groups": groups, "groups_hours": sum(g["hours"] for g in groups.values())}
 
 
-def rollout_model(points: list[tuple[int, float]], buckets) -> "callable":
+def rollout_model(points: list[tuple[int, float]], buckets, last_only: bool = False) -> "callable":
     """Seconds of a step's rollouts by its rows.  Template backends (``buckets``): rollouts of
     the largest bucket, the last padded up to the smallest bucket that holds it (each
-    bucket's best measured figure); MuJoCo C: linear through the measured points."""
+    bucket's best measured figure); MuJoCo C: linear through the measured points.
+    ``last_only``: the step's last rollout alone (a backend whose launches cannot overlap,
+    MuJoCo Warp: `submit` waits for each rollout before it launches the next, so only the
+    last one runs beside the host)."""
     if buckets:
         per_bucket: dict[int, float] = {}
         for rows, t in points:
@@ -505,7 +511,8 @@ def rollout_model(points: list[tuple[int, float]], buckets) -> "callable":
         def f(rows: int) -> float:
             full, rest = divmod(rows, buckets[-1])
             b = next(b for b in buckets if b >= rest)
-            return full * per_bucket[buckets[-1]] + (per_bucket.get(b, per_bucket[buckets[-1]]) if rest else 0.0)
+            last = per_bucket.get(b, per_bucket[buckets[-1]]) if rest else (per_bucket[buckets[-1]] if full else 0.0)
+            return last if last_only else full * per_bucket[buckets[-1]] + (last if rest else 0.0)
         return f
     xs, ys = zip(*points)
     slope, icpt = np.polyfit(xs, ys, 1) if len(xs) > 1 else (ys[0] / xs[0], 0.0)
@@ -527,11 +534,14 @@ def batch_model(device_batch_s: dict, buckets) -> "callable":
 PIECES = ("learner", "start", "record", "batch", "growth")
 
 
-def project_stream(configs, rollout, batch_host, learn: dict, host: dict, overlap: bool) -> dict:
+def project_stream(configs, rollout, batch_host, learn: dict, host: dict, overlap: bool, window=None) -> dict:
     """One stream (`mjxevo.stream`) replayed step by step: run types (runs of one type move
     together; the slack rule treats them alike) with the schedule rule of the module
-    docstring.  Per step: its rollout, the host work on the critical path (by piece), the
-    host work overlapped with the rollout and the writer's."""
+    docstring (`Stream._slack`; when only deferred runs are left they start at once, as
+    `Stream.step` does).  Per step: its rollout, the host work on the critical path (by
+    piece), the host work beside the rollout (hidden up to ``window(rows)``, default the
+    whole rollout) and the writer's."""
+    window = rollout if window is None else window
     bo_s = _bo_seconds(learn)
     kinds, count = _kinds(configs)
     per = host["per_budget"]
@@ -559,6 +569,11 @@ def project_stream(configs, rollout, batch_host, learn: dict, host: dict, overla
     records = []  # per step: rows, rollout, critical pieces, overlapped, writer
     while state:
         t = len(records)
+        if not any(st["join"] <= t for st in state.values()):  # only deferred runs are left: they start now
+            for k in over_start:
+                state[k]["join"] = t
+                deferrals[k] -= 1
+            crit_start, over_start = crit_start | over_start, set()
         pieces = dict.fromkeys(PIECES, 0.0)
         pieces["start"] = sum(start_cost(k, state[k]["gen"]) for k in crit_start)
         overlapped = sum(start_cost(k, state[k]["gen"]) for k in over_start)
@@ -596,14 +611,14 @@ def project_stream(configs, rollout, batch_host, learn: dict, host: dict, overla
                 st["join"] = t + 1
                 crit_start.add(k)
         pieces["batch"] = batch_host(rows)
-        records.append((rows, rollout(rows), pieces, overlapped, writer))
+        records.append((rows, rollout(rows), pieces, overlapped, writer, window(rows)))
     steps = len(records)
     later_per_step = later / max(steps, 1)
     phases: dict[int, dict] = {}
     seconds = writer_total = 0.0
-    for rows, roll, pieces, overlapped, writer in records:
+    for rows, roll, pieces, overlapped, writer, beside in records:
         pieces = dict(pieces, growth=pieces["growth"] + later_per_step)
-        excess = max(0.0, overlapped - roll)
+        excess = max(0.0, overlapped - beside)
         critical = sum(pieces.values()) + excess
         step_s = max(roll + critical, writer)
         seconds += step_s
@@ -700,6 +715,8 @@ def bench_backend(name: str, a, log) -> dict:
     # measured batch-joining host part, which the projection counts as host work instead.
     points = sorted((v["batch"], v["s30"] - v.get("host_s", 0.0)) for v in rollouts["stream"].values())
     rollout = rollout_model(points, buckets)
+    concurrent = bool(getattr(getattr(backend, "sim", None), "concurrent_launches", True))
+    window = rollout if concurrent else rollout_model(points, buckets, last_only=True)
     batch_host = batch_model(host["device_batch_s"], buckets)
     group_sim = {env: v["s30"] for env, v in rollouts["groups"].items()}
     projections = {}
@@ -707,7 +724,7 @@ def bench_backend(name: str, a, log) -> dict:
         configs = full if study == studies[0] else plan(study, None, a.duration, name)
         entry = {"runs": len(configs), **project_groups(configs, group_sim, learn, host["per_budget"])}
         for mode in a.overlap:
-            entry[f"overlap {mode}"] = project_stream(configs, rollout, batch_host, learn, host, mode == "on")
+            entry[f"overlap {mode}"] = project_stream(configs, rollout, batch_host, learn, host, mode == "on", window)
         projections[study.stem] = entry
     backend.close()
     sources = {
@@ -723,6 +740,7 @@ def bench_backend(name: str, a, log) -> dict:
             "jax_device": str(jax.devices()[0].device_kind), "workers": a.workers, "runs": len(full), "measured_runs": len(measured),
             "duration": a.duration, "sources": sources, "gpu_figures": gpu, "sim": sim, "learn_s_per_step": learn,
             "learn_s_per_step_here": learn_here, "host": host, "projections": projections,
+            "beside_window": "the whole rollout of a step" if concurrent else "the last rollout of a step (launches do not overlap)",
             "bench_s": time.perf_counter() - t_start}
 
 
