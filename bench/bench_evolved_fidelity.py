@@ -17,11 +17,24 @@ rho(c, c') >= rho(r, r') - 0.05; median kept >= 90 %; mean kept >= the reference
 points.  A cost phase then times each preset on the same evolved individuals, one process,
 CPU seconds per 30-s evaluation (robust to a shared machine).
 
-Results are checkpointed to the JSON after every run (a killed bench loses at most one), and
-a rerun skips what the JSON holds: add seeds or presets and run again.
+Ridges within reach (issue 21): ``--first-ridge 0.45`` moves the hills' first crest 0.45 m
+ahead of the spawn (terrain label ``hills@0.45``; an --envs entry may also be such a label),
+so that every limb starts next to a slope.  The table then also counts how many of each
+run's top 10 end beyond the first crest (fitness > the crest's distance), under the preset
+and under ``reference``: evidence that the ridges were used.
+
+Results are checkpointed to the JSON after every run (``--group-seeds``: after every group of
+runs; a killed bench loses at most that), and a rerun skips what the JSON holds: add seeds or
+presets and run again.  ``--group-seeds`` evolves all seeds of a preset and terrain in one
+lockstep group (mjxevo.run.run_group: their bodies share every batched rollout, so a
+16-core pool is busy although one run has only 6 offspring).  ``--merge A.json B.json ...``
+joins the JSONs of several calls (e.g. device calls split by preset) into --out and prints
+one table, without simulating.
 
     python bench/bench_evolved_fidelity.py --presets fast,balanced --envs hills --seeds 1 --out /tmp/screen.json
     nice -n 10 python bench/bench_evolved_fidelity.py --presets fast,f5-conv,balanced --seeds 1-3 --workers 2
+    python bench/bench_evolved_fidelity.py --envs hills --first-ridge 0.45 --presets euler,fast --seeds 1-5 --group-seeds --workers 16 --out ridge-a.json
+    python bench/bench_evolved_fidelity.py --merge ridge-a.json ridge-b.json --out bench/ridge-fidelity.json
 """
 
 from __future__ import annotations
@@ -97,6 +110,35 @@ def preset(name: str) -> C.PhysicsConfig:
     raise SystemExit(f"--presets {name!r}: allowed {', '.join([*C.PHYSICS_PRESETS, *CANDIDATES])}")
 
 
+def terrain_of(label: str) -> C.TerrainConfig:
+    """The terrain of an env label: "flat", "hills" (the paper's, first crest 1.1 m ahead) or
+    "hills@0.45" (hills whose first crest lies 0.45 m ahead of the spawn)."""
+    name, _, ridge = label.partition("@")
+    try:
+        return C.TerrainConfig(name, first_ridge=float(ridge)) if ridge else C.TerrainConfig(name)
+    except ValueError as e:
+        raise SystemExit(f"--envs {label!r}: {e}") from None
+
+
+def crest_of(label: str) -> float | None:
+    """Distance (m) of the first crest ahead of the spawn; None on flat ground."""
+    from mjxevo.body.terrain import is_flat
+
+    t = terrain_of(label)
+    return None if is_flat(t) else float(t.first_ridge)
+
+
+def env_labels(envs: str, first_ridge: float | None) -> list[str]:
+    """--envs with --first-ridge applied to plain "hills"."""
+    out = []
+    for e in envs.split(","):
+        if e == "hills" and first_ridge is not None:
+            e = f"hills@{first_ridge:g}"
+        terrain_of(e)
+        out.append(e)
+    return out
+
+
 def spearman(a, b) -> float:
     from scipy.stats import spearmanr
 
@@ -106,19 +148,21 @@ def spearman(a, b) -> float:
 # ---- one run -------------------------------------------------------------------------------------
 
 
-def evolve(name: str, env: str, seed: int, a, folder: Path) -> tuple[Path, float]:
-    """The short evolution of the issue under preset ``name`` (reused when already complete)."""
+def evolve(name: str, env: str, seeds: list[int], a, folder: Path) -> tuple[list[Path], float]:
+    """The short evolutions of the issue under preset ``name``, one per seed, in one lockstep
+    group (runs already complete are reused).  The bench re-scores every individual itself,
+    so the runs' own end-of-run audit is off."""
     C.PHYSICS_PRESETS.setdefault(name, preset(name))  # run_group looks presets up by name
-    cfg = RunConfig(
+    cfgs = [RunConfig(
         seed=seed, backend="mujoco", physics=name, generations=a.generations,
-        terrain=C.TerrainConfig(env),
+        terrain=terrain_of(env),
         learn=C.LearnConfig(budget=a.budget),
         evolve=C.EvolveConfig(population=a.population, offspring=a.offspring, generations=a.generations),
-    )
-    db = folder / cfg.name / "run.sqlite"
+        audit="off",
+    ) for seed in seeds]
     t0 = time.perf_counter()
-    run_group([cfg], folder, resume=db.exists(), workers=a.workers, quiet=True)
-    return db, time.perf_counter() - t0
+    run_group(cfgs, folder, resume=True, workers=a.workers, quiet=True)
+    return [folder / cfg.name / "run.sqlite" for cfg in cfgs], time.perf_counter() - t0
 
 
 def individuals(db: Path) -> tuple[list[Body], np.ndarray, np.ndarray]:
@@ -141,7 +185,7 @@ def individuals(db: Path) -> tuple[list[Body], np.ndarray, np.ndarray]:
 
 
 def score(bodies: list[Body], x: np.ndarray, physics: C.PhysicsConfig, env: str, clearance: float, workers: int) -> np.ndarray:
-    settings = SimSettings(C.BodyConfig(), C.TerrainConfig(env), physics, C.ControlConfig(), C.FitnessConfig(spawn_clearance=clearance))
+    settings = SimSettings(C.BodyConfig(), terrain_of(env), physics, C.ControlConfig(), C.FitnessConfig(spawn_clearance=clearance))
     backend = MujocoBackend(settings, len(bodies), workers)
     try:
         fitness, _ = backend.evaluate(backend.prepare(bodies), x)
@@ -150,7 +194,8 @@ def score(bodies: list[Body], x: np.ndarray, physics: C.PhysicsConfig, env: str,
     return fitness
 
 
-def metrics(cand, cand_p, ref, ref_p) -> dict:
+def metrics(cand, cand_p, ref, ref_p, crest: float | None = None) -> dict:
+    """Per run; ``crest``: the first crest's distance (None: flat), for the beyond-crest counts."""
     cand, cand_p, ref, ref_p = (np.asarray(v, dtype=float) for v in (cand, cand_p, ref, ref_p))
     top = np.argsort(-cand, kind="stable")[:TOP]
     ref_top = np.argsort(-ref, kind="stable")[:TOP]
@@ -167,6 +212,11 @@ def metrics(cand, cand_p, ref, ref_p) -> dict:
         "top_mean_kept": float(ref[top].mean() / cand[top].mean()),
         "ref_top_median_kept": float(np.nanmedian(ref_ratio)),
         "ref_top_mean_kept": float(ref_p[ref_top].mean() / ref[ref_top].mean()),
+        # How many of the candidate's top 10 end beyond the first crest, by the candidate's
+        # fitness and by the reference's; and of the reference's own top 10 (None: flat).
+        "top_beyond_cand": None if crest is None else int((cand[top] > crest).sum()),
+        "top_beyond_ref": None if crest is None else int((ref[top] > crest).sum()),
+        "ref_top_beyond": None if crest is None else int((ref[ref_top] > crest).sum()),
     }
 
 
@@ -186,18 +236,35 @@ def goal(m: dict) -> dict:
     return {k: v == 0.0 for k, v in shortfall(m).items()}
 
 
-def run_one(name: str, env: str, seed: int, a) -> dict:
+def run_many(name: str, env: str, seeds: list[int], a) -> list[dict]:
+    """Evolve ``seeds`` under preset ``name`` on ``env`` (one lockstep group), then re-score
+    every distinct individual of every run in one pool map per physics."""
     physics = preset(name)
-    db, evolve_s = evolve(name, env, seed, a, a.work / name / env)
-    bodies, x, stored = individuals(db)
+    dbs, evolve_s = evolve(name, env, seeds, a, a.work / name / env)
+    per_run = [individuals(db) for db in dbs]
+    bodies = [b for bs, _, _ in per_run for b in bs]
+    width = max(x.shape[1] for _, x, _ in per_run)
+    x = np.concatenate([np.pad(xr, ((0, 0), (0, width - xr.shape[1]))) for _, xr, _ in per_run])
+    stored = np.concatenate([f for _, _, f in per_run])
     t0 = time.perf_counter()
     cand_p = score(bodies, x, physics, env, 0.1 + PERTURBATION, a.workers)
     ref = stored.copy() if name == "reference" else score(bodies, x, _REF, env, 0.1, a.workers)
     ref_p = cand_p if name == "reference" else score(bodies, x, _REF, env, 0.1 + PERTURBATION, a.workers)
-    m = metrics(stored, cand_p, ref, ref_p)
-    return {"preset": name, "env": env, "seed": seed, "evolve_wall_s": evolve_s, "rescore_wall_s": time.perf_counter() - t0,
-            **m, "cand": stored.tolist(), "cand_p": cand_p.tolist(), "ref": ref.tolist(), "ref_p": ref_p.tolist(),
-            "genotypes": [b.to_json() for b in bodies], "params": x.tolist()}
+    rescore_s = time.perf_counter() - t0
+    out, start = [], 0
+    for seed, (bs, xr, _) in zip(seeds, per_run):
+        part = slice(start, start + len(bs))
+        start += len(bs)
+        m = metrics(stored[part], cand_p[part], ref[part], ref_p[part], crest_of(env))
+        out.append({"preset": name, "env": env, "seed": seed, "group_seeds": seeds,
+                    "evolve_wall_s": evolve_s / len(seeds), "rescore_wall_s": rescore_s / len(seeds),  # the group's, shared
+                    **m, "cand": stored[part].tolist(), "cand_p": cand_p[part].tolist(), "ref": ref[part].tolist(), "ref_p": ref_p[part].tolist(),
+                    "genotypes": [b.to_json() for b in bs], "params": xr.tolist()})
+    return out
+
+
+def run_one(name: str, env: str, seed: int, a) -> dict:
+    return run_many(name, env, [seed], a)[0]
 
 
 # ---- aggregation, cost, table --------------------------------------------------------------------
@@ -205,6 +272,7 @@ def run_one(name: str, env: str, seed: int, a) -> dict:
 
 KEYS = ("rho_cand_ref", "rho_ref_ref_p", "rho_cand_cand_p", "top_mean_cand", "top_mean_ref", "top_median_kept", "top_mean_kept",
         "ref_top_median_kept", "ref_top_mean_kept")
+BEYOND_KEYS = ("top_beyond_cand", "top_beyond_ref", "ref_top_beyond")  # None on flat ground
 
 
 def summary(runs: list[dict]) -> list[dict]:
@@ -216,6 +284,9 @@ def summary(runs: list[dict]) -> list[dict]:
                 continue
             m = {k: float(np.mean([r[k] for r in rs])) for k in KEYS}
             m["sd"] = {k: float(np.std([r[k] for r in rs], ddof=1)) if len(rs) > 1 else None for k in KEYS}
+            for k in BEYOND_KEYS:  # mean count of 10 over the runs (runs written before issue 21 lack it)
+                vals = [r[k] for r in rs if r.get(k) is not None]
+                m[k] = float(np.mean(vals)) if vals else None
             pooled = {k: np.concatenate([r[k] for r in rs]) for k in ("cand", "cand_p", "ref", "ref_p")}
             m["pooled"] = {"rho_cand_ref": spearman(pooled["cand"], pooled["ref"]), "rho_ref_ref_p": spearman(pooled["ref"], pooled["ref_p"]),
                            "rho_cand_cand_p": spearman(pooled["cand"], pooled["cand_p"])}
@@ -269,69 +340,126 @@ def describe(name: str) -> str:
 def table(result: dict) -> str:
     cost_of = {(c["preset"], c["env"]): c["cpu_s_per_eval"] for c in result.get("cost", [])}
     lines = ["| preset | terrain | runs | individuals | C s/eval | rho(p, ref) | rho(ref, ref') | rho(p, p') | top-10 mean p -> ref (m) "
-             "| top-10 median kept | top-10 mean kept (ref's own) | goal |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+             "| top-10 median kept | top-10 mean kept (ref's own) | top-10 beyond the first crest, p / ref | goal |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+
+    def beyond(s: dict) -> str:
+        if s.get("top_beyond_cand") is None:
+            return ""
+        if s["preset"] == "reference":
+            return f"{s['top_beyond_cand']:.1f} of 10"
+        return f"{s['top_beyond_cand']:.1f} / {s['top_beyond_ref']:.1f} of 10"
     for s in result["summary"]:
         c = cost_of.get((s["preset"], s["env"]))
         if s["preset"] == "reference":  # evolved under the reference: the protocol's own ceiling
             lines.append(
                 f"| reference ({describe('reference')}), evolved under itself | {s['env']} | {s['runs']} | {s['individuals']} | {'' if c is None else f'{c:.3f}'} "
                 f"| | {s['rho_ref_ref_p']:.2f} | = | {s['top_mean_cand']:.3f} -> itself +1e-6 m: {s['top_mean_cand'] * s['ref_top_mean_kept']:.3f} "
-                f"| {100 * s['ref_top_median_kept']:.0f} % | {100 * s['ref_top_mean_kept']:.0f} % | (ceiling) |")
+                f"| {100 * s['ref_top_median_kept']:.0f} % | {100 * s['ref_top_mean_kept']:.0f} % | {beyond(s)} | (ceiling) |")
             continue
         met = "yes" if all(s["goal"].values()) else "no: " + ", ".join(f"{k} -{v:.2f}" for k, v in s["shortfall"].items() if v > 0)
         lines.append(
             f"| {s['preset']} ({describe(s['preset'])}) | {s['env']} | {s['runs']} | {s['individuals']} | {'' if c is None else f'{c:.3f}'} "
             f"| {s['rho_cand_ref']:.2f} (min {s['worst_rho_cand_ref']:.2f}) | {s['rho_ref_ref_p']:.2f} | {s['rho_cand_cand_p']:.2f} "
             f"| {s['top_mean_cand']:.3f} -> {s['top_mean_ref']:.3f} | {100 * s['top_median_kept']:.0f} % (min {100 * s['worst_top_median_kept']:.0f} %) "
-            f"| {100 * s['top_mean_kept']:.0f} % ({100 * s['ref_top_mean_kept']:.0f} %) | {met} |")
+            f"| {100 * s['top_mean_kept']:.0f} % ({100 * s['ref_top_mean_kept']:.0f} %) | {beyond(s)} | {met} |")
     ranked = closeness(result["summary"])
     if ranked:
-        lines += ["", "Total shortfall from the goal over both terrains (0 = met): "
+        lines += ["", f"Total shortfall from the goal over the terrains ({', '.join(sorted({s['env'] for s in result['summary']}))}; 0 = met): "
                   + ", ".join(f"{n} {v:.2f}{' (met)' if ok else ''}" for n, v, ok in ranked)]
     return "\n".join(lines)
+
+
+def merge(paths: list[Path]) -> dict:
+    """The runs of several result JSONs (the first holding a (preset, terrain, seed) wins) and
+    their cost entries (the mean where several calls timed the same preset and terrain)."""
+    result: dict = {"runs": [], "merged_from": []}
+    seen, costs, presets = set(), {}, {}
+    for path in paths:
+        part = json.loads(Path(path).read_text())
+        result["merged_from"].append({"file": str(path), "command": part.get("command"), "date": part.get("date"),
+                                      "machine": part.get("machine"), "runs": len(part.get("runs", []))})
+        for key in ("bench", "machine", "protocol"):
+            result.setdefault(key, part.get(key))
+        presets.update(part.get("presets", {}))
+        for r in part.get("runs", []):
+            if (r["preset"], r["env"], r["seed"]) not in seen:
+                seen.add((r["preset"], r["env"], r["seed"]))
+                result["runs"].append(r)
+        for c in part.get("cost", []):
+            costs.setdefault((c["preset"], c["env"]), []).append(c)
+    result["presets"] = presets
+    result["cost"] = [{"preset": k[0], "env": k[1], "bodies": int(sum(c["bodies"] for c in cs)),
+                       "cpu_s_per_eval": float(np.mean([c["cpu_s_per_eval"] for c in cs])), "calls": len(cs)} for k, cs in costs.items()]
+    result["summary"] = summary(result["runs"])
+    result["date"] = time.strftime("%Y-%m-%d %H:%M:%S")
+    return result
 
 
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--presets", default="fast,balanced", help=f"registered: {', '.join(C.PHYSICS_PRESETS)}; candidates: {', '.join(CANDIDATES)}")
-    p.add_argument("--envs", default="flat,hills")
+    p.add_argument("--envs", default="flat,hills", help="flat, hills (first crest 1.1 m ahead) or hills@D (first crest D m ahead)")
+    p.add_argument("--first-ridge", type=float, help="m: move the first crest of every plain 'hills' entry of --envs this far ahead (issue 21: 0.45)")
     p.add_argument("--seeds", default="1-3")
     p.add_argument("--budget", type=int, default=20)
     p.add_argument("--population", type=int, default=10)
     p.add_argument("--offspring", type=int, default=6)
     p.add_argument("--generations", type=int, default=5)
     p.add_argument("--workers", type=int, default=2)
+    p.add_argument("--group-seeds", action="store_true", help="evolve every missing seed of a preset and terrain in one lockstep group")
+    p.add_argument("--time-budget", type=float, help="s: start no new group (nor the cost phase) after this long; what is done is written")
     p.add_argument("--cost-bodies", type=int, default=12, help="evolved individuals per terrain timed in the cost phase (0: skip it)")
     p.add_argument("--work", type=Path, default=Path("/tmp/mjxevo-evolved-fidelity"), help="run folders (reused when complete)")
     p.add_argument("--out", type=Path, default=ROOT / "bench" / "evolved-fidelity.json")
+    p.add_argument("--merge", type=Path, nargs="+", help="result JSONs to join into --out (no simulation)")
     a = p.parse_args()
+    if a.merge:
+        result = merge(a.merge)
+        a.out.parent.mkdir(parents=True, exist_ok=True)
+        a.out.write_text(json.dumps(result, indent=1))
+        print(table(result))
+        print(f"wrote {a.out} ({len(result['runs'])} runs from {len(a.merge)} files)")
+        return 0
+    started = time.perf_counter()
     names = a.presets.split(",")
     for n in names:
         preset(n)
     seeds = parse_int_list(a.seeds, "--seeds")
+    envs = env_labels(a.envs, a.first_ridge)
     result = json.loads(a.out.read_text()) if a.out.exists() else {"runs": []}
     result.update(bench="evolved_fidelity", machine=f"{platform.node()} {platform.machine()} {platform.processor()}",
                   command=" ".join(sys.argv), protocol={k: getattr(a, k) for k in ("budget", "population", "offspring", "generations", "workers")},
                   presets={n: dataclasses.asdict(preset(n)) for n in {*names, *(r["preset"] for r in result["runs"])}})
     done = {(r["preset"], r["env"], r["seed"]) for r in result["runs"]}
     a.out.parent.mkdir(parents=True, exist_ok=True)
-    for seed in seeds:  # seed-major: every preset gets its first runs before anyone gets a third
-        for env in a.envs.split(","):
-            for name in names:
-                if (name, env, seed) in done:
-                    continue
-                r = run_one(name, env, seed, a)
-                result["runs"].append(r)
-                result["summary"] = summary(result["runs"])
-                result["date"] = time.strftime("%Y-%m-%d %H:%M:%S")
-                a.out.write_text(json.dumps(result, indent=1))
-                print(f"{name:14} {env:5} seed {seed}: n {r['n']}  rho(p,ref) {r['rho_cand_ref']:.2f}  rho(ref,ref') {r['rho_ref_ref_p']:.2f}  "
-                      f"rho(p,p') {r['rho_cand_cand_p']:.2f}  top10 {r['top_mean_cand']:.3f} -> {r['top_mean_ref']:.3f}  "
-                      f"median kept {100 * r['top_median_kept']:.0f} %  mean kept {100 * r['top_mean_kept']:.0f} % "
-                      f"(ref's own {100 * r['ref_top_mean_kept']:.0f} %)  [{r['evolve_wall_s']:.0f} + {r['rescore_wall_s']:.0f} s]", flush=True)
+    # Seed-major (every preset gets its first runs before anyone gets a third), or with
+    # --group-seeds one group of all missing seeds per preset and terrain, in the order given.
+    if a.group_seeds:
+        jobs = [(name, env, [s for s in seeds if (name, env, s) not in done]) for env in envs for name in names]
+    else:
+        jobs = [(name, env, [seed]) for seed in seeds for env in envs for name in names if (name, env, seed) not in done]
+    over = False
+    for name, env, group in jobs:
+        if not group:
+            continue
+        if a.time_budget is not None and time.perf_counter() - started > a.time_budget:
+            print(f"time budget {a.time_budget:.0f} s spent: not starting {name} {env} seeds {group}", flush=True)
+            over = True
+            continue
+        for r in run_many(name, env, group, a):
+            result["runs"].append(r)
+            print(f"{name:14} {env:5} seed {r['seed']}: n {r['n']}  rho(p,ref) {r['rho_cand_ref']:.2f}  rho(ref,ref') {r['rho_ref_ref_p']:.2f}  "
+                  f"rho(p,p') {r['rho_cand_cand_p']:.2f}  top10 {r['top_mean_cand']:.3f} -> {r['top_mean_ref']:.3f}  "
+                  f"median kept {100 * r['top_median_kept']:.0f} %  mean kept {100 * r['top_mean_kept']:.0f} % "
+                  f"(ref's own {100 * r['ref_top_mean_kept']:.0f} %)"
+                  + ("" if r["top_beyond_cand"] is None else f"  beyond crest {r['top_beyond_cand']} / {r['top_beyond_ref']} of 10")
+                  + f"  [{r['evolve_wall_s']:.0f} + {r['rescore_wall_s']:.0f} s]", flush=True)
+        result["summary"] = summary(result["runs"])
+        result["date"] = time.strftime("%Y-%m-%d %H:%M:%S")
+        a.out.write_text(json.dumps(result, indent=1))
     result["summary"] = summary(result["runs"])
-    if a.cost_bodies:
+    if a.cost_bodies and not over and result["runs"]:
         result["cost"] = cost(result, list(dict.fromkeys([*(s["preset"] for s in result["summary"]), "reference"])), a.cost_bodies)
     a.out.write_text(json.dumps(result, indent=1))
     print(table(result))

@@ -13,7 +13,11 @@ writes into REPORT_DIR:
   with >= 100,000 function evaluations, per budget and terrain (figure 3); when some run
   has fewer, at the largest count every run reached (report.md says which);
 - ``report.md``: the above plus rank tests between budgets per terrain (Mann-Whitney U and
-  Wilcoxon rank-sum, two-sided), the best body per experiment, runs missing or unfinished;
+  Wilcoxon rank-sum, two-sided), the best body per experiment, runs missing or unfinished,
+  and the physics audit per experiment (`mjxevo.audit`: how much fitness each run's final
+  top 10 keep under the reference physics, how their ranks agree, what that cost); a run
+  without a stored audit (unfinished, or older) is audited here on MuJoCo C (``--audit off``
+  skips that; ``audit-cache.json`` keeps the result for the next report);
 - ``report.json``: every number of report.md.
 
 Missing runs are those a ``STUDY_DIR/study.toml`` (written by ``python -m mjxevo.study``)
@@ -56,7 +60,8 @@ def expected_runs(study_dir: Path) -> list[str] | None:
     return [f"{g.name}/{cfg.name}" for g in groups for cfg in g.runs]
 
 
-def compute(study_dir: Path, target: float = A.PAPER_EVALUATIONS) -> tuple[dict, list]:
+def compute(study_dir: Path, target: float = A.PAPER_EVALUATIONS, audit: str = "on", workers: int | None = None,
+            audit_cache: Path | None = None) -> tuple[dict, list]:
     runs = A.find_runs(study_dir)
     expected = expected_runs(study_dir)
     names = {r.name for r in runs}
@@ -79,6 +84,9 @@ def compute(study_dir: Path, target: float = A.PAPER_EVALUATIONS) -> tuple[dict,
         "best_per_experiment": A.best_per_experiment(with_data),
         "physics": physics_of(runs),
     }
+    from mjxevo.audit import study_audit
+
+    result["audit"] = study_audit(with_data, audit == "on", workers, audit_cache, quiet=False)
     return result, with_data
 
 
@@ -234,18 +242,26 @@ def markdown(res: dict) -> str:
         f = r.get("final", {})
         L.append(f"| {r['run']} | {r['env']} | {r['budget']} | {r['controllers']} | {r['seed']} | {r['generations_done']}/{r['generations_expected']} | "
                  f"{f.get('evaluations', 0):,} | {_f(f.get('mean_fitness'))} | {_f(f.get('best_fitness'))} |")
+    if "audit" in res:
+        from mjxevo.audit import markdown as audit_markdown
+
+        L += audit_markdown(res["audit"])
     return "\n".join(L) + "\n"
 
 
-def write_report(study_dir: Path, out: Path, target: float = A.PAPER_EVALUATIONS) -> dict:
+def write_report(study_dir: Path, out: Path, target: float = A.PAPER_EVALUATIONS, audit: str = "on", workers: int | None = None) -> dict:
     study_dir, out = Path(study_dir), Path(out)
     if not study_dir.is_dir():
         raise UsageError(f"{study_dir}: no such study folder")
     check_folder(out, "--out")
-    res, with_data = compute(study_dir, target)
-    if not res["runs"]:
+    from mjxevo.audit import MODES
+
+    if audit not in MODES:
+        raise UsageError(f"--audit {audit!r}: allowed {', '.join(MODES)}")
+    if not A.find_runs(study_dir):
         raise UsageError(f"{study_dir}: no run databases (run.sqlite) found")
     make_folder(out, "--out")
+    res, with_data = compute(study_dir, target, audit, workers, out / "audit-cache.json")
     by_budget = {env: {f"B={b}": c for b, c in d.items()} for env, d in res["curves_by_budget"].items()}
     by_exp = {env: {f"B={k.split('-')[0][1:]} C={k.split('-')[1][1:]}": c for k, c in d.items()} for env, d in res["curves_by_experiment"].items()}
     if with_data:
@@ -263,11 +279,16 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("study", type=Path, help="study folder (python -m mjxevo.study --out)")
     p.add_argument("--out", type=Path, help="report folder (default STUDY/report)")
     p.add_argument("--evaluations", type=float, default=A.PAPER_EVALUATIONS, help="function evaluations for the box plots and rank tests (default 100000)")
+    p.add_argument("--audit", default="on", help="on or off: audit runs that have no stored physics audit (unfinished or older runs) "
+                   "on MuJoCo C here; off shows only the stored audits (default on)")
+    p.add_argument("--workers", type=int, help="MuJoCo C worker processes for that audit (default: all cores)")
     a = p.parse_args(argv)
     try:
         if a.evaluations <= 0:
             raise UsageError(f"--evaluations {a.evaluations}: must be > 0")
-        res = write_report(a.study, a.out or a.study / "report", a.evaluations)
+        if a.workers is not None and a.workers < 1:
+            raise UsageError(f"--workers {a.workers}: must be >= 1")
+        res = write_report(a.study, a.out or a.study / "report", a.evaluations, a.audit, a.workers)
     except UsageError as e:
         print(f"error: {e}", file=sys.stderr)
         return EXIT_USAGE

@@ -50,6 +50,10 @@ class RunConfig:
     learn: C.LearnConfig = field(default_factory=C.LearnConfig)
     evolve: C.EvolveConfig = field(default_factory=C.EvolveConfig)
     fitness: C.FitnessConfig = field(default_factory=C.FitnessConfig)
+    # At the end of the run, re-simulate its final top 10 under `reference` and under its own
+    # physics with the spawn moved 1e-6 m (mjxevo.audit): "on" | "off".  Decides nothing of
+    # the run's results, so a resumed run may change it.
+    audit: str = "on"
 
     @property
     def name(self) -> str:
@@ -114,6 +118,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--hill-height", type=float, help="override the hills' height in m (paper 0.35; the authors' run simulated 0.1225)")
     p.add_argument("--max-modules", type=int, help="maximum body size, core included (default 30)")
     p.add_argument("--duration", type=float, help="simulated seconds per evaluation (default 30)")
+    p.add_argument("--audit", help="on or off: at the end of a run, re-score its final top 10 under the reference physics and under its own physics with the spawn moved 1e-6 m (mjxevo.audit; default on)")
     p.add_argument("--workers", type=int, help="CPU worker processes for the mujoco backend (default: all cores)")
     p.add_argument("--devices", type=int, help="accelerators the MJX batch is sharded over (default: all local ones)")
     p.add_argument("--out", type=Path, default=Path("runs/default"), help="output folder (default runs/default)")
@@ -165,6 +170,7 @@ SHORTHANDS: dict[str, tuple[str, ...]] = {
     "seed": ("seed",),
     "backend": ("backend",),
     "physics": ("physics",),
+    "audit": ("audit",),
 }
 RUN_LISTS = {"controllers": ("control", "n_controllers"), "seeds": ("seed",)}  # several runs
 HOST_KEYS = ("workers", "devices")  # how to compute, not what: not stored, free to change on --resume
@@ -175,6 +181,7 @@ C.RULES["RunConfig"] = {
     "backend": C.Check(allowed="mjxevo.sim:BACKENDS"),
     "physics": C.Check(allowed="mjxevo.config:PHYSICS_PRESETS"),
     "generations": C.Check(lo=0),
+    "audit": C.Check(allowed="mjxevo.audit:MODES"),
 }
 
 
@@ -487,7 +494,7 @@ class RunState:
         return self.next_generation > self.cfg.generations
 
 
-RESUMABLE_CHANGES = {"generations"}  # a resumed run may be extended
+RESUMABLE_CHANGES = {"generations", "audit"}  # a resumed run may be extended, and audited or not
 
 
 def config_differences(stored, asked, path: str = "") -> list[str]:
@@ -858,6 +865,9 @@ def run_group(runs_cfg: list[RunConfig], out: Path, resume: bool, workers: int |
         while not all(r.done for r in runs):
             g = min(r.next_generation for r in runs if not r.done)
             step_generation(backend, [r for r in runs if r.next_generation == g and not r.done], progress)
+        from mjxevo.audit import at_end
+
+        at_end(runs, [backend] * len(runs), workers, quiet)
     finally:
         backend.close()
         for r in runs:

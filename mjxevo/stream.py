@@ -533,6 +533,9 @@ def run_stream(entries: list[tuple[R.RunConfig, Path]], resume: bool = True, wor
             stream.run()
         finally:
             writer.close()
+        from mjxevo.audit import at_end  # every finished run's physics audit, on the backends' MuJoCo C pools
+
+        at_end(states, backends, workers, quiet)
         if not quiet:
             spent = ", ".join(f"{k} {v:.1f}" for k, v in stream.seconds.items())
             wall = time.perf_counter() - stream_started

@@ -161,8 +161,9 @@ def load_study(path: Path) -> dict:
     return data
 
 
-def plan_study(data: dict, source: str = "study") -> list[Group]:
-    """Validate a study dict and expand it into groups of RunConfigs (via run.configs_from_args)."""
+def plan_study(data: dict, source: str = "study", overrides: dict | None = None) -> list[Group]:
+    """Validate a study dict and expand it into groups of RunConfigs (via run.configs_from_args).
+    ``overrides``: run keys set in every group over the file's (the command line's --audit)."""
     run_keys = R._TOP_LEVEL_FILE_KEYS | set(R._SECTION_TYPES)
     allowed = (run_keys - _PER_GROUP) | STUDY_KEYS
     for key in data:
@@ -191,7 +192,7 @@ def plan_study(data: dict, source: str = "study") -> list[Group]:
             for budget in budgets:
                 if isinstance(budget, bool) or not isinstance(budget, int):
                     raise R.UsageError(f"{where}: budgets: {budget!r} is not an integer")
-                settings = {"env": env, "budget": budget, **merged}
+                settings = {"env": env, "budget": budget, **merged, **(overrides or {})}
                 name = f"{label}{env}-b{budget}"
                 ns = R.build_parser().parse_args([])
                 ns.config = _Text(to_toml(settings), f"{where} (env {env}, budget {budget})")
@@ -304,10 +305,11 @@ def describe(out: Path, groups: list[Group]) -> str:
 
 
 def run_study(study_path: Path, out: Path, ray_address: str | None = None, cpus_per_group: int = 1,
-              quiet: bool = False, dry_run: bool = False, schedule: str = "stream", resume: bool = False) -> list[dict]:
+              quiet: bool = False, dry_run: bool = False, schedule: str = "stream", resume: bool = False,
+              audit: str | None = None) -> list[dict]:
     if schedule not in SCHEDULES:
         raise R.UsageError(f"--schedule {schedule!r}: allowed {', '.join(SCHEDULES)}")
-    groups = plan_study(load_study(study_path), str(study_path))
+    groups = plan_study(load_study(study_path), str(study_path), _overrides(audit))
     if dry_run:
         print(describe(out, groups))
         if schedule == "stream":
@@ -456,7 +458,20 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--ray-address", help="split the runs into one stream per GPU (or one task per group with --schedule groups) on this cluster ('auto', 'ray://host:10001', 'local')")
     p.add_argument("--cpus-per-group", type=int, default=1, help="with Ray on a CPU cluster: CPUs (and worker processes) per stream or group (default 1)")
     p.add_argument("--quiet", action="store_true", help="no progress lines")
+    p.add_argument("--audit", help="on or off: at the end of every run, re-score its final top 10 under the reference physics "
+                   "and under its own with the spawn moved 1e-6 m (mjxevo.audit); overrides the study file's audit (default on)")
     return p
+
+
+def _overrides(audit: str | None) -> dict:
+    """Run keys the command line sets in every group."""
+    from mjxevo.audit import MODES
+
+    if audit is None:
+        return {}
+    if audit not in MODES:
+        raise R.UsageError(f"--audit {audit!r}: allowed {', '.join(MODES)}")
+    return {"audit": audit}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -464,9 +479,9 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if a.cpus_per_group < 1:
             raise R.UsageError(f"--cpus-per-group {a.cpus_per_group}: must be >= 1")
-        run_study(a.study, a.out, a.ray_address, a.cpus_per_group, a.quiet, a.dry_run, a.schedule, a.resume)
+        run_study(a.study, a.out, a.ray_address, a.cpus_per_group, a.quiet, a.dry_run, a.schedule, a.resume, a.audit)
         if not a.dry_run:
-            for line in summary_lines(a.out, plan_study(load_study(a.study), str(a.study))):
+            for line in summary_lines(a.out, plan_study(load_study(a.study), str(a.study), _overrides(a.audit))):
                 print(line, file=sys.stderr)
     except R.UsageError as e:
         print(f"error: {e}", file=sys.stderr)

@@ -22,9 +22,18 @@ Schema (``SCHEMA_SQL`` below is the authority; ``SCHEMA_VERSION`` is stored in `
 - ``generations``: per generation, cumulative ``evaluations`` and ``bodies`` evaluated so
   far, best / mean / median fitness of that generation's population, ``bound_hits``
   (offspring that hit ``max_modules``) and ``nonfinite`` evaluations in that generation.
-- ``timing(generation, wall_s, evals_per_s, compiles)``: the only non-deterministic
-  table.  Two runs with the same seed and configuration give identical rows in every
-  other table (``dump_deterministic``); only ``timing`` may differ.
+- ``timing(generation, wall_s, evals_per_s, compiles)``: non-deterministic.
+- ``audit`` (issue 21, `mjxevo.audit`): per audited generation (a run's final one) and
+  elite (``rank`` 0 = the fittest by stored fitness): its ``stored`` fitness and its fitness
+  re-simulated by MuJoCo C under the run's own physics (``replay``), the same with the spawn
+  1e-6 m higher (``own_perturbed``) and under the ``reference`` preset, with each
+  simulation's CPU seconds (``*_cpu_s``); ``audit_runs(generation, settings, wall_s,
+  workers)``: what was simulated (JSON) and what it took.  Non-deterministic (CPU
+  seconds).  Added without a schema version change: ``CREATE TABLE IF NOT EXISTS`` adds
+  them to an older database when it is next opened, and readers of a database opened
+  read-only check that they exist.
+  Two runs with the same seed and configuration give identical rows in every other table
+  (``dump_deterministic``); only ``timing`` and the audit tables may differ.
 
 A generation is written by ``commit_generation`` in ONE transaction; a row in
 ``generations`` therefore means the generation is complete.  The file is opened with
@@ -115,9 +124,28 @@ CREATE TABLE IF NOT EXISTS timing (
     evals_per_s REAL,
     compiles    INTEGER
 );
+CREATE TABLE IF NOT EXISTS audit (
+    generation          INTEGER NOT NULL,
+    individual_id       INTEGER NOT NULL,
+    rank                INTEGER NOT NULL,
+    stored              REAL,
+    replay              REAL,
+    own_perturbed       REAL,
+    reference           REAL,
+    replay_cpu_s        REAL,
+    own_perturbed_cpu_s REAL,
+    reference_cpu_s     REAL,
+    PRIMARY KEY (generation, individual_id)
+);
+CREATE TABLE IF NOT EXISTS audit_runs (
+    generation INTEGER PRIMARY KEY,
+    settings   TEXT,
+    wall_s     REAL,
+    workers    INTEGER
+);
 """
 
-TABLES = ("meta", "individuals", "samples", "population", "generations", "timing")
+TABLES = ("meta", "individuals", "samples", "population", "generations", "timing", "audit", "audit_runs")
 DETERMINISTIC_TABLES = ("meta", "individuals", "samples", "population", "generations")
 
 BEST_PER_GENERATION_SQL = (
@@ -144,6 +172,8 @@ INDIVIDUAL_COLUMNS = (
 )
 STATS_COLUMNS = ("evaluations", "bodies", "best_fitness", "mean_fitness", "median_fitness", "bound_hits", "nonfinite")
 TIMING_COLUMNS = ("wall_s", "evals_per_s", "compiles")
+AUDIT_COLUMNS = ("individual_id", "rank", "stored", "replay", "own_perturbed", "reference",
+                 "replay_cpu_s", "own_perturbed_cpu_s", "reference_cpu_s")
 
 
 def _mjxevo_version() -> str:
@@ -369,8 +399,23 @@ class RunDatabase:
             self.conn.execute(
                 "DELETE FROM samples WHERE individual_id IN (SELECT id FROM individuals WHERE generation > ?)", (g,)
             )
-            for table in ("individuals", "population", "generations", "timing"):
+            for table in ("individuals", "population", "generations", "timing", "audit", "audit_runs"):
                 self.conn.execute(f"DELETE FROM {table} WHERE generation > ?", (g,))
+
+    def write_audit(self, generation: int, rows: list[dict], settings: dict, wall_s: float | None = None, workers: int | None = None) -> None:
+        """Store the audit of ``generation`` (`mjxevo.audit`), replacing any earlier one of it, in one transaction."""
+        for r in rows:
+            unknown = set(r) - set(AUDIT_COLUMNS)
+            if unknown:
+                raise ValueError(f"unknown audit keys {sorted(unknown)}: allowed {', '.join(AUDIT_COLUMNS)}")
+        with self._transaction():
+            self.conn.execute("DELETE FROM audit WHERE generation = ?", (int(generation),))
+            self.conn.execute("DELETE FROM audit_runs WHERE generation = ?", (int(generation),))
+            self.conn.executemany(
+                f"INSERT INTO audit(generation, {', '.join(AUDIT_COLUMNS)}) VALUES ({', '.join('?' * (1 + len(AUDIT_COLUMNS)))})",
+                [(int(generation), int(r["individual_id"]), int(r["rank"]), *(_real(r.get(c)) for c in AUDIT_COLUMNS[2:])) for r in rows])
+            self.conn.execute("INSERT INTO audit_runs(generation, settings, wall_s, workers) VALUES (?, ?, ?, ?)",
+                              (int(generation), json.dumps(settings, sort_keys=True), _real(wall_s), None if workers is None else int(workers)))
 
     # ---- reading ---------------------------------------------------------------------
     def last_complete_generation(self) -> int | None:

@@ -1,0 +1,525 @@
+"""A study that audits its own physics (issue 21).
+
+Evolution is run under a cheap physics preset (the default `euler`: 5 ms semi-implicit
+Euler); the paper's numbers are the authors' physics (`reference`: 1 ms RK4).  Whether the
+cheap preset told the truth about what evolution found is measured here, on the run's own
+result: at the end of a run (and by ``python -m mjxevo.report`` for a run that has no stored
+audit, e.g. an unfinished one), the final population's top ``TOP`` individuals by stored
+fitness, each with its learned controller, are simulated again with MuJoCo C
+
+- ``replay``: under the run's own physics, exactly as evolved.  MuJoCo C is deterministic, so
+  this must give the stored fitness; one that does not (by more than ``REPRODUCE_ABS`` +
+  ``REPRODUCE_REL`` x |stored|) is *flagged*: a stored number that this code and physics do
+  not reproduce (a bug, another MuJoCo version, a GPU backend that differs from MuJoCo C);
+- ``own_perturbed``: under the run's own physics with the spawn ``PERTURBATION`` (1e-6 m)
+  higher: how chaotic the selected gaits are under the physics they were selected in;
+- ``reference``: under the ``reference`` preset: how much of their fitness the elites keep
+  under the authors' physics, and how their ranks agree (Spearman).
+
+The physics used is the one the run stored (``physics_settings``), not today's preset of
+that name.  Every simulation's CPU seconds are measured in the worker that ran it, so the
+audit states its own cost.  Results go to the run database's ``audit`` and ``audit_runs``
+tables (mjxevo.store), keyed by the generation audited.
+
+Cost (bench/RESULTS.md, "A study that audits its own physics"): 10 elites cost 10 reference
+evaluations (1.1-1.6 CPU s each on evolved 30-s gaits) and 20 of the run's own preset
+(~0.1 s), ~18 CPU s; a 495-generation run of budget 30 makes 150,000 evaluations of ~0.1
+CPU s: the audit is ~0.1 % of it.
+
+This module imports neither JAX nor the simulators at import time: `_timed_job` runs in the
+MuJoCo C pool's worker processes.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import sqlite3
+import sys
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from mjxevo import config as C
+
+TOP = 10  # elites audited per run
+PERTURBATION = 1e-6  # m added to the spawn clearance
+REFERENCE = "reference"
+CHECKS = ("replay", "own_perturbed", "reference")
+REPRODUCE_ABS, REPRODUCE_REL = 1e-3, 1e-3  # a replay further than 1 mm + 0.1 % from the stored fitness is flagged
+MODES = ("on", "off")
+
+
+# ---- what an audit simulates ---------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class RunPhysics:
+    """What a run's elites are simulated with, from its stored config."""
+
+    body: C.BodyConfig
+    terrain: C.TerrainConfig
+    control: C.ControlConfig
+    fitness: C.FitnessConfig
+    own: C.PhysicsConfig
+    reference: C.PhysicsConfig
+
+
+def physics_of(config: dict) -> RunPhysics:
+    """A stored run config (meta ``config``) -> the settings its audit simulates with.  The
+    run's physics is the stored ``physics_settings`` where present (config version >= 3),
+    else the preset of its name."""
+    settings = config.get("physics_settings")
+    own = C.PhysicsConfig(**settings) if settings else C.PHYSICS_PRESETS[config["physics"]]
+    return RunPhysics(
+        body=C.from_dict(C.BodyConfig, config["body"]),
+        terrain=C.from_dict(C.TerrainConfig, config["terrain"]),
+        control=C.from_dict(C.ControlConfig, config["control"]),
+        fitness=C.from_dict(C.FitnessConfig, config["fitness"]),
+        own=own,
+        reference=C.PHYSICS_PRESETS[REFERENCE],
+    )
+
+
+@dataclass(frozen=True)
+class Elite:
+    individual_id: int
+    rank: int  # 0: the fittest by stored fitness
+    genotype: str  # Body.to_json()
+    params: tuple  # the learned controller vector
+    stored: float
+
+
+def last_generation(conn: sqlite3.Connection) -> int | None:
+    row = conn.execute("SELECT MAX(generation) FROM generations").fetchone()
+    return None if row[0] is None else int(row[0])
+
+
+def final_elites(conn: sqlite3.Connection, top: int = TOP) -> tuple[int | None, list[Elite]]:
+    """(generation, its population's ``top`` fittest by stored fitness, population order on ties)."""
+    generation = last_generation(conn)
+    if generation is None:
+        return None, []
+    rows = conn.execute(
+        "SELECT i.id, i.genotype, i.learned_params, i.fitness FROM population p JOIN individuals i ON i.id = p.individual_id "
+        "WHERE p.generation = ? ORDER BY COALESCE(i.fitness, -1e300) DESC, p.position ASC LIMIT ?", (generation, int(top))).fetchall()
+    return generation, [Elite(int(i), k, g, tuple(json.loads(p or "[]")), float("nan") if f is None else float(f))
+                        for k, (i, g, p, f) in enumerate(rows)]
+
+
+def jobs(phys: RunPhysics, elites: list[Elite]) -> dict[str, list]:
+    """MuJoCo C jobs per check (`CHECKS`), one per elite, in elite order."""
+    from mjxevo.body.genotype import Body
+    from mjxevo.body.mjcf import body_to_mjcf
+    from mjxevo.control import hinge_genes
+    from mjxevo.sim.cpu import CpuJob
+
+    clearance = phys.fitness.spawn_clearance
+    setups = {"replay": (phys.own, clearance), "own_perturbed": (phys.own, clearance + PERTURBATION), "reference": (phys.reference, clearance)}
+    out: dict[str, list] = {c: [] for c in CHECKS}
+    for e in elites:
+        body = Body.from_json(e.genotype)
+        genes = hinge_genes(body, np.asarray(e.params, dtype=float), phys.control.genes_per_set)
+        neighbours = body.neighbour_matrix(phys.control.neighbour_distance)
+        for check, (physics, spawn) in setups.items():
+            out[check].append(CpuJob(body_to_mjcf(body, phys.body, phys.terrain, physics, spawn), genes, neighbours))
+    return out
+
+
+# ---- running the jobs on a MuJoCo C pool ---------------------------------------------------------
+
+
+def _timed_job(job) -> tuple[float, bool, float]:
+    """One rollout in a pool worker (`mjxevo.sim.cpu`'s settings): fitness, non-finite, CPU s."""
+    from mjxevo.sim import cpu
+
+    control, fitness_cfg, joint_range = cpu._WORKER_SETTINGS
+    t0 = time.process_time()
+    r = cpu.rollout(job, control, fitness_cfg, joint_range)
+    return r.fitness, r.nonfinite, time.process_time() - t0
+
+
+def _settings_key(control: C.ControlConfig, fitness: C.FitnessConfig, joint_range: float) -> tuple:
+    """What a pool worker's rollout depends on besides the job (not the controller count, not
+    the spawn: that is in the job's model)."""
+    return (dataclasses.replace(control, n_controllers=1), fitness.fall_z, float(joint_range))
+
+
+def pool_of(backend):
+    """The MuJoCo C pool a run's backend has (MuJoCo C's own, MJX's or Warp's fallback), or None."""
+    for b in (backend, getattr(backend, "fallback", None)):
+        pool = getattr(b, "pool", None)
+        if pool is not None and hasattr(pool, "settings"):
+            return pool
+    return None
+
+
+def run_jobs(pool, joblist: list) -> tuple[np.ndarray, np.ndarray]:
+    """(fitness, CPU s) of every job, over ``pool`` (a `mjxevo.sim.cpu.CpuPool`), one job at a time
+    per worker (the reference's jobs are long: no chunks)."""
+    from mjxevo.sim import cpu
+
+    if not joblist:
+        return np.zeros(0), np.zeros(0)
+    workers = pool._ensure()
+    if workers is None:  # a pool of one worker runs in this process, as CpuPool.map does
+        cpu._init_worker(pool.settings)
+        out = [_timed_job(j) for j in joblist]
+    else:
+        out = workers.map(_timed_job, joblist, chunksize=1)
+    return np.array([o[0] for o in out], dtype=float), np.array([o[2] for o in out], dtype=float)
+
+
+@dataclass
+class Audit:
+    """One run's audit: the elites and, per check, their fitness and CPU s (elite order)."""
+
+    generation: int
+    elites: list[Elite]
+    fitness: dict  # check -> [n]
+    cpu_s: dict  # check -> [n]
+    settings: dict  # what was simulated (stored in audit_runs)
+    wall_s: float = 0.0
+    workers: int = 1
+
+    def rows(self) -> list[dict]:
+        return [{"individual_id": e.individual_id, "rank": e.rank, "stored": e.stored,
+                 **{c: float(self.fitness[c][k]) for c in CHECKS}, **{f"{c}_cpu_s": float(self.cpu_s[c][k]) for c in CHECKS}}
+                for k, e in enumerate(self.elites)]
+
+
+def audit_settings(phys: RunPhysics, top: int) -> dict:
+    return {"top": top, "perturbation_m": PERTURBATION, "simulator": "mujoco", "reproduce_tolerance": [REPRODUCE_ABS, REPRODUCE_REL],
+            "own_physics": dataclasses.asdict(phys.own), "reference_physics": dataclasses.asdict(phys.reference)}
+
+
+def run_audits(items: list[tuple[dict, sqlite3.Connection]], pools: list | None = None, workers: int | None = None,
+               top: int = TOP) -> list[Audit | None]:
+    """Audit the final population of each (stored config, database connection); None where a
+    run has no generation.  ``pools[i]``: a MuJoCo C pool to use for item i (None: one made
+    here, ``workers`` processes, shared by the items of the same settings and closed after).
+    All jobs of one pool go in one map, the reference's (longest) first."""
+    from mjxevo.sim.cpu import CpuPool
+
+    pools = list(pools) if pools is not None else [None] * len(items)
+    plans, out = [], [None] * len(items)
+    for i, (config, conn) in enumerate(items):
+        generation, elites = final_elites(conn, top)
+        if generation is None or not elites:
+            continue
+        phys = physics_of(config)
+        pool = pools[i]
+        key = _settings_key(phys.control, phys.fitness, phys.body.geometry.joint_range)
+        if pool is not None and _settings_key(*pool.settings) != key:
+            pool = None  # the backend's workers simulate other settings
+        plans.append((i, generation, elites, phys, pool, key))
+    made: dict[tuple, object] = {}
+    try:
+        by_pool: dict[int, list] = {}
+        for plan in plans:
+            i, generation, elites, phys, pool, key = plan
+            if pool is None:
+                pool = made.get(key) or made.setdefault(key, CpuPool(phys.control, phys.fitness, phys.body.geometry.joint_range, workers))
+            by_pool.setdefault(id(pool), [pool, []])[1].append((plan, jobs(phys, elites)))
+        for pool, members in by_pool.values():
+            order = [(m, c) for c in ("reference", "own_perturbed", "replay") for m in range(len(members))]
+            t0 = time.perf_counter()
+            fitness, cpu_s = run_jobs(pool, [j for m, c in order for j in members[m][1][c]])
+            wall = time.perf_counter() - t0
+            start = 0
+            results: dict = {}
+            for m, c in order:
+                n = len(members[m][1][c])
+                results.setdefault(m, ({}, {}))
+                results[m][0][c], results[m][1][c] = fitness[start : start + n], cpu_s[start : start + n]
+                start += n
+            total_cpu = float(cpu_s.sum()) or 1.0
+            for m, ((i, generation, elites, phys, _, _), _) in enumerate(members):
+                f, s = results[m]
+                share = sum(float(v.sum()) for v in s.values()) / total_cpu  # of the map's wall time
+                out[i] = Audit(generation, elites, f, s, audit_settings(phys, top), wall * share, pool.workers)
+    finally:
+        for pool in made.values():
+            pool.close()
+    return out
+
+
+# ---- what an audit says --------------------------------------------------------------------------
+
+
+def spearman(a, b) -> float:
+    """Spearman's rho (average ranks for ties); NaN for fewer than 2 values or a constant side."""
+    from scipy.stats import rankdata
+
+    a, b = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
+    if len(a) < 2 or not (np.isfinite(a).all() and np.isfinite(b).all()):
+        return float("nan")
+    ra, rb = rankdata(a), rankdata(b)
+    if ra.std() == 0 or rb.std() == 0:
+        return float("nan")
+    return float(np.clip(np.corrcoef(ra, rb)[0, 1], -1.0, 1.0))
+
+
+def not_reproduced(stored, replay) -> np.ndarray:
+    """Per elite: its replay under the run's own physics is not its stored fitness."""
+    stored, replay = np.asarray(stored, dtype=float), np.asarray(replay, dtype=float)
+    return ~(np.abs(replay - stored) <= REPRODUCE_ABS + REPRODUCE_REL * np.abs(stored))
+
+
+def _kept(stored: np.ndarray, other: np.ndarray) -> tuple[float, float]:
+    """(ratio of the means, median of the per-elite ratios over elites with stored > 0)."""
+    mean = float(other.mean() / stored.mean()) if len(stored) and stored.mean() > 1e-9 else float("nan")
+    pos = stored > 1e-9
+    median = float(np.median(other[pos] / stored[pos])) if pos.any() else float("nan")
+    return mean, median
+
+
+def metrics(rows: list[dict]) -> dict:
+    """What a run's audit rows (elite order) say."""
+    stored = np.array([r["stored"] for r in rows], dtype=float)
+    got = {c: np.array([r[c] for r in rows], dtype=float) for c in CHECKS}
+    cpu = {c: np.array([r[f"{c}_cpu_s"] for r in rows], dtype=float) for c in CHECKS}
+    ref_mean, ref_median = _kept(stored, got["reference"])
+    own_mean, own_median = _kept(stored, got["own_perturbed"])
+    bad = not_reproduced(stored, got["replay"])
+    return {
+        "elites": len(rows),
+        "top_mean_stored": float(stored.mean()) if len(rows) else float("nan"),
+        "top_mean_reference": float(got["reference"].mean()) if len(rows) else float("nan"),
+        "kept_reference_mean": ref_mean, "kept_reference_median": ref_median,
+        "rho_reference": spearman(stored, got["reference"]),
+        "kept_own_perturbed_mean": own_mean, "kept_own_perturbed_median": own_median,
+        "rho_own_perturbed": spearman(stored, got["own_perturbed"]),
+        "not_reproduced": [int(rows[k]["individual_id"]) for k in np.flatnonzero(bad)],
+        "max_replay_difference": float(np.max(np.abs(got["replay"] - stored))) if len(rows) else 0.0,
+        "reference_cpu_s": float(cpu["reference"].sum()),
+        "own_cpu_s": float(cpu["replay"].sum() + cpu["own_perturbed"].sum()),
+        "reference_cpu_s_per_eval": float(cpu["reference"].mean()) if len(rows) else float("nan"),
+        "own_cpu_s_per_eval": float(np.concatenate([cpu["replay"], cpu["own_perturbed"]]).mean()) if len(rows) else float("nan"),
+    }
+
+
+def load(conn: sqlite3.Connection, generation: int | None = None) -> dict | None:
+    """A stored audit (of ``generation``; default the run's last complete generation):
+    {generation, rows, settings, wall_s, workers}; None when there is none (databases written
+    before issue 21 have no audit tables)."""
+    tables = {r[0] for r in conn.execute("SELECT name FROM sqlite_master WHERE type = 'table'")}
+    if not {"audit", "audit_runs"} <= tables:
+        return None
+    if generation is None:
+        generation = last_generation(conn)
+    head = conn.execute("SELECT settings, wall_s, workers FROM audit_runs WHERE generation = ?", (generation,)).fetchone()
+    if head is None:
+        return None
+    cols = ["individual_id", "rank", "stored", *CHECKS, *(f"{c}_cpu_s" for c in CHECKS)]
+    rows = [dict(zip(cols, r)) for r in conn.execute(f"SELECT {', '.join(cols)} FROM audit WHERE generation = ? ORDER BY rank", (generation,))]
+    for r in rows:  # SQLite stores NaN as NULL
+        for k in ("stored", *CHECKS):
+            r[k] = float("nan") if r[k] is None else r[k]
+    return {"generation": generation, "rows": rows, "settings": json.loads(head[0]), "wall_s": head[1], "workers": head[2]}
+
+
+def line(name: str, m: dict, settings: dict) -> str:
+    """One line of what an audit says, for the end of a run."""
+    own = settings["own_physics"]["name"]
+    flag = (f"; NOT REPRODUCED under {own}: individuals {', '.join(map(str, m['not_reproduced']))} "
+            f"(up to {m['max_replay_difference']:.3g} m off)") if m["not_reproduced"] else ""
+    return (f"[audit] {name}: top {m['elites']} keep {_pct(m['kept_reference_mean'])} of their fitness under reference "
+            f"(median {_pct(m['kept_reference_median'])}, Spearman {_num(m['rho_reference'])}), "
+            f"{_pct(m['kept_own_perturbed_mean'])} under {own} +1e-6 m (Spearman {_num(m['rho_own_perturbed'])}){flag}; "
+            f"reference {m['reference_cpu_s']:.1f} CPU s")
+
+
+def _pct(v: float) -> str:
+    return "n/a" if v is None or not math.isfinite(v) else f"{100 * v:.0f} %"
+
+
+def _share(v: float) -> str:
+    return "n/a" if v is None or not math.isfinite(v) else f"{100 * v:.0f} %" if v >= 0.1 else f"{100 * v:.2g} %"
+
+
+def _num(v: float) -> str:
+    return "n/a" if v is None or not math.isfinite(v) else f"{v:.2f}"
+
+
+# ---- the end of a run ----------------------------------------------------------------------------
+
+
+def at_end(states: list, backends: list, workers: int | None = None, quiet: bool = True) -> list[Audit | None]:
+    """Audit every finished run of ``states`` (`mjxevo.run.RunState`, each with its backend)
+    whose config has ``audit = "on"`` and whose final generation has no stored audit yet, on
+    the backends' MuJoCo C pools, and store the results in each run's database."""
+    todo = []
+    for s, b in zip(states, backends):
+        if not s.done or getattr(s.cfg, "audit", "on") != "on":
+            continue
+        conn = s.db.conn
+        if load(conn) is not None:
+            continue
+        todo.append((s, b))
+    if not todo:
+        return []
+    results = run_audits([(s.cfg.deterministic_dict(), s.db.conn) for s, _ in todo], [pool_of(b) for _, b in todo], workers)
+    for (s, _), a in zip(todo, results):
+        if a is None:
+            continue
+        s.db.write_audit(a.generation, a.rows(), a.settings, a.wall_s, a.workers)
+        if not quiet:
+            print(line(s.cfg.name, metrics(a.rows()), a.settings), file=sys.stderr, flush=True)
+    return results
+
+
+# ---- a study's audits, for the report ------------------------------------------------------------
+
+
+def _cache_key(conn: sqlite3.Connection, generation: int, top: int) -> str:
+    """What an audit computed by the report depends on: the elites (ids, stored fitness)."""
+    _, elites = final_elites(conn, top)
+    return json.dumps([generation, [(e.individual_id, e.stored) for e in elites]])
+
+
+def study_audit(runs: list, enabled: bool = True, workers: int | None = None, cache: "Path | None" = None, quiet: bool = True) -> dict:
+    """Every run's audit (`mjxevo.analysis.RunData` with at least one generation): the stored
+    one of its last complete generation where there is one; else, where ``enabled`` and the
+    run's config does not say ``audit = "off"``, computed now (a run still running, killed,
+    or finished before audits existed) and kept in ``cache`` (a JSON file) so that the next
+    report does not simulate it again.  The databases are only read.
+
+    Returns {"enabled", "runs": [per run: name, experiment, source, generation, metrics,
+    settings], "experiments": [per (env, budget, controllers): means over its runs],
+    "computed_cpu_s": CPU s the report spent simulating}."""
+    from pathlib import Path
+
+    from mjxevo.analysis.data import connect_ro
+
+    cached = {}
+    if cache is not None and Path(cache).exists():
+        try:
+            cached = json.loads(Path(cache).read_text())
+        except (OSError, json.JSONDecodeError):
+            cached = {}
+    entries, compute = [], []
+    conns = []
+    try:
+        for r in runs:
+            conn = connect_ro(r.path / "run.sqlite")
+            conns.append(conn)
+            entry = {"run": r.name, "env": r.env, "budget": r.budget, "controllers": r.controllers, "seed": r.seed,
+                     "generation": last_generation(conn)}
+            stored = load(conn)
+            if stored is not None:
+                entry.update(source="stored at the end of the run", rows=stored["rows"], settings=stored["settings"])
+            elif r.config.get("audit", "on") == "off":
+                entry.update(source="off in the run's config")
+            elif not enabled:
+                entry.update(source="not computed (report --audit off)")
+            else:
+                key = _cache_key(conn, entry["generation"], TOP)
+                hit = cached.get(r.name)
+                if hit is not None and hit.get("key") == key:
+                    entry.update(source="computed by a report (cached)", rows=hit["rows"], settings=hit["settings"])
+                else:
+                    entry.update(source="computed by this report", key=key)
+                    compute.append((entry, r.config, conn))
+            entries.append(entry)
+        if compute:
+            if not quiet:
+                print(f"[report] auditing {len(compute)} runs without a stored audit ({len(compute) * TOP} elites x 3 MuJoCo C "
+                      "simulations; --audit off skips it) ...", file=sys.stderr, flush=True)
+            results = run_audits([(cfg, conn) for _, cfg, conn in compute], workers=workers)
+            for (entry, _, _), a in zip(compute, results):
+                if a is None:
+                    entry.update(source="no population to audit")
+                    continue
+                entry.update(rows=a.rows(), settings=a.settings)
+                cached[entry["run"]] = {"key": entry.pop("key"), "rows": entry["rows"], "settings": a.settings}
+            if cache is not None:
+                Path(cache).write_text(json.dumps(cached))
+    finally:
+        for conn in conns:
+            conn.close()
+    computed = 0.0
+    for e in entries:
+        e.pop("key", None)
+        if "rows" in e:
+            e["metrics"] = metrics(e["rows"])
+            if e["source"] == "computed by this report":
+                computed += e["metrics"]["reference_cpu_s"] + e["metrics"]["own_cpu_s"]
+    evaluations = {r.name: float(r.gens["evaluations"][-1]) for r in runs if len(r.gens.get("evaluations", ()))}
+    return {"enabled": enabled, "top": TOP, "perturbation_m": PERTURBATION, "runs": entries,
+            "experiments": _by_experiment(entries, evaluations), "computed_cpu_s": computed}
+
+
+def _by_experiment(entries: list[dict], evaluations: dict) -> list[dict]:
+    """Per (env, budget, controllers): the mean over its audited runs of what the elites keep
+    and how their ranks agree; the elites not reproduced; the reference's CPU s; and the audit's
+    CPU s against an estimate of the runs' own (their evaluations x the own preset's CPU s per
+    evaluation, as measured on the elites)."""
+    groups: dict[tuple, list[dict]] = {}
+    for e in entries:
+        groups.setdefault((e["env"], e["budget"], e["controllers"]), []).append(e)
+    out = []
+    for (env, budget, controllers), es in sorted(groups.items()):
+        done = [e for e in es if "metrics" in e]
+        row = {"env": env, "budget": budget, "controllers": controllers, "runs": len(es), "audited": len(done),
+               "sources": sorted({e["source"] for e in es})}
+        if done:
+            ms = [e["metrics"] for e in done]
+
+            def mean(k):
+                v = np.array([m[k] for m in ms], dtype=float)
+                v = v[np.isfinite(v)]
+                return float(v.mean()) if len(v) else float("nan")
+
+            run_cpu = [evaluations.get(e["run"], 0.0) * e["metrics"]["own_cpu_s_per_eval"] for e in done]
+            audit_cpu = sum(m["reference_cpu_s"] + m["own_cpu_s"] for m in ms)
+            row.update({k: mean(k) for k in ("top_mean_stored", "top_mean_reference", "kept_reference_mean", "kept_reference_median",
+                                             "rho_reference", "kept_own_perturbed_mean", "kept_own_perturbed_median", "rho_own_perturbed",
+                                             "reference_cpu_s_per_eval", "own_cpu_s_per_eval")})
+            row.update(elites=int(sum(m["elites"] for m in ms)),
+                       not_reproduced=[{"run": e["run"], "individual_ids": e["metrics"]["not_reproduced"]} for e in done if e["metrics"]["not_reproduced"]],
+                       reference_cpu_s=float(sum(m["reference_cpu_s"] for m in ms)), audit_cpu_s=float(audit_cpu),
+                       audit_share_of_run_cpu=float(audit_cpu / sum(run_cpu)) if sum(run_cpu) > 0 else float("nan"),
+                       own_presets=sorted({e["settings"]["own_physics"]["name"] for e in done}))
+        out.append(row)
+    return out
+
+
+def markdown(audit: dict) -> list[str]:
+    """The report's section on the audit (lines)."""
+    L = ["", "## Physics audit: did the run's physics tell the truth?", "",
+         f"At the end of each run its final population's top {audit['top']} (by stored fitness, with their learned controllers) are "
+         "simulated again by MuJoCo C: under the `reference` preset (the authors' physics, 1 ms RK4), under the run's own preset "
+         f"with the spawn moved {audit['perturbation_m']:g} m (ref. issue 21), and under the run's own preset as evolved (a replay, "
+         "which must give the stored fitness). \"Kept\": fitness under the other physics over the stored fitness (ratio of the "
+         "means; median of the per-elite ratios). Spearman: rank agreement of the elites' stored fitness with the other physics. "
+         "Figures are means over the experiment's audited runs. Audit CPU share: the audit's CPU s over the runs' evaluations "
+         "times the own preset's CPU s per evaluation measured on the elites (an estimate of the runs' own CPU time).", ""]
+    if not audit["runs"]:
+        return L + ["No run to audit."]
+    L += ["| terrain | B | C | runs audited | own preset | top mean stored -> reference (m) | kept under reference (mean / median) "
+          "| Spearman (stored, reference) | kept under own +1e-6 m (mean / median) | Spearman (stored, own +1e-6 m) | not reproduced "
+          "| reference CPU s (per evaluation) | audit CPU share of the runs |",
+          "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    for x in audit["experiments"]:
+        if not x["audited"]:
+            L.append(f"| {x['env']} | {x['budget']} | {x['controllers']} | 0 of {x['runs']} ({'; '.join(x['sources'])}) | | | | | | | | | |")
+            continue
+        bad = sum(len(n["individual_ids"]) for n in x["not_reproduced"])
+        L.append(f"| {x['env']} | {x['budget']} | {x['controllers']} | {x['audited']} of {x['runs']} | {', '.join(x['own_presets'])} "
+                 f"| {x['top_mean_stored']:.3f} -> {x['top_mean_reference']:.3f} | {_pct(x['kept_reference_mean'])} / {_pct(x['kept_reference_median'])} "
+                 f"| {_num(x['rho_reference'])} | {_pct(x['kept_own_perturbed_mean'])} / {_pct(x['kept_own_perturbed_median'])} "
+                 f"| {_num(x['rho_own_perturbed'])} | {bad} of {x['elites']} | {x['reference_cpu_s']:.1f} ({x['reference_cpu_s_per_eval']:.3f}) "
+                 f"| {_share(x['audit_share_of_run_cpu'])} |")
+    flagged = [(x, n) for x in audit["experiments"] if x["audited"] for n in x["not_reproduced"]]
+    if flagged:
+        L += ["", "**Stored fitness not reproduced** under the run's own physics (replay further than "
+              f"{REPRODUCE_ABS * 1e3:g} mm + {REPRODUCE_REL * 100:g} % from the stored value: a bug, another MuJoCo version or machine, "
+              "or a GPU backend that differs from MuJoCo C): "
+              + "; ".join(f"{n['run']} individuals {', '.join(map(str, n['individual_ids']))}" for _, n in flagged)]
+    sources = sorted({e["source"] for e in audit["runs"]})
+    L += ["", "Audits: " + "; ".join(f"{sum(e['source'] == s for e in audit['runs'])} runs {s}" for s in sources)
+          + (f" ({audit['computed_cpu_s']:.1f} CPU s)" if audit["computed_cpu_s"] else "") + "."]
+    return L
