@@ -492,7 +492,7 @@ def markdown(audit: dict) -> list[str]:
     L = ["", "## Physics audit: did the run's physics tell the truth?", "",
          f"At the end of each run its final population's top {audit['top']} (by stored fitness, with their learned controllers) are "
          "simulated again by MuJoCo C: under the `reference` preset (the authors' physics, 1 ms RK4), under the run's own preset "
-         f"with the spawn moved {audit['perturbation_m']:g} m (ref. issue 21), and under the run's own preset as evolved (a replay, "
+         f"with the spawn moved {audit['perturbation_m']:g} m, and under the run's own preset as evolved (a replay, "
          "which must give the stored fitness). \"Kept\": fitness under the other physics over the stored fitness (ratio of the "
          "means; median of the per-elite ratios). Spearman: rank agreement of the elites' stored fitness with the other physics. "
          "Figures are means over the experiment's audited runs. Audit CPU share: the audit's CPU s over the runs' evaluations "
