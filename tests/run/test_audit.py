@@ -69,9 +69,10 @@ def test_a_stored_fitness_that_does_not_reproduce_is_flagged(runs, tmp_path):
     """An euler run whose stored fitness of one elite is changed by 5 cm: the audit (as the
     report computes it for a database without a stored audit) flags that elite and no other.
 
-    Catches (each checked to fail, then reverted): a flag taken from the reference's or the
-    perturbed re-score instead of the exact replay (flags every elite the reference moves);
-    no flag at all; replays matched to the wrong elites (flags others)."""
+    Catches (each checked to fail, then reverted): a flag taken from the reference's re-score
+    instead of the exact replay (flags every elite the reference moves); no flag at all;
+    replays matched to the wrong elites (flags others).  (A flag from the 1e-6 m perturbed
+    re-score is not caught: over 0.3 s the perturbation moves no elite by 1 mm.)"""
     db = tmp_path / "run.sqlite"
     shutil.copyfile(runs["euler"], db)
     con = sqlite3.connect(db)
