@@ -426,8 +426,8 @@ def study_audit(runs: list, enabled: bool = True, workers: int | None = None, ca
             entries.append(entry)
         if compute:
             if not quiet:
-                print(f"[report] auditing {len(compute)} runs without a stored audit ({len(compute) * TOP} elites x 3 MuJoCo C "
-                      "simulations; --audit off skips it) ...", file=sys.stderr, flush=True)
+                print(f"[report] auditing {len(compute)} runs without a stored audit (their final top {TOP}, 3 MuJoCo C simulations "
+                      "each; --audit off skips it) ...", file=sys.stderr, flush=True)
             results = run_audits([(cfg, conn) for _, cfg, conn in compute], workers=workers)
             for (entry, _, _), a in zip(compute, results):
                 if a is None:

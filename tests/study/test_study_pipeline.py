@@ -144,8 +144,61 @@ def test_report_on_partial_study(smoke, tmp_path):
     assert res["fitness_at_evaluations"]["effective"] == 10  # the truncated run has 6 + 4 evaluations
     md = (tmp_path / "rep" / "report.md").read_text()
     assert "Missing runs (1)" in md and "hills-b5/c4-s1" in md and "flat-b1/c1-s0 (2/4 generations)" in md
+    # The physics audit of a partial study: the truncated run's final population (generation 1)
+    # has no stored audit (its run's is of generation 3), so the report audits it; so it does a
+    # run whose database predates the audit tables, and gets what the run stored at its end.
+    with sqlite3.connect(part / "hills-b1" / "c1-s0" / "run.sqlite") as c:
+        c.execute("DROP TABLE audit")
+        c.execute("DROP TABLE audit_runs")
+    res = report.write_report(part, tmp_path / "rep2")
+    by_run = {e["run"]: e for e in res["audit"]["runs"]}
+    assert by_run["flat-b1/c1-s0"]["source"] == by_run["hills-b1/c1-s0"]["source"] == "computed by this report"
+    assert by_run["flat-b1/c1-s0"]["generation"] == 1 and len(by_run["flat-b1/c1-s0"]["rows"]) == 6
+    assert sum(e["source"] == "stored at the end of the run" for e in by_run.values()) == 13
+    with sqlite3.connect(out / "hills-b1" / "c1-s0" / "run.sqlite") as c:
+        stored = c.execute("SELECT individual_id, stored, replay, own_perturbed, reference FROM audit ORDER BY rank").fetchall()
+    assert [tuple(r[k] for k in ("individual_id", "stored", "replay", "own_perturbed", "reference"))
+            for r in by_run["hills-b1/c1-s0"]["rows"]] == stored
+    again = report.write_report(part, tmp_path / "rep2")  # the report's own audits are kept in audit-cache.json
+    assert {e["source"] for e in again["audit"]["runs"]} == {"stored at the end of the run", "computed by a report (cached)"}
+    drop = lambda xs: [{k: v for k, v in x.items() if k != "sources"} for x in xs]  # noqa: E731
+    assert drop(again["audit"]["experiments"]) == drop(res["audit"]["experiments"])
     d = _study(part / "study.toml", "--out", part, "--dry-run")
     assert "14 done, 1 partial, 1 new" in d.stdout
+
+
+def test_report_shows_the_physics_audit(smoke, tmp_path):
+    """Every run of the smoke study audited its physics at its end (the stream's hook), and the
+    report shows per experiment what the elites keep under `reference`, their Spearman and the
+    reference's CPU s, from the stored audits: checked against the audit table read directly.
+
+    Catches: no audit at the end of a run in a stream (no rows); the report ignoring the stored
+    audits (it would simulate them again: source and cost differ) or showing no table; kept or
+    Spearman computed from anything but the stored rows, or averaged over the wrong runs."""
+    out, _ = smoke
+    res = report.write_report(out, tmp_path)
+    a = res["audit"]
+    assert {e["source"] for e in a["runs"]} == {"stored at the end of the run"} and a["computed_cpu_s"] == 0
+    assert len(a["experiments"]) == 8
+    for x in a["experiments"]:
+        assert x["runs"] == x["audited"] == 2 and x["elites"] == 12 and x["own_presets"] == ["euler"]
+        kept, rho, cpu = [], [], 0.0
+        for db in sorted(out.glob(f"{x['env']}-b{x['budget']}/c{x['controllers']}-s*/run.sqlite")):
+            with sqlite3.connect(db) as c:
+                (g,) = c.execute("SELECT MAX(generation) FROM generations").fetchone()
+                rows = np.array(c.execute("SELECT stored, reference, reference_cpu_s FROM audit WHERE generation = ?", (g,)).fetchall())
+            assert len(rows) == 6
+            kept.append(rows[:, 1].mean() / rows[:, 0].mean())
+            rho.append(stats.spearmanr(rows[:, 0], rows[:, 1]).statistic)
+            cpu += rows[:, 2].sum()
+        assert x["kept_reference_mean"] == pytest.approx(np.mean(kept), rel=1e-9)
+        assert x["rho_reference"] == pytest.approx(np.nanmean(rho), rel=1e-9)
+        assert x["reference_cpu_s"] == pytest.approx(cpu, rel=1e-9) and cpu > 0
+        assert x["not_reproduced"] == []
+    md = (tmp_path / "report.md").read_text()
+    section = md.split("## Physics audit")[1]
+    assert "kept under reference (mean / median)" in section and "Spearman (stored, reference)" in section
+    assert sum(line.startswith(("| flat |", "| hills |")) for line in section.splitlines()) == 8
 
 
 def test_export_csv(smoke, tmp_path):
