@@ -97,6 +97,9 @@ CANDIDATES: dict[str, C.PhysicsConfig] = {
     # The same at 10 ms (half the GPU steps) and at 2.5 ms.
     "f10-euler": _p("f10-euler", C.PHYSICS_PRESETS["euler"], timestep=0.01),
     "f2.5-euler": _p("f2.5-euler", C.PHYSICS_PRESETS["euler"], timestep=0.0025),
+    # Issue 21's first candidate should `euler` miss on ridge-reach hills: `euler` with 10
+    # no-slip iterations after each solve (less creep of feet on slopes).  Not measured yet.
+    "euler-noslip": _p("euler-noslip", C.PHYSICS_PRESETS["euler"], noslip_iterations=10),
     # 1 ms implicit-fast (the reference's step, other integrator): is it the integrator?
     "f1-imp": _p("f1-imp", _REF, integrator="implicitfast"),
 }
@@ -408,7 +411,7 @@ def main() -> int:
     p.add_argument("--generations", type=int, default=5)
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--group-seeds", action="store_true", help="evolve every missing seed of a preset and terrain in one lockstep group")
-    p.add_argument("--time-budget", type=float, help="s: start no new group (nor the cost phase) after this long; what is done is written")
+    p.add_argument("--time-budget", type=float, help="s: start no new group, nor the cost phase, after this long (what is done is written)")
     p.add_argument("--cost-bodies", type=int, default=12, help="evolved individuals per terrain timed in the cost phase (0: skip it)")
     p.add_argument("--work", type=Path, default=Path("/tmp/mjxevo-evolved-fidelity"), help="run folders (reused when complete)")
     p.add_argument("--out", type=Path, default=ROOT / "bench" / "evolved-fidelity.json")
@@ -459,6 +462,7 @@ def main() -> int:
         result["date"] = time.strftime("%Y-%m-%d %H:%M:%S")
         a.out.write_text(json.dumps(result, indent=1))
     result["summary"] = summary(result["runs"])
+    over = over or (a.time_budget is not None and time.perf_counter() - started > a.time_budget)
     if a.cost_bodies and not over and result["runs"]:
         result["cost"] = cost(result, list(dict.fromkeys([*(s["preset"] for s in result["summary"]), "reference"])), a.cost_bodies)
     a.out.write_text(json.dumps(result, indent=1))

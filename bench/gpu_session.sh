@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # One device call: every GPU measurement of this project, each step time-boxed, results in $OUT.
-#   bash bench/gpu_session.sh sim|learn|runs|study ...   (steps to run, in order)
+#   bash bench/gpu_session.sh sim|learn|runs|study|ridge ...   (steps to run, in order)
 set -u
 OUT=${OUT:-/tmp/out}; mkdir -p "$OUT"
 export PYTHONUNBUFFERED=1 PYTHONPATH=/tmp/site:$PWD${PYTHONPATH:+:$PYTHONPATH} XLA_PYTHON_CLIENT_PREALLOCATE=false WARP_CACHE_PATH=/tmp/warp-cache
@@ -64,6 +64,23 @@ for step in "$@"; do
       log "study group: hills B30, 3 controllers x 5 seeds (batch 150)"
       timeout 240 python3 -m mjxevo.run --backend mjx --env hills --budget 30 --seeds 0-4 --controllers 1,4,8 --generations 1 --population 10 --offspring 10 --out /tmp/study15 2>&1 | grep -v -i warp | tail -4 | tee -a "$OUT/log.txt"
       run_timing /tmp/study15 "$OUT/study15.json" | tail -3 | tee -a "$OUT/log.txt" ;;
+    ridge)  # issue 21: evolved-gait fidelity on hills whose first crest is RIDGE_FIRST (0.45) m ahead, MuJoCo C only (no GPU).
+      # One bench process per preset of RIDGE_PRESETS (default euler,fast), side by side, each its seeds in one lockstep group
+      # on RIDGE_WORKERS processes (default: the cores / the presets); RIDGE_SEEDS (1-5), RIDGE_REF_SEEDS for `reference`
+      # (1-2); RIDGE_BOX (s, 540): the bench is killed at RIDGE_BOX, its cost phase skipped after RIDGE_BOX - 60 s; RIDGE_ARGS:
+      # more bench flags (a local screen: "--budget 3 --population 4 --offspring 2 --generations 1").  Each writes
+      # $OUT/ridge-<preset>.json after every group (partial results come back); join the calls' files with
+      #   python bench/bench_evolved_fidelity.py --merge ridge-*.json --out bench/ridge-fidelity.json
+      presets=${RIDGE_PRESETS:-euler,fast}; box=${RIDGE_BOX:-540}; n=$(echo $presets | tr ',' '\n' | wc -l)
+      w=${RIDGE_WORKERS:-$(( $(nproc) / n > 4 ? $(nproc) / n : 4 ))}
+      log "ridge $presets seeds ${RIDGE_SEEDS:-1-5} (reference ${RIDGE_REF_SEEDS:-1-2}), first crest ${RIDGE_FIRST:-0.45} m, $w workers each, box $box s"
+      for p in ${presets//,/ }; do
+        seeds=$([ $p = reference ] && echo ${RIDGE_REF_SEEDS:-1-2} || echo ${RIDGE_SEEDS:-1-5})
+        timeout $box python3 bench/bench_evolved_fidelity.py --envs hills --first-ridge ${RIDGE_FIRST:-0.45} --presets $p --seeds $seeds \
+          --group-seeds --workers $w --cost-bodies ${RIDGE_COST_BODIES:-8} --time-budget $((box - 60)) --work /tmp/ridge ${RIDGE_ARGS:-} \
+          --out "$OUT/ridge-$p.json" > "$OUT/ridge-$p.log" 2>&1 &
+      done
+      wait; tail -n 4 "$OUT"/ridge-*.log | tee -a "$OUT/log.txt" ;;
     fidelity) log fidelity; timeout 200 python3 bench/bench_fidelity.py --pairs 200 --workers 16 --presets fast --no-reference --mjx --out "$OUT/fidelity-mjx.json" 2>&1 | grep -v -i warp | tee -a "$OUT/log.txt" ;;
   esac
 done

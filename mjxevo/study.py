@@ -38,6 +38,10 @@ Output: ``DIR/<label><env>-b<budget>/c<C>-s<seed>/run.sqlite`` (and ``checkpoint
 ``python -m mjxevo.run --config DIR/<group>/group.toml --out DIR/<group> --resume`` continues
 a group by hand.  ``DIR/study.toml`` is a copy of the study file.
 
+At the end, every finished run audits its physics (`mjxevo.audit`: its final top 10 under
+``reference``, under its own preset with the spawn moved 1e-6 m, and replayed), on the
+stream's MuJoCo C pool; ``--audit off`` (or ``audit = "off"`` in the file) skips it.
+
 Running again (or with ``--resume``, which also insists that DIR holds a study) skips
 finished runs (a database with every generation) and resumes interrupted ones from their
 last complete generation.  ``--ray-address`` splits the unfinished runs into one stream
