@@ -114,11 +114,14 @@ def preset(name: str) -> C.PhysicsConfig:
 
 
 def terrain_of(label: str) -> C.TerrainConfig:
-    """The terrain of an env label: "flat", "hills" (the paper's, first crest 1.1 m ahead) or
-    "hills@0.45" (hills whose first crest lies 0.45 m ahead of the spawn)."""
-    name, _, ridge = label.partition("@")
+    """The terrain of an env label: "flat", "hills" (the paper's, first crest 1.1 m ahead),
+    "hills@0.45" (hills whose first crest lies 0.45 m ahead of the spawn) or "hills@0.45:0.1225"
+    (and 0.1225 m high instead of the paper's 0.35: the height the authors' run simulated)."""
+    name, _, where = label.partition("@")
+    ridge, _, height = where.partition(":")
+    kw = {**({"first_ridge": float(ridge)} if ridge else {}), **({"hill_height": float(height)} if height else {})}
     try:
-        return C.TerrainConfig(name, first_ridge=float(ridge)) if ridge else C.TerrainConfig(name)
+        return C.TerrainConfig(name, **kw)
     except ValueError as e:
         raise SystemExit(f"--envs {label!r}: {e}") from None
 
@@ -131,12 +134,12 @@ def crest_of(label: str) -> float | None:
     return None if is_flat(t) else float(t.first_ridge)
 
 
-def env_labels(envs: str, first_ridge: float | None) -> list[str]:
-    """--envs with --first-ridge applied to plain "hills"."""
+def env_labels(envs: str, first_ridge: float | None, hill_height: float | None = None) -> list[str]:
+    """--envs with --first-ridge (and --hill-height) applied to plain "hills"."""
     out = []
     for e in envs.split(","):
-        if e == "hills" and first_ridge is not None:
-            e = f"hills@{first_ridge:g}"
+        if e == "hills" and (first_ridge is not None or hill_height is not None):
+            e = f"hills@{'' if first_ridge is None else f'{first_ridge:g}'}{'' if hill_height is None else f':{hill_height:g}'}"
         terrain_of(e)
         out.append(e)
     return out
@@ -402,8 +405,9 @@ def merge(paths: list[Path]) -> dict:
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--presets", default="fast,balanced", help=f"registered: {', '.join(C.PHYSICS_PRESETS)}; candidates: {', '.join(CANDIDATES)}")
-    p.add_argument("--envs", default="flat,hills", help="flat, hills (first crest 1.1 m ahead) or hills@D (first crest D m ahead)")
+    p.add_argument("--envs", default="flat,hills", help="flat, hills (first crest 1.1 m ahead), hills@D (first crest D m ahead) or hills@D:H (and H m high)")
     p.add_argument("--first-ridge", type=float, help="m: move the first crest of every plain 'hills' entry of --envs this far ahead (issue 21: 0.45)")
+    p.add_argument("--hill-height", type=float, help="m: and make them this high (paper 0.35; the authors' run simulated 0.1225)")
     p.add_argument("--seeds", default="1-3")
     p.add_argument("--budget", type=int, default=20)
     p.add_argument("--population", type=int, default=10)
@@ -429,7 +433,7 @@ def main() -> int:
     for n in names:
         preset(n)
     seeds = parse_int_list(a.seeds, "--seeds")
-    envs = env_labels(a.envs, a.first_ridge)
+    envs = env_labels(a.envs, a.first_ridge, a.hill_height)
     result = json.loads(a.out.read_text()) if a.out.exists() else {"runs": []}
     result.update(bench="evolved_fidelity", machine=f"{platform.node()} {platform.machine()} {platform.processor()}",
                   command=" ".join(sys.argv), protocol={k: getattr(a, k) for k in ("budget", "population", "offspring", "generations", "workers")},

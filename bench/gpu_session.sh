@@ -68,17 +68,18 @@ for step in "$@"; do
       # One bench process per preset of RIDGE_PRESETS (default euler,fast), side by side, each its seeds in one lockstep group
       # on RIDGE_WORKERS processes (default: the cores / the presets); RIDGE_SEEDS (1-5), RIDGE_REF_SEEDS for `reference`
       # (1-2); RIDGE_BOX (s, 540): the bench is killed at RIDGE_BOX, its cost phase skipped after RIDGE_BOX - 60 s; RIDGE_ARGS:
-      # more bench flags (a local screen: "--budget 3 --population 4 --offspring 2 --generations 1").  Each writes
+      # more bench flags (a local screen: "--budget 3 --population 4 --offspring 2 --generations 1"); RIDGE_HEIGHT: the
+      # ridges this high (m) instead of the paper's 0.35 (the authors' run simulated 0.1225).  Each writes
       # $OUT/ridge-<preset>.json after every group (partial results come back); join the calls' files with
       #   python bench/bench_evolved_fidelity.py --merge ridge-*.json --out bench/ridge-fidelity.json
       presets=${RIDGE_PRESETS:-euler,fast}; box=${RIDGE_BOX:-540}; n=$(echo $presets | tr ',' '\n' | wc -l)
       w=${RIDGE_WORKERS:-$(( $(nproc) / n > 4 ? $(nproc) / n : 4 ))}
-      log "ridge $presets seeds ${RIDGE_SEEDS:-1-5} (reference ${RIDGE_REF_SEEDS:-1-2}), first crest ${RIDGE_FIRST:-0.45} m, $w workers each, box $box s"
+      log "ridge $presets seeds ${RIDGE_SEEDS:-1-5} (reference ${RIDGE_REF_SEEDS:-1-2}), first crest ${RIDGE_FIRST:-0.45} m${RIDGE_HEIGHT:+, $RIDGE_HEIGHT m high}, $w workers each, box $box s"
       for p in ${presets//,/ }; do
         seeds=$([ $p = reference ] && echo ${RIDGE_REF_SEEDS:-1-2} || echo ${RIDGE_SEEDS:-1-5})
         timeout $box python3 bench/bench_evolved_fidelity.py --envs hills --first-ridge ${RIDGE_FIRST:-0.45} --presets $p --seeds $seeds \
-          --group-seeds --workers $w --cost-bodies ${RIDGE_COST_BODIES:-8} --time-budget $((box - 60)) --work /tmp/ridge ${RIDGE_ARGS:-} \
-          --out "$OUT/ridge-$p.json" > "$OUT/ridge-$p.log" 2>&1 &
+          --group-seeds --workers $w --cost-bodies ${RIDGE_COST_BODIES:-8} --time-budget $((box - 60)) --work /tmp/ridge ${RIDGE_HEIGHT:+--hill-height $RIDGE_HEIGHT} ${RIDGE_ARGS:-} \
+          --out "$OUT/ridge-$p${RIDGE_HEIGHT:+-h$RIDGE_HEIGHT}.json" > "$OUT/ridge-$p${RIDGE_HEIGHT:+-h$RIDGE_HEIGHT}.log" 2>&1 &
       done
       wait; tail -n 4 "$OUT"/ridge-*.log | tee -a "$OUT/log.txt" ;;
     fidelity) log fidelity; timeout 200 python3 bench/bench_fidelity.py --pairs 200 --workers 16 --presets fast --no-reference --mjx --out "$OUT/fidelity-mjx.json" 2>&1 | grep -v -i warp | tee -a "$OUT/log.txt" ;;
