@@ -134,6 +134,28 @@ def crest_of(label: str) -> float | None:
     return None if is_flat(t) else float(t.first_ridge)
 
 
+def foot_of(label: str) -> float | None:
+    """Distance (m) of the foot of the first ridge's near slope; None on flat ground."""
+    crest = crest_of(label)
+    return None if crest is None else crest - terrain_of(label).hill_base / 2
+
+
+def reach(r: dict) -> dict:
+    """A run's top-10 counts past the first ridge's foot (on its slope or beyond) and beyond
+    its crest: of the candidate's top 10 by the candidate's fitness and by the reference's,
+    and of the reference's own top 10 (None on flat ground).  From the run's stored scores,
+    so that runs written before these counts existed get them too."""
+    crest, foot = crest_of(r["env"]), foot_of(r["env"])
+    cand, ref = np.asarray(r["cand"], dtype=float), np.asarray(r["ref"], dtype=float)
+    top, ref_top = np.argsort(-cand, kind="stable")[:TOP], np.argsort(-ref, kind="stable")[:TOP]
+    out = {}
+    for what, at in (("beyond", crest), ("slope", foot)):
+        out[f"top_{what}_cand"] = None if at is None else int((cand[top] > at).sum())
+        out[f"top_{what}_ref"] = None if at is None else int((ref[top] > at).sum())
+        out[f"ref_top_{what}"] = None if at is None else int((ref[ref_top] > at).sum())
+    return out
+
+
 def env_labels(envs: str, first_ridge: float | None, hill_height: float | None = None) -> list[str]:
     """--envs with --first-ridge (and --hill-height) applied to plain "hills"."""
     out = []
@@ -200,8 +222,7 @@ def score(bodies: list[Body], x: np.ndarray, physics: C.PhysicsConfig, env: str,
     return fitness
 
 
-def metrics(cand, cand_p, ref, ref_p, crest: float | None = None) -> dict:
-    """Per run; ``crest``: the first crest's distance (None: flat), for the beyond-crest counts."""
+def metrics(cand, cand_p, ref, ref_p) -> dict:
     cand, cand_p, ref, ref_p = (np.asarray(v, dtype=float) for v in (cand, cand_p, ref, ref_p))
     top = np.argsort(-cand, kind="stable")[:TOP]
     ref_top = np.argsort(-ref, kind="stable")[:TOP]
@@ -218,11 +239,6 @@ def metrics(cand, cand_p, ref, ref_p, crest: float | None = None) -> dict:
         "top_mean_kept": float(ref[top].mean() / cand[top].mean()),
         "ref_top_median_kept": float(np.nanmedian(ref_ratio)),
         "ref_top_mean_kept": float(ref_p[ref_top].mean() / ref[ref_top].mean()),
-        # How many of the candidate's top 10 end beyond the first crest, by the candidate's
-        # fitness and by the reference's; and of the reference's own top 10 (None: flat).
-        "top_beyond_cand": None if crest is None else int((cand[top] > crest).sum()),
-        "top_beyond_ref": None if crest is None else int((ref[top] > crest).sum()),
-        "ref_top_beyond": None if crest is None else int((ref[ref_top] > crest).sum()),
     }
 
 
@@ -261,7 +277,7 @@ def run_many(name: str, env: str, seeds: list[int], a) -> list[dict]:
     for seed, (bs, xr, _) in zip(seeds, per_run):
         part = slice(start, start + len(bs))
         start += len(bs)
-        m = metrics(stored[part], cand_p[part], ref[part], ref_p[part], crest_of(env))
+        m = metrics(stored[part], cand_p[part], ref[part], ref_p[part])
         out.append({"preset": name, "env": env, "seed": seed, "group_seeds": seeds,
                     "evolve_wall_s": evolve_s / len(seeds), "rescore_wall_s": rescore_s / len(seeds),  # the group's, shared
                     **m, "cand": stored[part].tolist(), "cand_p": cand_p[part].tolist(), "ref": ref[part].tolist(), "ref_p": ref_p[part].tolist(),
@@ -278,7 +294,7 @@ def run_one(name: str, env: str, seed: int, a) -> dict:
 
 KEYS = ("rho_cand_ref", "rho_ref_ref_p", "rho_cand_cand_p", "top_mean_cand", "top_mean_ref", "top_median_kept", "top_mean_kept",
         "ref_top_median_kept", "ref_top_mean_kept")
-BEYOND_KEYS = ("top_beyond_cand", "top_beyond_ref", "ref_top_beyond")  # None on flat ground
+BEYOND_KEYS = ("top_beyond_cand", "top_beyond_ref", "ref_top_beyond", "top_slope_cand", "top_slope_ref", "ref_top_slope")  # reach()
 
 
 def summary(runs: list[dict]) -> list[dict]:
@@ -290,8 +306,9 @@ def summary(runs: list[dict]) -> list[dict]:
                 continue
             m = {k: float(np.mean([r[k] for r in rs])) for k in KEYS}
             m["sd"] = {k: float(np.std([r[k] for r in rs], ddof=1)) if len(rs) > 1 else None for k in KEYS}
-            for k in BEYOND_KEYS:  # mean count of 10 over the runs (runs written before issue 21 lack it)
-                vals = [r[k] for r in rs if r.get(k) is not None]
+            counts = [reach(r) for r in rs]
+            for k in BEYOND_KEYS:  # mean count of 10 over the runs (None on flat ground)
+                vals = [c[k] for c in counts if c[k] is not None]
                 m[k] = float(np.mean(vals)) if vals else None
             pooled = {k: np.concatenate([r[k] for r in rs]) for k in ("cand", "cand_p", "ref", "ref_p")}
             m["pooled"] = {"rho_cand_ref": spearman(pooled["cand"], pooled["ref"]), "rho_ref_ref_p": spearman(pooled["ref"], pooled["ref_p"]),
@@ -346,15 +363,15 @@ def describe(name: str) -> str:
 def table(result: dict) -> str:
     cost_of = {(c["preset"], c["env"]): c["cpu_s_per_eval"] for c in result.get("cost", [])}
     lines = ["| preset | terrain | runs | individuals | C s/eval | rho(p, ref) | rho(ref, ref') | rho(p, p') | top-10 mean p -> ref (m) "
-             "| top-10 median kept | top-10 mean kept (ref's own) | top-10 beyond the first crest, p / ref | goal |",
+             "| top-10 median kept | top-10 mean kept (ref's own) | of the top 10, beyond the first crest (past its foot), p / ref | goal |",
              "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
 
     def beyond(s: dict) -> str:
         if s.get("top_beyond_cand") is None:
             return ""
         if s["preset"] == "reference":
-            return f"{s['top_beyond_cand']:.1f} of 10"
-        return f"{s['top_beyond_cand']:.1f} / {s['top_beyond_ref']:.1f} of 10"
+            return f"{s['top_beyond_cand']:.1f} (slope {s['top_slope_cand']:.1f})"
+        return f"{s['top_beyond_cand']:.1f} / {s['top_beyond_ref']:.1f} (slope {s['top_slope_cand']:.1f} / {s['top_slope_ref']:.1f})"
     for s in result["summary"]:
         c = cost_of.get((s["preset"], s["env"]))
         if s["preset"] == "reference":  # evolved under the reference: the protocol's own ceiling
@@ -460,7 +477,8 @@ def main() -> int:
                   f"rho(p,p') {r['rho_cand_cand_p']:.2f}  top10 {r['top_mean_cand']:.3f} -> {r['top_mean_ref']:.3f}  "
                   f"median kept {100 * r['top_median_kept']:.0f} %  mean kept {100 * r['top_mean_kept']:.0f} % "
                   f"(ref's own {100 * r['ref_top_mean_kept']:.0f} %)"
-                  + ("" if r["top_beyond_cand"] is None else f"  beyond crest {r['top_beyond_cand']} / {r['top_beyond_ref']} of 10")
+                  + ("" if (c := reach(r))["top_beyond_cand"] is None else
+                     f"  of the top 10: beyond the crest {c['top_beyond_cand']} / {c['top_beyond_ref']}, past the foot {c['top_slope_cand']} / {c['top_slope_ref']}")
                   + f"  [{r['evolve_wall_s']:.0f} + {r['rescore_wall_s']:.0f} s]", flush=True)
         result["summary"] = summary(result["runs"])
         result["date"] = time.strftime("%Y-%m-%d %H:%M:%S")

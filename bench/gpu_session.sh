@@ -65,23 +65,28 @@ for step in "$@"; do
       timeout 240 python3 -m mjxevo.run --backend mjx --env hills --budget 30 --seeds 0-4 --controllers 1,4,8 --generations 1 --population 10 --offspring 10 --out /tmp/study15 2>&1 | grep -v -i warp | tail -4 | tee -a "$OUT/log.txt"
       run_timing /tmp/study15 "$OUT/study15.json" | tail -3 | tee -a "$OUT/log.txt" ;;
     ridge)  # issue 21: evolved-gait fidelity on hills whose first crest is RIDGE_FIRST (0.45) m ahead, MuJoCo C only (no GPU).
-      # One bench process per preset of RIDGE_PRESETS (default euler,fast), side by side, each its seeds in one lockstep group
-      # on RIDGE_WORKERS processes (default: the cores / the presets); RIDGE_SEEDS (1-5), RIDGE_REF_SEEDS for `reference`
-      # (1-2); RIDGE_BOX (s, 540): the bench is killed at RIDGE_BOX, its cost phase skipped after RIDGE_BOX - 60 s; RIDGE_ARGS:
-      # more bench flags (a local screen: "--budget 3 --population 4 --offspring 2 --generations 1"); RIDGE_HEIGHT: the
-      # ridges this high (m) instead of the paper's 0.35 (the authors' run simulated 0.1225).  Each writes
-      # $OUT/ridge-<preset>.json after every group (partial results come back); join the calls' files with
+      # One bench process per preset of RIDGE_PRESETS (default euler,fast), side by side, each its seeds RIDGE_SEEDS (1-5) in
+      # one lockstep group; `reference` (RIDGE_REF_SEEDS, 1-2) one process per seed (its steps wait for its slowest body);
+      # RIDGE_WORKERS MuJoCo C processes each (default: the cores / the processes, at least 4).  RIDGE_BOX (s, 540): the
+      # bench is killed at RIDGE_BOX, its cost phase skipped after RIDGE_BOX - 60 s.  RIDGE_HEIGHT: the ridges this high
+      # (m) instead of the paper's 0.35 (the authors' run simulated 0.1225).  RIDGE_ARGS: more bench flags (a local screen:
+      # "--budget 3 --population 4 --offspring 2 --generations 1").  Each process writes $OUT/ridge-<preset>[-s<seed>][-h<H>].json
+      # after its group (and its log next to it); join the files of every call with
       #   python bench/bench_evolved_fidelity.py --merge ridge-*.json --out bench/ridge-fidelity.json
-      presets=${RIDGE_PRESETS:-euler,fast}; box=${RIDGE_BOX:-540}; n=$(echo $presets | tr ',' '\n' | wc -l)
-      w=${RIDGE_WORKERS:-$(( $(nproc) / n > 4 ? $(nproc) / n : 4 ))}
-      log "ridge $presets seeds ${RIDGE_SEEDS:-1-5} (reference ${RIDGE_REF_SEEDS:-1-2}), first crest ${RIDGE_FIRST:-0.45} m${RIDGE_HEIGHT:+, $RIDGE_HEIGHT m high}, $w workers each, box $box s"
-      for p in ${presets//,/ }; do
-        seeds=$([ $p = reference ] && echo ${RIDGE_REF_SEEDS:-1-2} || echo ${RIDGE_SEEDS:-1-5})
-        timeout $box python3 bench/bench_evolved_fidelity.py --envs hills --first-ridge ${RIDGE_FIRST:-0.45} --presets $p --seeds $seeds \
-          --group-seeds --workers $w --cost-bodies ${RIDGE_COST_BODIES:-8} --time-budget $((box - 60)) --work /tmp/ridge ${RIDGE_HEIGHT:+--hill-height $RIDGE_HEIGHT} ${RIDGE_ARGS:-} \
-          --out "$OUT/ridge-$p${RIDGE_HEIGHT:+-h$RIDGE_HEIGHT}.json" > "$OUT/ridge-$p${RIDGE_HEIGHT:+-h$RIDGE_HEIGHT}.log" 2>&1 &
+      seeds_of() { echo $1 | tr ',' '\n' | while IFS=- read a b; do seq $a ${b:-$a}; done; }
+      jobs_=(); for p in $(echo ${RIDGE_PRESETS:-euler,fast} | tr ',' ' '); do
+        if [ $p = reference ]; then for s in $(seeds_of ${RIDGE_REF_SEEDS:-1-2}); do jobs_+=("reference:$s:-s$s"); done
+        else jobs_+=("$p:${RIDGE_SEEDS:-1-5}:"); fi
       done
-      wait; tail -n 4 "$OUT"/ridge-*.log | tee -a "$OUT/log.txt" ;;
+      box=${RIDGE_BOX:-540}; n=${#jobs_[@]}; w=${RIDGE_WORKERS:-$(( $(nproc) / n > 4 ? $(nproc) / n : 4 ))}; h=${RIDGE_HEIGHT:+-h$RIDGE_HEIGHT}
+      log "ridge: ${jobs_[*]} (preset:seeds), first crest ${RIDGE_FIRST:-0.45} m${RIDGE_HEIGHT:+, $RIDGE_HEIGHT m high}, $n processes x $w workers, box $box s"
+      for job in "${jobs_[@]}"; do
+        IFS=: read p seeds tag <<< "$job"
+        timeout $box python3 bench/bench_evolved_fidelity.py --envs hills --first-ridge ${RIDGE_FIRST:-0.45} ${RIDGE_HEIGHT:+--hill-height $RIDGE_HEIGHT} \
+          --presets $p --seeds $seeds --group-seeds --workers $w --cost-bodies ${RIDGE_COST_BODIES:-8} --time-budget $((box - 60)) \
+          --work /tmp/ridge ${RIDGE_ARGS:-} --out "$OUT/ridge-$p$tag$h.json" > "$OUT/ridge-$p$tag$h.log" 2>&1 &
+      done
+      wait; for f in "$OUT"/ridge-*.log; do echo "-- $f"; grep -v "^|" "$f" | tail -n 8; done | tee -a "$OUT/log.txt" ;;
     fidelity) log fidelity; timeout 200 python3 bench/bench_fidelity.py --pairs 200 --workers 16 --presets fast --no-reference --mjx --out "$OUT/fidelity-mjx.json" 2>&1 | grep -v -i warp | tee -a "$OUT/log.txt" ;;
   esac
 done

@@ -415,6 +415,8 @@ def study_audit(runs: list, enabled: bool = True, workers: int | None = None, ca
                 entry.update(source="off in the run's config")
             elif not enabled:
                 entry.update(source="not computed (report --audit off)")
+            elif (why := _unauditable(r.config)) is not None:
+                entry.update(source=f"not auditable ({why})")
             else:
                 key = _cache_key(conn, entry["generation"], TOP)
                 hit = cached.get(r.name)
@@ -450,6 +452,15 @@ def study_audit(runs: list, enabled: bool = True, workers: int | None = None, ca
     evaluations = {r.name: float(r.gens["evaluations"][-1]) for r in runs if len(r.gens.get("evaluations", ()))}
     return {"enabled": enabled, "top": TOP, "perturbation_m": PERTURBATION, "runs": entries,
             "experiments": _by_experiment(entries, evaluations), "computed_cpu_s": computed}
+
+
+def _unauditable(config: dict) -> str | None:
+    """Why a stored config cannot be simulated again here (None: it can), e.g. an old one."""
+    try:
+        physics_of(config)
+    except (KeyError, TypeError, ValueError) as e:
+        return f"{type(e).__name__}: {e}".splitlines()[0]
+    return None
 
 
 def _by_experiment(entries: list[dict], evaluations: dict) -> list[dict]:
