@@ -21,10 +21,11 @@ that name.  Every simulation's CPU seconds are measured in the worker that ran i
 audit states its own cost.  Results go to the run database's ``audit`` and ``audit_runs``
 tables (mjxevo.store), keyed by the generation audited.
 
-Cost (bench/RESULTS.md, "A study that audits its own physics"): 10 elites cost 10 reference
-evaluations (1.1-1.6 CPU s each on evolved 30-s gaits) and 20 of the run's own preset
-(~0.1 s), ~18 CPU s; a 495-generation run of budget 30 makes 150,000 evaluations of ~0.1
-CPU s: the audit is ~0.1 % of it.
+Cost (bench/RESULTS.md, issue 21, "The audit at the end of a run"): 10 reference
+evaluations and 20 of the run's own preset, i.e. 110-190 own-preset evaluations (a reference
+evaluation of an evolved 30-s gait costs 9-17 times an `euler` one; 25-40 CPU s in all); a
+495-generation run of budget 30 makes 150,000 evaluations, budget 1 100,000: the audit is
+0.1-0.2 % of a run.
 
 This module imports neither JAX nor the simulators at import time: `_timed_job` runs in the
 MuJoCo C pool's worker processes.
@@ -49,7 +50,8 @@ PERTURBATION = 1e-6  # m added to the spawn clearance
 REFERENCE = "reference"
 CHECKS = ("replay", "own_perturbed", "reference")
 REPRODUCE_ABS, REPRODUCE_REL = 1e-3, 1e-3  # a replay further than 1 mm + 0.1 % from the stored fitness is flagged
-MODES = ("on", "off")
+MODES = ("on", "off")  # a run's and a study's --audit
+REPORT_MODES = ("on", "all", "off")  # the report's: audit finished runs without one / also unfinished runs / none
 
 
 # ---- what an audit simulates ---------------------------------------------------------------------
@@ -347,28 +349,107 @@ def _num(v: float) -> str:
 # ---- the end of a run ----------------------------------------------------------------------------
 
 
-def at_end(states: list, backends: list, workers: int | None = None, quiet: bool = True) -> list[Audit | None]:
+def elites_of(state, top: int = TOP) -> tuple[int, list[Elite]]:
+    """(generation, the ``top`` fittest of a run's current population by stored fitness,
+    population order on ties), from a `mjxevo.run.RunState` in memory: in a stream the
+    database may not hold the last generation yet (its writer thread is behind)."""
+    pop = state.population
+    order = sorted(range(len(pop)), key=lambda k: (-pop[k].fitness if math.isfinite(pop[k].fitness) else math.inf, k))[:top]
+    return state.next_generation - 1, [Elite(int(pop[k].id), rank, pop[k].body.to_json(), tuple(pop[k].params), float(pop[k].fitness))
+                                       for rank, k in enumerate(order)]
+
+
+class Auditor:
+    """Audits finished runs on the MuJoCo C pools of their backends, in the background where
+    the pool has worker processes (its jobs queue behind and between the backend's own: on a
+    GPU backend the fallback pool is idle, so the audit is nearly free there), and stores
+    each result in its run's database once it is done.
+
+    ``start(state, backend)`` when a run has finished; ``poll()`` now and then stores the
+    audits that are done; ``close()`` waits for the rest and stores them.  A run whose config
+    has ``audit = "off"``, or whose final generation has a stored audit, is skipped."""
+
+    def __init__(self, workers: int | None = None, quiet: bool = True, top: int = TOP):
+        self.workers, self.quiet, self.top = workers, quiet, top
+        self.pending: list[dict] = []
+        self.started: set[int] = set()
+        self.own_pools: dict[tuple, object] = {}
+        self.done: list[Audit] = []
+
+    def start(self, state, backend) -> None:
+        if not state.done or getattr(state.cfg, "audit", "on") != "on" or id(state) in self.started:
+            return
+        self.started.add(id(state))
+        generation, elites = elites_of(state, self.top)
+        if not elites or load(state.db.conn, generation) is not None:
+            return
+        phys = physics_of(state.cfg.deterministic_dict())
+        key = _settings_key(phys.control, phys.fitness, phys.body.geometry.joint_range)
+        pool = pool_of(backend)
+        if pool is None or _settings_key(*pool.settings) != key:
+            from mjxevo.sim.cpu import CpuPool
+
+            pool = self.own_pools.get(key) or self.own_pools.setdefault(
+                key, CpuPool(phys.control, phys.fitness, phys.body.geometry.joint_range, self.workers))
+        per_check = jobs(phys, elites)
+        order = ("reference", "own_perturbed", "replay")  # the longest first
+        joblist = [j for c in order for j in per_check[c]]
+        t0 = time.perf_counter()
+        workers = pool._ensure()
+        if workers is None:  # one worker: in this process, now
+            from mjxevo.sim import cpu
+
+            cpu._init_worker(pool.settings)
+            handle = [_timed_job(j) for j in joblist]
+        else:
+            handle = workers.map_async(_timed_job, joblist, chunksize=1)
+        self.pending.append({"state": state, "generation": generation, "elites": elites, "settings": audit_settings(phys, self.top),
+                             "order": order, "handle": handle, "t0": t0, "workers": pool.workers})
+
+    def poll(self, wait: bool = False) -> None:
+        """Store every audit that is done (``wait``: all of them)."""
+        still = []
+        for p in self.pending:
+            h = p["handle"]
+            if isinstance(h, list) or wait or h.ready():
+                self._store(p, h if isinstance(h, list) else h.get())
+            else:
+                still.append(p)
+        self.pending = still
+
+    def _store(self, p: dict, out: list) -> None:
+        n = len(p["elites"])
+        fitness = {c: np.array([o[0] for o in out[k * n : (k + 1) * n]], dtype=float) for k, c in enumerate(p["order"])}
+        cpu_s = {c: np.array([o[2] for o in out[k * n : (k + 1) * n]], dtype=float) for k, c in enumerate(p["order"])}
+        a = Audit(p["generation"], p["elites"], fitness, cpu_s, p["settings"], time.perf_counter() - p["t0"], p["workers"])
+        state = p["state"]
+        state.db.write_audit(a.generation, a.rows(), a.settings, a.wall_s, a.workers)
+        self.done.append(a)
+        if not self.quiet:
+            print(line(state.cfg.name, metrics(a.rows()), a.settings), file=sys.stderr, flush=True)
+
+    def close(self) -> list[Audit]:
+        """Wait for the audits still running, store them, close the pools made here."""
+        try:
+            self.poll(wait=True)
+        finally:
+            self.close_pools()
+        return self.done
+
+    def close_pools(self) -> None:
+        for pool in self.own_pools.values():
+            pool.close()
+        self.own_pools.clear()
+
+
+def at_end(states: list, backends: list, workers: int | None = None, quiet: bool = True) -> list[Audit]:
     """Audit every finished run of ``states`` (`mjxevo.run.RunState`, each with its backend)
-    whose config has ``audit = "on"`` and whose final generation has no stored audit yet, on
-    the backends' MuJoCo C pools, and store the results in each run's database."""
-    todo = []
+    that has ``audit = "on"`` and no stored audit of its final generation, on the backends'
+    MuJoCo C pools, and store the results in each run's database."""
+    auditor = Auditor(workers, quiet)
     for s, b in zip(states, backends):
-        if not s.done or getattr(s.cfg, "audit", "on") != "on":
-            continue
-        conn = s.db.conn
-        if load(conn) is not None:
-            continue
-        todo.append((s, b))
-    if not todo:
-        return []
-    results = run_audits([(s.cfg.deterministic_dict(), s.db.conn) for s, _ in todo], [pool_of(b) for _, b in todo], workers)
-    for (s, _), a in zip(todo, results):
-        if a is None:
-            continue
-        s.db.write_audit(a.generation, a.rows(), a.settings, a.wall_s, a.workers)
-        if not quiet:
-            print(line(s.cfg.name, metrics(a.rows()), a.settings), file=sys.stderr, flush=True)
-    return results
+        auditor.start(s, b)
+    return auditor.close()
 
 
 # ---- a study's audits, for the report ------------------------------------------------------------
@@ -380,12 +461,14 @@ def _cache_key(conn: sqlite3.Connection, generation: int, top: int) -> str:
     return json.dumps([generation, [(e.individual_id, e.stored) for e in elites]])
 
 
-def study_audit(runs: list, enabled: bool = True, workers: int | None = None, cache: "Path | None" = None, quiet: bool = True) -> dict:
+def study_audit(runs: list, mode: str = "on", workers: int | None = None, cache: "Path | None" = None, quiet: bool = True) -> dict:
     """Every run's audit (`mjxevo.analysis.RunData` with at least one generation): the stored
-    one of its last complete generation where there is one; else, where ``enabled`` and the
-    run's config does not say ``audit = "off"``, computed now (a run still running, killed,
-    or finished before audits existed) and kept in ``cache`` (a JSON file) so that the next
-    report does not simulate it again.  The databases are only read.
+    one of its last complete generation where there is one; else, unless the run's config
+    says ``audit = "off"``, computed now for a finished run (one killed during its audit, or
+    made before audits existed) and, with ``mode`` "all", for an unfinished one too (its
+    current population: a study still running, or killed); kept in ``cache`` (a JSON file)
+    so that the next report does not simulate it again.  ``mode`` "off": stored audits only.
+    The databases are only read.
 
     Returns {"enabled", "runs": [per run: name, experiment, source, generation, metrics,
     settings], "experiments": [per (env, budget, controllers): means over its runs],
@@ -413,8 +496,10 @@ def study_audit(runs: list, enabled: bool = True, workers: int | None = None, ca
                 entry.update(source="stored at the end of the run", rows=stored["rows"], settings=stored["settings"])
             elif r.config.get("audit", "on") == "off":
                 entry.update(source="off in the run's config")
-            elif not enabled:
+            elif mode == "off":
                 entry.update(source="not computed (report --audit off)")
+            elif not r.complete and mode != "all":
+                entry.update(source="not yet (unfinished: audited at its end; report --audit all audits its current population)")
             elif (why := _unauditable(r.config)) is not None:
                 entry.update(source=f"not auditable ({why})")
             else:
@@ -450,7 +535,7 @@ def study_audit(runs: list, enabled: bool = True, workers: int | None = None, ca
             if e["source"] == "computed by this report":
                 computed += e["metrics"]["reference_cpu_s"] + e["metrics"]["own_cpu_s"]
     evaluations = {r.name: float(r.gens["evaluations"][-1]) for r in runs if len(r.gens.get("evaluations", ()))}
-    return {"enabled": enabled, "top": TOP, "perturbation_m": PERTURBATION, "runs": entries,
+    return {"mode": mode, "top": TOP, "perturbation_m": PERTURBATION, "runs": entries,
             "experiments": _by_experiment(entries, evaluations), "computed_cpu_s": computed}
 
 

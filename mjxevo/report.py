@@ -15,9 +15,10 @@ writes into REPORT_DIR:
 - ``report.md``: the above plus rank tests between budgets per terrain (Mann-Whitney U and
   Wilcoxon rank-sum, two-sided), the best body per experiment, runs missing or unfinished,
   and the physics audit per experiment (`mjxevo.audit`: how much fitness each run's final
-  top 10 keep under the reference physics, how their ranks agree, what that cost); a run
-  without a stored audit (unfinished, or older) is audited here on MuJoCo C (``--audit off``
-  skips that; ``audit-cache.json`` keeps the result for the next report);
+  top 10 keep under the reference physics, how their ranks agree, what that cost); a
+  finished run without a stored audit (older, or killed during it) is audited here on MuJoCo
+  C, with ``--audit all`` an unfinished run's current population too (``--audit off``: the
+  stored audits only; ``audit-cache.json`` keeps the report's audits for the next report);
 - ``report.json``: every number of report.md.
 
 Missing runs are those a ``STUDY_DIR/study.toml`` (written by ``python -m mjxevo.study``)
@@ -86,7 +87,7 @@ def compute(study_dir: Path, target: float = A.PAPER_EVALUATIONS, audit: str = "
     }
     from mjxevo.audit import study_audit
 
-    result["audit"] = study_audit(with_data, audit == "on", workers, audit_cache, quiet=False)
+    result["audit"] = study_audit(with_data, audit, workers, audit_cache, quiet=False)
     return result, with_data
 
 
@@ -254,10 +255,10 @@ def write_report(study_dir: Path, out: Path, target: float = A.PAPER_EVALUATIONS
     if not study_dir.is_dir():
         raise UsageError(f"{study_dir}: no such study folder")
     check_folder(out, "--out")
-    from mjxevo.audit import MODES
+    from mjxevo.audit import REPORT_MODES
 
-    if audit not in MODES:
-        raise UsageError(f"--audit {audit!r}: allowed {', '.join(MODES)}")
+    if audit not in REPORT_MODES:
+        raise UsageError(f"--audit {audit!r}: allowed {', '.join(REPORT_MODES)}")
     if not A.find_runs(study_dir):
         raise UsageError(f"{study_dir}: no run databases (run.sqlite) found")
     make_folder(out, "--out")
@@ -279,8 +280,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("study", type=Path, help="study folder (python -m mjxevo.study --out)")
     p.add_argument("--out", type=Path, help="report folder (default STUDY/report)")
     p.add_argument("--evaluations", type=float, default=A.PAPER_EVALUATIONS, help="function evaluations for the box plots and rank tests (default 100000)")
-    p.add_argument("--audit", default="on", help="on or off: audit runs that have no stored physics audit (unfinished or older runs) "
-                   "on MuJoCo C here; off shows only the stored audits (default on)")
+    p.add_argument("--audit", default="on", help="on: audit here, on MuJoCo C, the finished runs that have no stored physics audit "
+                   "(older runs, or killed during it); all: also the unfinished runs' current populations; off: only the stored "
+                   "audits (default on)")
     p.add_argument("--workers", type=int, help="MuJoCo C worker processes for that audit (default: all cores)")
     a = p.parse_args(argv)
     try:

@@ -420,6 +420,7 @@ class Member:
     id: int
     body: Body
     fitness: float
+    params: tuple = ()  # its learned controller (what the end-of-run audit simulates again)
 
 
 class RunState:
@@ -483,7 +484,8 @@ class RunState:
         self.db.truncate_after(last)
         self.checkpoint = state
         rows = self.db.load_population(last)
-        self.population = [Member(int(r["id"]), Body.from_json(r["genotype"]), float(r["fitness"])) for r in rows]
+        self.population = [Member(int(r["id"]), Body.from_json(r["genotype"]), float(r["fitness"]), tuple(r["learned_params"] or ()))
+                           for r in rows]
         stats = {s["generation"]: s for s in self.db.generation_stats()}[last]
         self.evaluations, self.bodies = int(stats["evaluations"]), int(stats["bodies"])
         self.next_id = self.db.max_individual_id() + 1
@@ -740,7 +742,7 @@ def record_generation(run: RunState, plan: GenerationPlan, outcomes: list, backe
     new_members, rows = [], []
     for body, (p1, p2, mutation, bound_hit), o in zip(plan.bodies, plan.meta, outcomes):
         stored_body = write_back(body, o.params) if cfg.learn.lamarckian else body
-        member = Member(run.next_id, stored_body, o.fitness)
+        member = Member(run.next_id, stored_body, o.fitness, tuple(float(v) for v in o.params))
         run.next_id += 1
         new_members.append(member)
         rows.append({
@@ -865,7 +867,7 @@ def run_group(runs_cfg: list[RunConfig], out: Path, resume: bool, workers: int |
         while not all(r.done for r in runs):
             g = min(r.next_generation for r in runs if not r.done)
             step_generation(backend, [r for r in runs if r.next_generation == g and not r.done], progress)
-        from mjxevo.audit import at_end
+        from mjxevo.audit import at_end  # each finished run's physics audit, on the backend's MuJoCo C pool
 
         at_end(runs, [backend] * len(runs), workers, quiet)
     finally:

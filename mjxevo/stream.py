@@ -300,6 +300,8 @@ class Stream:
     never of timing, so a run computes what it computes in any stream of the same runs.
     """
 
+    auditor = None  # a `mjxevo.audit.Auditor`: audits each run as it finishes (run_stream sets it)
+
     def __init__(self, runs: list[StreamRun], progress: StreamProgress | None = None, writer: Writer | None = None,
                  overlap: bool = True):
         self.runs = runs
@@ -453,6 +455,9 @@ class Stream:
         else:
             self.writer.submit(r.state, R.record_generation(r.state, f.plan, outcomes, r.backend.name), timing, state)
         r.flight = None
+        if self.auditor is not None:  # mjxevo.audit: a finished run's audit starts; those done are stored
+            self.auditor.start(r.state, r.backend)
+            self.auditor.poll()
         self.seconds["commit"] += time.perf_counter() - t0
         if r.state.done and self.progress is not None:
             self.progress.update(self, force=True)
@@ -529,13 +534,15 @@ def run_stream(entries: list[tuple[R.RunConfig, Path]], resume: bool = True, wor
             R.restore_backend(backend, max(saved, key=lambda c: int(c.get("template_growths", 0)), default=None))
         writer = Writer()
         stream = Stream([StreamRun(s, b) for s, b in zip(states, backends)], progress, writer)
+        from mjxevo.audit import Auditor  # each finished run's physics audit, in the background on its backend's MuJoCo C pool
+
+        stream.auditor = Auditor(workers, quiet)
         try:
             stream.run()
+            stream.auditor.close()  # waits for the audits of the last runs
         finally:
             writer.close()
-        from mjxevo.audit import at_end  # every finished run's physics audit, on the backends' MuJoCo C pools
-
-        at_end(states, backends, workers, quiet)
+            stream.auditor.close_pools()
         if not quiet:
             spent = ", ".join(f"{k} {v:.1f}" for k, v in stream.seconds.items())
             wall = time.perf_counter() - stream_started

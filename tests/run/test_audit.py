@@ -95,12 +95,12 @@ def test_a_stored_fitness_that_does_not_reproduce_is_flagged(runs, tmp_path):
 def test_audit_flag_off_stored_and_checked(tmp_path, capsys):
     """--audit off: no audit, stored in the run's config; a resume may turn it on (it decides
     no result), which audits the finished run; a bad value is a one-line error naming the flag
-    and the allowed values, exit 2, for run and study (flag or file).
+    and the allowed values, exit 2, for run and study (flag or file) and for the report.
 
     Catches: the flag ignored (an audit written anyway), not stored in the config, refused on
     resume as a config difference, a finished run never audited on resume, a bad value
     accepted or reported as a traceback."""
-    from mjxevo import run, study
+    from mjxevo import report, run, study
 
     small = ["--env", "flat", "--budget", "1", "--generations", "1", "--population", "3", "--offspring", "2", "--duration", "0.2",
              "--backend", "mujoco", "--workers", "1", "--quiet", "--out", str(tmp_path / "r")]
@@ -120,8 +120,9 @@ def test_audit_flag_off_stored_and_checked(tmp_path, capsys):
     for main, argv, message in (
             (run.main, [*small[:-1], str(tmp_path / "bad"), "--audit", "maybe"], "--audit 'maybe': allowed on, off"),
             (study.main, [str(ROOT / "tests" / "study" / "tiny.toml"), "--out", str(tmp_path / "s"), "--audit", "maybe"], "--audit 'maybe': allowed on, off"),
-            (run.main, ["--config", str(toml), "--out", str(tmp_path / "bad2")], "audit = 'no': allowed on, off")):
+            (run.main, ["--config", str(toml), "--out", str(tmp_path / "bad2")], "audit = 'no': allowed on, off"),
+            (report.main, [str(tmp_path / "r"), "--out", str(tmp_path / "rep"), "--audit", "yes"], "--audit 'yes': allowed on, all, off")):
         assert main(argv) == 2
         err = capsys.readouterr().err.strip()
         assert len(err.splitlines()) == 1 and message in err, err
-    assert not (tmp_path / "bad").exists() and not (tmp_path / "s").exists()
+    assert not (tmp_path / "bad").exists() and not (tmp_path / "s").exists() and not (tmp_path / "rep").exists()

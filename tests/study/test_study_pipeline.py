@@ -144,13 +144,15 @@ def test_report_on_partial_study(smoke, tmp_path):
     assert res["fitness_at_evaluations"]["effective"] == 10  # the truncated run has 6 + 4 evaluations
     md = (tmp_path / "rep" / "report.md").read_text()
     assert "Missing runs (1)" in md and "hills-b5/c4-s1" in md and "flat-b1/c1-s0 (2/4 generations)" in md
-    # The physics audit of a partial study: the truncated run's final population (generation 1)
-    # has no stored audit (its run's is of generation 3), so the report audits it; so it does a
-    # run whose database predates the audit tables, and gets what the run stored at its end.
+    # The physics audit of a partial study: the truncated run's current population (generation
+    # 1) has no stored audit (its run's is of generation 3): an unfinished run is audited at its
+    # end, or by `--audit all`.  A finished run whose database predates the audit tables is
+    # audited by the report, and gets what the run stored at its end.
+    assert {e["run"]: e for e in res["audit"]["runs"]}["flat-b1/c1-s0"]["source"].startswith("not yet (unfinished")
     with sqlite3.connect(part / "hills-b1" / "c1-s0" / "run.sqlite") as c:
         c.execute("DROP TABLE audit")
         c.execute("DROP TABLE audit_runs")
-    res = report.write_report(part, tmp_path / "rep2")
+    res = report.write_report(part, tmp_path / "rep2", audit="all")
     by_run = {e["run"]: e for e in res["audit"]["runs"]}
     assert by_run["flat-b1/c1-s0"]["source"] == by_run["hills-b1/c1-s0"]["source"] == "computed by this report"
     assert by_run["flat-b1/c1-s0"]["generation"] == 1 and len(by_run["flat-b1/c1-s0"]["rows"]) == 6
@@ -159,7 +161,7 @@ def test_report_on_partial_study(smoke, tmp_path):
         stored = c.execute("SELECT individual_id, stored, replay, own_perturbed, reference FROM audit ORDER BY rank").fetchall()
     assert [tuple(r[k] for k in ("individual_id", "stored", "replay", "own_perturbed", "reference"))
             for r in by_run["hills-b1/c1-s0"]["rows"]] == stored
-    again = report.write_report(part, tmp_path / "rep2")  # the report's own audits are kept in audit-cache.json
+    again = report.write_report(part, tmp_path / "rep2", audit="all")  # the report's own audits are kept in audit-cache.json
     assert {e["source"] for e in again["audit"]["runs"]} == {"stored at the end of the run", "computed by a report (cached)"}
     drop = lambda xs: [{k: v for k, v in x.items() if k != "sources"} for x in xs]  # noqa: E731
     assert drop(again["audit"]["experiments"]) == drop(res["audit"]["experiments"])
