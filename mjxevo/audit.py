@@ -426,7 +426,7 @@ class Auditor:
         state.db.write_audit(a.generation, a.rows(), a.settings, a.wall_s, a.workers)
         self.done.append(a)
         if not self.quiet:
-            print(line(state.cfg.name, metrics(a.rows()), a.settings), file=sys.stderr, flush=True)
+            print(line(f"{state.folder.parent.name}/{state.folder.name}", metrics(a.rows()), a.settings), file=sys.stderr, flush=True)
 
     def close(self) -> list[Audit]:
         """Wait for the audits still running, store them, close the pools made here."""

@@ -152,7 +152,7 @@ def test_report_on_partial_study(smoke, tmp_path):
     with sqlite3.connect(part / "hills-b1" / "c1-s0" / "run.sqlite") as c:
         c.execute("DROP TABLE audit")
         c.execute("DROP TABLE audit_runs")
-    res = report.write_report(part, tmp_path / "rep2", audit="all")
+    res, _ = report.compute(part, audit="all", audit_cache=tmp_path / "audit-cache.json")
     by_run = {e["run"]: e for e in res["audit"]["runs"]}
     assert by_run["flat-b1/c1-s0"]["source"] == by_run["hills-b1/c1-s0"]["source"] == "computed by this report"
     assert by_run["flat-b1/c1-s0"]["generation"] == 1 and len(by_run["flat-b1/c1-s0"]["rows"]) == 6
@@ -161,7 +161,7 @@ def test_report_on_partial_study(smoke, tmp_path):
         stored = c.execute("SELECT individual_id, stored, replay, own_perturbed, reference FROM audit ORDER BY rank").fetchall()
     assert [tuple(r[k] for k in ("individual_id", "stored", "replay", "own_perturbed", "reference"))
             for r in by_run["hills-b1/c1-s0"]["rows"]] == stored
-    again = report.write_report(part, tmp_path / "rep2", audit="all")  # the report's own audits are kept in audit-cache.json
+    again, _ = report.compute(part, audit="all", audit_cache=tmp_path / "audit-cache.json")  # the report's audits are cached
     assert {e["source"] for e in again["audit"]["runs"]} == {"stored at the end of the run", "computed by a report (cached)"}
     drop = lambda xs: [{k: v for k, v in x.items() if k != "sources"} for x in xs]  # noqa: E731
     assert drop(again["audit"]["experiments"]) == drop(res["audit"]["experiments"])
@@ -178,7 +178,7 @@ def test_report_shows_the_physics_audit(smoke, tmp_path):
     audits (it would simulate them again: source and cost differ) or showing no table; kept or
     Spearman computed from anything but the stored rows, or averaged over the wrong runs."""
     out, _ = smoke
-    res = report.write_report(out, tmp_path)
+    res, _ = report.compute(out)
     a = res["audit"]
     assert {e["source"] for e in a["runs"]} == {"stored at the end of the run"} and a["computed_cpu_s"] == 0
     assert len(a["experiments"]) == 8
@@ -197,8 +197,7 @@ def test_report_shows_the_physics_audit(smoke, tmp_path):
         assert x["rho_reference"] == pytest.approx(np.nanmean(rho), rel=1e-9)
         assert x["reference_cpu_s"] == pytest.approx(cpu, rel=1e-9) and cpu > 0
         assert x["not_reproduced"] == []
-    md = (tmp_path / "report.md").read_text()
-    section = md.split("## Physics audit")[1]
+    section = report.markdown(res).split("## Physics audit")[1]
     assert "kept under reference (mean / median)" in section and "Spearman (stored, reference)" in section
     assert sum(line.startswith(("| flat |", "| hills |")) for line in section.splitlines()) == 8
 
