@@ -23,6 +23,7 @@ from mjxevo.learn.bo import (
     init_from_keys,
     learn,
     learn_fused,
+    posteriors,
     propose,
     propose_jit,
     result,
@@ -42,7 +43,7 @@ from mjxevo.learn.lhs import latin_hypercube
 __all__ = [
     "BOConfig", "BOState", "LearnResult", "MaximiserConfig", "GPPosterior",
     "init", "init_from_keys", "propose", "propose_jit", "tell", "tell_jit", "result",
-    "learn", "learn_fused", "dim_mask_for",
+    "learn", "learn_fused", "dim_mask_for", "posteriors",
     "fit", "predict", "predict_standardised", "matern52",
     "ucb", "maximise_ucb", "maximise_ucb_batch", "latin_hypercube",
     "mutate_genes", "random_genes", "evosearch_evaluate", "lamarckian_genes", "EVOSEARCH_SIGMA",

@@ -141,13 +141,19 @@ def _propose_design(state: BOState) -> jax.Array:
     return jnp.take_along_axis(state.initial_design, idx[:, None, None], axis=1)[:, 0]
 
 
+def posteriors(state: BOState, config: BOConfig) -> gp_lib.GPPosterior:
+    """Each body's GP posterior (a batched `GPPosterior`): what ``propose`` maximises UCB of.
+    Body b's depends on its own rows of ``state`` alone."""
+    return jax.vmap(lambda X, y, count, mask: _posterior(X, y, count, mask, config))(
+        state.X, state.y, state.count, state.dim_mask)
+
+
 def _propose_ucb(state: BOState, config: BOConfig) -> jax.Array:
-    def one(key, X, y, count, mask):
-        post = _posterior(X, y, count, mask, config)
+    def one(key, count, post):
         x, _ = maximise_ucb(jax.random.fold_in(key, count), post, config.kappa, config.maximiser)
         return x
 
-    return jax.vmap(one)(state.key, state.X, state.y, state.count, state.dim_mask)
+    return jax.vmap(one)(state.key, state.count, posteriors(state, config))
 
 
 def propose(state: BOState, config: BOConfig) -> jax.Array:

@@ -60,15 +60,39 @@ def test_maximiser_at_least_as_strong_as_random_plus_lbfgsb(seed):
     assert float(v) >= ref_v - 1e-3 * scale
 
 
-def test_batched_maximiser_matches_single_bodies():
+def test_a_body_of_the_batched_maximiser_is_maximised_on_its_own():
+    """`maximise_ucb_batch`: a body's result depends on its own key and posterior alone, bit
+    for bit, in a batch of the same shape whose other bodies are replaced (the shape the
+    stream keeps for a chunk: `lifetime.chunk_learning`); and what it reports is the UCB of
+    its own posterior at the point it returns, inside its own box.  A batch of one shape is
+    not compared with single bodies for equality: the maximiser's top-k, accept/reject and
+    argmax decisions may flip on rounding that differs with the shape and the instruction
+    set (test_learn_bo compares posteriors across shapes, with a float32 tolerance).
+
+    Catches a vmap that mixes bodies: every body maximising with body 0's key or posterior
+    (in_axes None), results returned in another body's row."""
     cfg = MaximiserConfig(n_random=512, n_perturb=512, n_refine_starts=4, refine_steps=8,
                           candidate_chunk=256)
-    posts = [make_posterior(s)[0] for s in range(3)]
-    stacked = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *posts)
-    keys = jax.random.split(jax.random.key(0), 3)
-    xb, vb = jax.jit(lambda k, p: maximise_ucb_batch(k, p, KAPPA, cfg))(keys, stacked)
-    single = jax.jit(lambda k, p: maximise_ucb(k, p, KAPPA, cfg))
-    for i, p in enumerate(posts):
-        x1, v1 = single(keys[i], p)
-        np.testing.assert_allclose(xb[i], x1, rtol=1e-5, atol=1e-6)
-        np.testing.assert_allclose(vb[i], v1, rtol=1e-5)
+    posts = [make_posterior(s, d=d)[0] for s, d in enumerate([10, 4, 7, 12, 2])]  # D_max 16
+    keys = jax.random.split(jax.random.key(0), 5)
+    batched = jax.jit(lambda k, p: maximise_ucb_batch(k, p, KAPPA, cfg))
+
+    def run(idx):
+        stacked = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *[posts[i] for i in idx])
+        x, v = batched(keys[np.array(idx)], stacked)
+        return np.asarray(x), np.asarray(v)
+
+    xa, va = run([0, 1, 2])
+    xb, vb = run([3, 1, 4])  # body 1 kept, its neighbours replaced
+    xc, vc = run([0, 4, 2])  # bodies 0 and 2 kept
+    np.testing.assert_array_equal(xa[1], xb[1])
+    np.testing.assert_array_equal(va[1], vb[1])
+    np.testing.assert_array_equal(xa[[0, 2]], xc[[0, 2]])
+    np.testing.assert_array_equal(va[[0, 2]], vc[[0, 2]])
+    assert not np.array_equal(xa[0], xb[0]) and not np.array_equal(xa[1], xc[1])  # premise
+    for i, p in enumerate(posts[:3]):
+        d = int(np.asarray(p.dim_mask).sum())
+        assert np.all(xa[i, d:] == 0) and np.all((xa[i] >= 0) & (xa[i] <= 1))
+        # One float32 UCB evaluation of the same posterior at one point in another shape:
+        # rtol 1e-5 as in the test above (values ~1, float32 eps 1.2e-7).
+        np.testing.assert_allclose(float(ucb(p, jnp.asarray(xa[i])[None], KAPPA)[0]), va[i], rtol=1e-5)

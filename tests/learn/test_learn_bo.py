@@ -1,4 +1,4 @@
-"""BO loop: beats random search, batch == one-by-one, budget 1, non-finite fitness."""
+"""BO loop: beats random search, a body's run is its own in any batch, budget 1, non-finite fitness."""
 
 import jax
 import jax.numpy as jnp
@@ -73,32 +73,136 @@ def _jax_objective(x):
     return -jnp.sum((x - 0.37) ** 2 * jnp.arange(1, x.shape[-1] + 1), axis=-1)
 
 
-def test_batch_equals_bodies_one_by_one():
+def _np_objective(x):
+    """Per-row objective in NumPy (row b's value depends on row b alone)."""
+    x = np.asarray(x, np.float64)
+    return -np.sum((x - 0.37) ** 2 * np.arange(1, x.shape[-1] + 1), axis=-1)
+
+
+def test_a_body_learns_the_same_whatever_else_is_in_its_batch():
+    """What the stream promises (mjxevo.stream, lifetime.chunk_learning): a chunk learns in a
+    state of its own fixed size, so a body's run may depend on its row of the state and on
+    the state's shape, never on what the other rows hold.  Same shape, same program: equal
+    bit for bit, on any instruction set.  (Bodies of batches of other shapes are compared
+    one step at a time, with a float32 tolerance, in the next test: BO is not bit-for-bit
+    batch-size invariant, and UCB steps amplify rounding, see `mjxevo.learn.bo`.)
+
+    The product's path: the host loop of `propose_jit`/`tell_jit`, as `chunk_learning`.
+    Catches a vmapped proposal that mixes bodies (e.g. every body maximising UCB with body
+    0's key, or with body 0's data), and results handed to the wrong body (a `tell` that
+    stores a neighbour's fitness)."""
     config = BOConfig(budget=8, n_init=2, maximiser=SMALL)
-    mask = learn.dim_mask_for([2, 5, 3], 5)
-    keys = jax.random.split(jax.random.key(7), 3)
-    batch = learn.learn_fused(_jax_objective, None, mask, config, keys=keys)
-    for b in range(3):
-        single = learn.learn_fused(_jax_objective, None, mask[b:b + 1], config, keys=keys[b:b + 1])
-        np.testing.assert_allclose(single.X[0], batch.X[b], rtol=1e-5, atol=1e-6)
-        np.testing.assert_allclose(single.y[0], batch.y[b], rtol=1e-5, atol=1e-6)
-        np.testing.assert_allclose(single.best_fitness[0], batch.best_fitness[b], rtol=1e-5)
+    k = jax.random.split(jax.random.key(7), 6)
+
+    def run(dims, idx):
+        return learn.learn(_np_objective, None, learn.dim_mask_for(dims, 5), config, keys=k[np.array(idx)])
+
+    a = run([2, 5, 3], [0, 1, 2])
+    b = run([4, 5, 1], [3, 1, 4])  # body 1 kept, its neighbours replaced
+    c = run([2, 3, 3], [0, 5, 2])  # bodies 0 and 2 kept, the middle one replaced
+    for other, rows in ((b, [1]), (c, [0, 2])):
+        for field in ("X", "y", "best_fitness", "best_params"):
+            np.testing.assert_array_equal(np.asarray(getattr(a, field))[rows], np.asarray(getattr(other, field))[rows], err_msg=field)
+        changed = [r for r in range(3) if r not in rows]
+        assert not np.array_equal(np.asarray(a.X)[changed], np.asarray(other.X)[changed])  # premise: the neighbours differ
+    assert np.all(np.asarray(a.count) == 8) and np.all(np.asarray(a.X)[0, :, 2:] == 0)
 
 
-def test_host_loop_matches_fused_loop_and_schedule():
+def _matern(A, length_scale):
+    r = np.sqrt(((A[:, None, :] - A[None, :, :]) ** 2).sum(-1)) / length_scale
+    return (1 + np.sqrt(5) * r + 5 / 3 * r**2) * np.exp(-np.sqrt(5) * r)
+
+
+_fit = jax.jit(learn.fit, static_argnums=(4, 5))
+_predict = jax.jit(learn.predict, static_argnums=2)
+
+
+def test_a_body_in_a_padded_batch_has_the_posterior_it_has_alone():
+    """One step, the same data: the GP posterior that `propose` maximises UCB of
+    (`bo.posteriors`) for each body of a padded batch (D_max 5, N_max 8, 6 observations,
+    garbage in the queries' padding dimensions) equals the body's posterior alone in tight
+    buffers ([6, d], no padding), computed in float64 by an independent reference.
+
+    Batches of different shapes are compared one step at a time, never over a run: their
+    float32 rounding differs with the shape and the instruction set, and sequential UCB steps
+    amplify it (the test this one replaced compared 8-step runs to 1e-5 and failed on CPUs
+    without AVX-512).  The tolerance is float32's: TOL below, next to the error of the body
+    alone in float32.
+
+    Catches a vmapped posterior that mixes bodies (body 0's observations used for every body,
+    a batch-wide standardisation) and a body's padding dimensions leaking into its distances
+    (queries carry garbage there) or padding observations into its fit."""
+    from test_learn_gp import LENGTH_SCALE, numpy_posterior
+
+    config = BOConfig(budget=8, n_init=2, length_scale=LENGTH_SCALE, maximiser=SMALL)
+    dims = [2, 5, 3]
+    state = learn.init(jax.random.key(3), learn.dim_mask_for(dims, 5), config)
+    rng = np.random.default_rng(0)
+    for _ in range(6):
+        x = rng.uniform(size=(3, 5))  # garbage in the padding dimensions: tell masks it out
+        state = learn.tell_jit(state, jnp.asarray(x, jnp.float32), jnp.asarray(_np_objective(x * np.asarray(state.dim_mask)) + 3.0, jnp.float32))
+    posts = jax.jit(learn.posteriors, static_argnums=1)(state, config)
+    X, y = np.asarray(state.X, np.float64), np.asarray(state.y, np.float64)
+    queries = rng.uniform(size=(3, 64, 5))
+    queries[:, :4, :] = X[:, :4, :] + 1e-3  # next to the data, where variance is ~0
+    queries[:, 4:8, :] = X[:, :4, :]  # on it
+    garbage = rng.uniform(size=queries.shape)
+    # float32 error of the posterior, relative to the targets' std (mean) and its square
+    # (variance): a float32 solve errs by about n cond(K) eps32 = 6 x 10 x 6e-8 ~ 4e-6 here
+    # (cond(K) <= 10 for these well-spread points, 9.8 at most: asserted), and the matmul distance form
+    # (the maximiser's screening) adds ~1e-6 near the data.  Measured <= 5e-6 for the batch
+    # and for the body alone under SSE4.2 and AVX2; TOL leaves a factor 20 for other CPUs.
+    # The wrong implementations named above are off by far more (see the docstring's list).
+    TOL = 1e-4
+    for b, d in enumerate(dims):
+        mu_ref, var_ref, std = numpy_posterior(X[b, :6, :d], y[b, :6], queries[b, :, :d], LENGTH_SCALE, config.jitter)
+        assert np.linalg.cond(_matern(X[b, :6, :d], LENGTH_SCALE)) <= 10.0  # the premise of TOL
+        post_b = jax.tree_util.tree_map(lambda a: a[b], posts)
+        padded_q = queries[b].copy()
+        padded_q[:, d:] = garbage[b, :, d:]
+        alone = _fit(jnp.asarray(X[b, :6, :d], jnp.float32), jnp.asarray(y[b, :6], jnp.float32),
+                     jnp.ones(6, bool), jnp.ones(d, bool), LENGTH_SCALE, config.jitter)
+        for name, post, q in (("batch", post_b, padded_q), ("alone", alone, queries[b, :, :d])):
+            for exact in (True, False):  # the maximiser screens with the matmul form
+                mu, var = _predict(post, jnp.asarray(q, jnp.float32), exact)
+                err_mu = np.max(np.abs(np.asarray(mu) - mu_ref)) / std
+                err_var = np.max(np.abs(np.asarray(var) - var_ref)) / std**2
+                assert err_mu < TOL and err_var < TOL, (b, name, exact, err_mu, err_var)
+
+
+def test_fused_loop_takes_the_host_loops_steps():
+    """`learn_fused` (one fori_loop) runs the host loop's algorithm: its first sample is the
+    Latin hypercube row, each sample's fitness is the objective's at that sample, and each
+    UCB sample is what the host loop's step (`propose_jit`) proposes from the fused run's own
+    state before it, compared one step at a time.  The two runs are not compared whole: two
+    programs round differently (and differently on each instruction set), and sequential
+    UCB steps amplify it, as for batches of different shapes.
+
+    Per step the proposals are compared by their UCB under that step's posterior (the
+    maximiser's objective): a near-tie may flip the chosen point on one ulp, not its value.
+
+    Catches a fused loop that proposes from a stale state (no tell between proposals: it
+    repeats its sample), folds a body's key with the step instead of its count, or stores
+    another sample or fitness than it evaluated."""
     config = BOConfig(budget=10, maximiser=SMALL)  # n_init = 1
     mask = learn.dim_mask_for([4, 2], 4)
     fused = learn.learn_fused(_jax_objective, jax.random.key(3), mask, config)
-    host = learn.learn(lambda x: np.asarray(_jax_objective(jnp.asarray(x))),
-                       jax.random.key(3), mask, config)
-    np.testing.assert_allclose(host.X, fused.X, rtol=1e-5, atol=1e-6)
+    X, y = np.asarray(fused.X), np.asarray(fused.y)
     assert np.all(np.asarray(fused.count) == 10)
-    # first sample is the LHS row, all samples distinct and inside the box
-    state = learn.init(jax.random.key(3), mask, config)
-    np.testing.assert_array_equal(fused.X[:, 0], state.initial_design[:, 0])
-    X = np.asarray(fused.X)
-    assert np.all((X >= 0) & (X <= 1))
+    assert np.all((X >= 0) & (X <= 1)) and np.all(X[1, :, 2:] == 0)
     assert len(np.unique(X[0].round(6), axis=0)) == 10
+    np.testing.assert_allclose(y, np.asarray(_jax_objective(jnp.asarray(X))), rtol=1e-6, atol=1e-7)
+    state = learn.init(jax.random.key(3), mask, config)
+    np.testing.assert_array_equal(X[:, 0], state.initial_design[:, 0])
+    ucb_of = jax.jit(lambda s, x: jax.vmap(lambda p, q: learn.ucb(p, q[None], config.kappa)[0])(learn.posteriors(s, config), x))
+    for t in range(config.budget):
+        x = learn.propose_jit(state, config)
+        if t >= config.n_init:
+            got, want = np.asarray(ucb_of(state, jnp.asarray(X[:, t]))), np.asarray(ucb_of(state, x))
+            # Both are float32 UCBs (~1) of one posterior: equal to a few ulps unless the
+            # steps differ (measured: bit-equal under SSE4.2, AVX2 and the default).
+            np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-6, err_msg=f"step {t}")
+        state = learn.tell_jit(state, jnp.asarray(X[:, t]), jnp.asarray(y[:, t]))
 
 
 def test_initial_design_is_latin_hypercube_per_body():
