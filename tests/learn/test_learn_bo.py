@@ -129,9 +129,9 @@ def test_a_body_in_a_padded_batch_has_the_posterior_it_has_alone():
     without AVX-512).  The tolerance is float32's: TOL below, next to the error of the body
     alone in float32.
 
-    Catches a vmapped posterior that mixes bodies (body 0's observations used for every body,
-    a batch-wide standardisation) and a body's padding dimensions leaking into its distances
-    (queries carry garbage there) or padding observations into its fit."""
+    Catches a vmapped posterior that mixes bodies (body 0's observations used for every
+    body), a body's padding dimensions leaking into its distances (exact or matmul form: the
+    queries carry garbage there) and its padding observations counted in its fit."""
     from test_learn_gp import LENGTH_SCALE, numpy_posterior
 
     config = BOConfig(budget=8, n_init=2, length_scale=LENGTH_SCALE, maximiser=SMALL)
@@ -178,12 +178,15 @@ def test_fused_loop_takes_the_host_loops_steps():
     programs round differently (and differently on each instruction set), and sequential
     UCB steps amplify it, as for batches of different shapes.
 
-    Per step the proposals are compared by their UCB under that step's posterior (the
-    maximiser's objective): a near-tie may flip the chosen point on one ulp, not its value.
+    The step compares the samples to 1e-4: the two programs run the same operations (the
+    samples are bit-equal under SSE4.2, AVX2 and the default ISA, measured), and 1e-4 is
+    twice the refinement's smallest step (refine_lr x refine_lr_decay = 5e-5), room for a
+    last accept that rounding flips, not for another maximiser run (it moves a sample by
+    more than 1e-2).
 
-    Catches a fused loop that proposes from a stale state (no tell between proposals: it
-    repeats its sample), folds a body's key with the step instead of its count, or stores
-    another sample or fitness than it evaluated."""
+    Catches a fused loop that proposes from a stale state (it repeats its first sample),
+    draws the maximiser's random numbers from other keys than the host loop (a body's key
+    folded once more), or stores another fitness than the objective's."""
     config = BOConfig(budget=10, maximiser=SMALL)  # n_init = 1
     mask = learn.dim_mask_for([4, 2], 4)
     fused = learn.learn_fused(_jax_objective, jax.random.key(3), mask, config)
@@ -191,17 +194,11 @@ def test_fused_loop_takes_the_host_loops_steps():
     assert np.all(np.asarray(fused.count) == 10)
     assert np.all((X >= 0) & (X <= 1)) and np.all(X[1, :, 2:] == 0)
     assert len(np.unique(X[0].round(6), axis=0)) == 10
-    np.testing.assert_allclose(y, np.asarray(_jax_objective(jnp.asarray(X))), rtol=1e-6, atol=1e-7)
+    np.testing.assert_allclose(y, np.asarray(_jax_objective(jnp.asarray(X))), rtol=1e-5)  # a 4-term float32 sum, another shape
     state = learn.init(jax.random.key(3), mask, config)
     np.testing.assert_array_equal(X[:, 0], state.initial_design[:, 0])
-    ucb_of = jax.jit(lambda s, x: jax.vmap(lambda p, q: learn.ucb(p, q[None], config.kappa)[0])(learn.posteriors(s, config), x))
     for t in range(config.budget):
-        x = learn.propose_jit(state, config)
-        if t >= config.n_init:
-            got, want = np.asarray(ucb_of(state, jnp.asarray(X[:, t]))), np.asarray(ucb_of(state, x))
-            # Both are float32 UCBs (~1) of one posterior: equal to a few ulps unless the
-            # steps differ (measured: bit-equal under SSE4.2, AVX2 and the default).
-            np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-6, err_msg=f"step {t}")
+        np.testing.assert_allclose(np.asarray(learn.propose_jit(state, config)), X[:, t], rtol=0, atol=1e-4, err_msg=f"step {t}")
         state = learn.tell_jit(state, jnp.asarray(X[:, t]), jnp.asarray(y[:, t]))
 
 
