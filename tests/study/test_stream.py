@@ -70,18 +70,33 @@ def test_kill9_resume_progress_and_report_while_running(streamed, tmp_path):
     learned, or a report that fails on databases being written."""
     out = tmp_path / "killed"
     log = tmp_path / "stderr.txt"
+    hold = tmp_path / "hold"
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     with open(log, "w") as err:
-        # Progress every 0.2 s instead of 10 s, so that a short study prints several lines.
-        script = ("import sys; from mjxevo import stream, study; stream.PROGRESS_INTERVAL = 0.2; "
-                  f"sys.exit(study.main([{str(MIXED)!r}, '--out', {str(out)!r}]))")
+        # Progress every 0.2 s instead of 10 s, so that a short study prints several lines;
+        # while the file `hold` exists the stream waits before its next step, so that the
+        # study cannot finish while this process writes a report (seconds on a loaded CPU).
+        script = "\n".join([
+            "import os, sys, time",
+            "from mjxevo import stream, study",
+            "stream.PROGRESS_INTERVAL = 0.2",
+            "step = stream.Stream.step",
+            "def held_step(self):",
+            f"    while os.path.exists({str(hold)!r}):",
+            "        time.sleep(0.02)",
+            "    return step(self)",
+            "stream.Stream.step = held_step",
+            f"sys.exit(study.main([{str(MIXED)!r}, '--out', {str(out)!r}]))",
+        ])
         proc = subprocess.Popen([sys.executable, "-c", script], cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=err)
     slow = out / "hills-b3" / "c2-s0" / "run.sqlite"
     reports = []
     deadline = time.time() + 300
     while _gens(slow) < 2 and proc.poll() is None and time.time() < deadline:
         if _gens(out / "flat-b1" / "c1-s0" / "run.sqlite") and len(reports) < 2:
+            hold.touch()  # the stream finishes its step and waits; its writer thread may still write
             res = report.write_report(out, tmp_path / f"report{len(reports)}")  # while the stream writes
+            hold.unlink()
             reports.append((res["n_runs_found"], len(res["incomplete_runs"])))
         time.sleep(0.05)
     assert proc.poll() is None, "the study finished before it could be killed"
