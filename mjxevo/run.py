@@ -42,6 +42,9 @@ class UsageError(Exception):
 class RunConfig:
     seed: int = 0
     backend: str = "auto"
+    # --backend hybrid: the share of each handle's bodies simulated on the GPU (the rest on
+    # MuJoCo C); None: measured by the calibration at the start, then stored with the run.
+    gpu_share: float | None = None
     physics: str = C.DEFAULT_PHYSICS
     generations: int = 495
     body: C.BodyConfig = field(default_factory=C.BodyConfig)
@@ -109,7 +112,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--offspring", type=int, help="offspring per generation, even (default 10)")
     p.add_argument("--learner", help=f"lifetime learner: {', '.join(LEARNERS)} (default bo)")
     p.add_argument("--lamarckian", action="store_true", default=None, help="write learned controllers back into the genotype")
-    p.add_argument("--backend", help=f"simulator: {', '.join(BACKENDS)} (default auto: the one measured fastest for the batch; mujoco without a GPU)")
+    p.add_argument("--backend", help=f"simulator: {', '.join(BACKENDS)} (default auto: the one this machine measures fastest for the batch at the start; mujoco without a GPU)")
+    p.add_argument("--gpu-share", type=float, help="with --backend hybrid: the share of each step's bodies on MuJoCo Warp, the rest on MuJoCo C (default: calibrated at the start and stored)")
     p.add_argument("--physics", help=f"physics preset: {_presets_help()} (default {C.DEFAULT_PHYSICS})")
     p.add_argument("--hill-height", type=float, help="override the hills' height in m (paper 0.35; the authors' run simulated 0.1225)")
     p.add_argument("--max-modules", type=int, help="maximum body size, core included (default 30)")
@@ -164,6 +168,7 @@ SHORTHANDS: dict[str, tuple[str, ...]] = {
     "duration": ("control", "duration"),
     "seed": ("seed",),
     "backend": ("backend",),
+    "gpu_share": ("gpu_share",),
     "physics": ("physics",),
 }
 RUN_LISTS = {"controllers": ("control", "n_controllers"), "seeds": ("seed",)}  # several runs
@@ -173,6 +178,7 @@ _TOP_LEVEL_FILE_KEYS = set(SHORTHANDS) | set(RUN_LISTS) | set(HOST_KEYS)
 C.RULES["RunConfig"] = {
     "seed": C.Check(lo=0),
     "backend": C.Check(allowed="mjxevo.sim:BACKENDS"),
+    "gpu_share": C.Check(0, 1),
     "physics": C.Check(allowed="mjxevo.config:PHYSICS_PRESETS"),
     "generations": C.Check(lo=0),
 }
@@ -384,6 +390,8 @@ def _build(values: dict, req: Request, controllers: int, seed: int) -> RunConfig
     try:
         cfg = C.from_dict(RunConfig, d)
         C.physics_preset(cfg.physics).substeps(cfg.control.control_dt)
+        if cfg.gpu_share is not None and cfg.backend != "hybrid":
+            raise UsageError(f"{req.label(('gpu_share',))}: only with backend hybrid (the backend is {cfg.backend!r})")
     except C.ConfigValueError as e:
         paths = [tuple(f.split(".")) for f in e.fields] or [()]
         label = next((req.label(p) for p in paths if any(q[: len(p)] == p for q in req.values)), e.fields[0] if e.fields else "config")
@@ -724,14 +732,16 @@ class GenerationRecord:
     stats: dict
 
 
-def record_generation(run: RunState, plan: GenerationPlan, outcomes: list, backend_name: str) -> GenerationRecord:
-    """Select survivors and advance the run in memory; returns what to write."""
+def record_generation(run: RunState, plan: GenerationPlan, outcomes: list, backend_name: str | list[str]) -> GenerationRecord:
+    """Select survivors and advance the run in memory; returns what to write.  ``backend_name``:
+    the simulator of every body, or one per body (`row_backends`: a hybrid's placement)."""
     from mjxevo.evolve import select_survivors
     from mjxevo.lifetime import write_back
 
     cfg, generation = run.cfg, plan.generation
     new_members, rows = [], []
-    for body, (p1, p2, mutation, bound_hit), o in zip(plan.bodies, plan.meta, outcomes):
+    names = [backend_name] * len(plan.bodies) if isinstance(backend_name, str) else backend_name
+    for body, (p1, p2, mutation, bound_hit), o, simulator in zip(plan.bodies, plan.meta, outcomes, names):
         stored_body = write_back(body, o.params) if cfg.learn.lamarckian else body
         member = Member(run.next_id, stored_body, o.fitness)
         run.next_id += 1
@@ -741,7 +751,7 @@ def record_generation(run: RunState, plan: GenerationPlan, outcomes: list, backe
             "genotype": stored_body.to_json(), "n_modules": body.n_modules, "n_hinges": body.n_hinges,
             "learn_dim": int(len(o.params)), "fitness": o.fitness, "n_evaluations": int(len(o.samples_y)),
             "learned_params": [float(v) for v in o.params], "nonfinite": o.nonfinite,
-            "backend": backend_name,
+            "backend": simulator,
             "samples": [(float(y), [float(v) for v in x]) for x, y in zip(o.samples_x, o.samples_y)],
         })
     if generation == 0:
@@ -763,7 +773,7 @@ def record_generation(run: RunState, plan: GenerationPlan, outcomes: list, backe
     return GenerationRecord(generation, rows, [m.id for m in population], stats)
 
 
-def commit_generation(run: RunState, plan: GenerationPlan, outcomes: list, backend_name: str, timing: dict, checkpoint_state: dict) -> None:
+def commit_generation(run: RunState, plan: GenerationPlan, outcomes: list, backend_name: str | list[str], timing: dict, checkpoint_state: dict) -> None:
     """Record the generation, write it in one transaction, then checkpoint.
 
     The checkpoint (`backend_state`: the array state a resumed run needs) follows the
@@ -790,8 +800,23 @@ def step_generation(backend, runs: list[RunState], progress: Progress | None) ->
     wall = time.perf_counter() - t0
     n_evals_all = sum(len(o.samples_y) for outs in outcomes for o in outs)
     timing = {"wall_s": wall, "evals_per_s": n_evals_all / max(wall, 1e-9), "compiles": backend.compiles - compiles0}
+    names = row_backends(backend, [b for plan in plans for b in plan.bodies], backend.batch_size)
+    start = 0
     for run, plan, outs in zip(runs, plans, outcomes):
-        commit_generation(run, plan, outs, backend.name, timing, backend_state(backend, generation))
+        n = len(plan.bodies)
+        commit_generation(run, plan, outs, names if isinstance(names, str) else names[start : start + n], timing, backend_state(backend, generation))
+        start += n
+
+
+def row_backends(backend, bodies: list[Body], chunk: int) -> str | list[str]:
+    """The simulator of each body when handles of ``chunk`` bodies were prepared from
+    ``bodies`` in order: a hybrid backend's placement (GPU or MuJoCo C), else its name."""
+    placement = getattr(backend, "placement", None)
+    if placement is None:
+        return backend.name
+    from mjxevo.lifetime import chunk_slices
+
+    return [name for part in chunk_slices(len(bodies), chunk) for name in placement(bodies[part])]
     if progress is not None:
         best = max(max(m.fitness for m in r.population) for r in runs)
         mean = float(np.mean([np.mean([m.fitness for m in r.population]) for r in runs]))
@@ -823,22 +848,85 @@ def restore_backend(backend, state: dict | None) -> None:
     sim.template_growths = int(state["template_growths"])
 
 
+# ---- which backend: as asked, as stored, or calibrated (mjxevo.sim.calibrate) -----------------------
+
+
+def initial_bodies(cfg: RunConfig) -> list[Body]:
+    """A run's generation-0 bodies (what `plan_generation` draws for it)."""
+    from mjxevo.evolve import initial_population
+
+    return initial_population(generation_rng(cfg.seed, 0), cfg.evolve.population, cfg.body, cfg.control.n_controllers)
+
+
+def sim_settings(cfg: RunConfig):
+    from mjxevo.sim import SimSettings
+
+    return SimSettings(cfg.body, cfg.terrain, C.physics_preset(cfg.physics), cfg.control, cfg.fitness)
+
+
+def calibration_sample(configs: list[RunConfig], batch: int, handle_sizes: list[int]):
+    """What a calibration times: the runs that would share the largest template backend,
+    with their own terrains and initial bodies, at ``batch`` bodies per step."""
+    from mjxevo.sim import shared_backends
+    from mjxevo.sim.calibrate import Sample
+
+    members, shared, world = max(shared_backends(["hybrid"] * len(configs), [sim_settings(c) for c in configs]), key=lambda m: len(m[0]))
+    return Sample(shared, world, [(configs[i].terrain, initial_bodies(configs[i])) for i in members], batch, handle_sizes)
+
+
+def stored_decision(folders: list[Path]):
+    """The backend (and gpu_share) the first of these run folders with a completed generation
+    was simulated with, or None."""
+    from mjxevo.sim.calibrate import Decision
+
+    for folder in folders:
+        if folder is not None and (folder / "run.sqlite").exists():
+            st = stored_run(folder)
+            if st.generations > 0 and st.config is not None:
+                return Decision(st.config["backend"], st.config.get("gpu_share"))
+    return None
+
+
+def decide_backends(configs: list[RunConfig], folders: list[Path], batch: int, handle_sizes: list[int], cache_dir: Path | None,
+                    workers: int | None = None, quiet: bool = True) -> list[RunConfig]:
+    """Each config with its backend resolved (never auto; hybrid with its gpu_share), decided
+    once per distinct request: as asked, as the runs' databases store it, or by calibrating
+    this machine on the runs' own bodies (cached in ``cache_dir``); says which and why."""
+    from mjxevo.sim.calibrate import decide
+
+    out = list(configs)
+    requests: dict[tuple, list[int]] = {}
+    for i, cfg in enumerate(configs):
+        requests.setdefault((cfg.backend, cfg.gpu_share), []).append(i)
+    for (request, share), members in requests.items():
+        try:
+            d = decide(request, lambda: calibration_sample([configs[i] for i in members], batch, handle_sizes), gpu_share=share,
+                       stored=stored_decision([folders[i] for i in members]), cache_dir=cache_dir, workers=workers,
+                       log=(lambda msg: None) if quiet else None)
+        except ValueError as e:
+            raise UsageError(str(e)) from None
+        if d.reason and not quiet:
+            shown = f"hybrid (gpu_share {d.gpu_share:g})" if d.backend == "hybrid" else d.backend
+            print(f"--backend {request} -> {shown}: {d.reason}", file=sys.stderr)
+        for i in members:
+            out[i] = dataclasses.replace(configs[i], backend=d.backend, gpu_share=d.gpu_share)
+    return out
+
+
 def run_group(runs_cfg: list[RunConfig], out: Path, resume: bool, workers: int | None = None, quiet: bool = False, devices: int | None = None) -> list[RunState]:
     """Run (or resume) several runs that share the same learning budget and terrain."""
-    from mjxevo.sim import SimSettings, make_backend, resolve_backend
+    from mjxevo.sim import make_backend
 
+    batch_size = runs_cfg[0].evolve.offspring * len(runs_cfg)
+    runs_cfg = decide_backends(runs_cfg, [out / cfg.name for cfg in runs_cfg], batch_size, [batch_size], out, workers, quiet)
     first = runs_cfg[0]
-    batch_size = first.evolve.offspring * len(runs_cfg)
-    resolved, reason = resolve_backend(first.backend, batch_size)
-    if reason and not quiet:
-        print(f"--backend {first.backend} -> {resolved}: {reason}", file=sys.stderr)
     runs: list[RunState] = []
     try:
         for cfg in runs_cfg:
-            runs.append(RunState(cfg, out / cfg.name, resume, resolved, quiet))
-        settings = SimSettings(first.body, first.terrain, C.physics_preset(first.physics), first.control, first.fitness)
+            runs.append(RunState(cfg, out / cfg.name, resume, cfg.backend, quiet))
+        settings = sim_settings(first)
         try:
-            backend = make_backend(resolved, settings, batch_size=batch_size, workers=workers, devices=devices)
+            backend = make_backend(first.backend, settings, batch_size=batch_size, workers=workers, devices=devices, gpu_share=first.gpu_share)
         except ValueError as e:
             raise UsageError(str(e)) from None
     except BaseException:
@@ -897,14 +985,13 @@ def resume_configs(a: argparse.Namespace) -> tuple[list[RunConfig], dict]:
     if absent or not chosen:
         raise UsageError(f"--resume: {out} holds no run {', '.join(absent) or 'of the asked ones'} (it holds {', '.join(st.folder.name for st in stored)}); "
                          "--resume never starts a run: start new ones with another --out")
-    from mjxevo.sim import resolve_backend
-
     configs, differences = [], {}
     for st in chosen:
         base = {k: v for k, v in st.config.items() if k not in DERIVED_CONFIG_KEYS}
         values = _with_values(base, req)
         cfg = _build(values, req, st.config["control"]["n_controllers"], st.config["seed"])
-        asked = dict(cfg.deterministic_dict(), backend=resolve_backend(cfg.backend, cfg.evolve.offspring * len(chosen))[0])
+        # auto keeps what the run was decided with (mjxevo.sim.calibrate.decide: stored first)
+        asked = dict(cfg.deterministic_dict(), backend=st.config["backend"] if cfg.backend == "auto" else cfg.backend)
         if st.generations > 0:  # a run with no completed generation may start again with anything
             for d in config_differences(st.config, asked):
                 path = tuple(d.split(":")[0].split("."))

@@ -40,7 +40,6 @@ from pathlib import Path
 
 import numpy as np
 
-from mjxevo import config as C
 from mjxevo import run as R
 
 PROGRESS_INTERVAL = 10.0  # seconds between progress lines (and one whenever a run finishes)
@@ -301,15 +300,20 @@ class Stream:
         timing = {"wall_s": wall, "evals_per_s": (self.evaluations - f.evaluations0) / max(wall, 1e-9),
                   "compiles": _compiles(r.backend) - f.compiles0}
         outcomes = [o for c in f.chunks for o in c.outcomes]
+        names = [n for c in f.chunks for n in _names(R.row_backends(r.backend, c.bodies, len(c.bodies)), len(c.bodies))]
         state = R.backend_state(r.backend, f.plan.generation)  # a snapshot now, if written later
         if self.writer is None:
-            R.commit_generation(r.state, f.plan, outcomes, r.backend.name, timing, state)
+            R.commit_generation(r.state, f.plan, outcomes, names, timing, state)
         else:
-            self.writer.submit(r.state, R.record_generation(r.state, f.plan, outcomes, r.backend.name), timing, state)
+            self.writer.submit(r.state, R.record_generation(r.state, f.plan, outcomes, names), timing, state)
         r.flight = None
         self.seconds["commit"] += time.perf_counter() - t0
         if r.state.done and self.progress is not None:
             self.progress.update(self, force=True)
+
+
+def _names(names: str | list[str], n: int) -> list[str]:
+    return [names] * n if isinstance(names, str) else names
 
 
 def _compiles(backend) -> int:
@@ -324,54 +328,56 @@ def _distinct(backends: list) -> list:
 # ---- building a stream from run configs ------------------------------------------------------------
 
 
-def resolve_stream_backends(configs: list[R.RunConfig], quiet: bool = True) -> list[str]:
-    """Each run's backend.  ``auto`` is resolved for the stream's width (one generation of
-    every run at once: the batch a stream step has), saying once which it chose and why."""
-    from mjxevo.sim import resolve_backend
-
+def resolve_stream_backends(configs: list[R.RunConfig], folders: list[Path] | None = None, cache_dir: Path | None = None,
+                            workers: int | None = None, quiet: bool = True) -> list[R.RunConfig]:
+    """Each run's config with its backend resolved (`run.decide_backends`): ``auto`` and
+    ``hybrid`` are decided for the stream's width (one generation of every run at once: the
+    batch a stream step has) and its handles (each run's offspring), as the runs' databases
+    store it or by a calibration cached in ``cache_dir``; says once which and why."""
     width = sum(cfg.evolve.offspring for cfg in configs)
-    resolved, said = [], set()
-    for cfg in configs:
-        name, reason = resolve_backend(cfg.backend, width)
-        resolved.append(name)
-        if reason and not quiet and (cfg.backend, name) not in said:
-            said.add((cfg.backend, name))
-            print(f"--backend {cfg.backend} -> {name}: {reason}", file=sys.stderr)
-    return resolved
+    return R.decide_backends(configs, folders or [None] * len(configs), width, [cfg.evolve.offspring for cfg in configs],
+                             cache_dir, workers, quiet)
 
 
 def make_stream_backends(configs: list[R.RunConfig], workers: int | None = None, devices: int | None = None,
-                         quiet: bool = False, resolved: list[str] | None = None) -> list:
+                         quiet: bool = False, cache_dir: Path | None = None) -> list:
     """One backend per set of runs that can share rollouts (`mjxevo.sim.shared_backends`);
     returns the backend of each run.  A backend's batch is the sum of its runs' offspring,
-    i.e. one generation of every run at once."""
-    from mjxevo.sim import SimSettings, make_backend, shared_backends
+    i.e. one generation of every run at once.  Configs not yet resolved are resolved first
+    (`resolve_stream_backends`)."""
+    from mjxevo.sim import make_backend, shared_backends
 
-    if resolved is None:
-        resolved = resolve_stream_backends(configs, quiet)
-    settings = [SimSettings(c.body, c.terrain, C.physics_preset(c.physics), c.control, c.fitness) for c in configs]
+    configs = resolve_stream_backends(configs, cache_dir=cache_dir, workers=workers, quiet=quiet)
+    settings = [R.sim_settings(c) for c in configs]
     of_run = [None] * len(configs)
-    for members, shared, world in shared_backends(resolved, settings):
-        capacity = sum(configs[i].evolve.offspring for i in members)
-        try:
-            backend = make_backend(resolved[members[0]], shared, batch_size=capacity, workers=workers, devices=devices, world=world)
-        except ValueError as e:
-            raise R.UsageError(str(e)) from None
-        for i in members:
-            of_run[i] = backend
+    kinds: dict[tuple, list[int]] = {}  # runs of one backend and share
+    for i, c in enumerate(configs):
+        kinds.setdefault((c.backend, c.gpu_share), []).append(i)
+    for (name, share), runs in kinds.items():
+        for members, shared, world in shared_backends([name] * len(runs), [settings[i] for i in runs]):
+            members = [runs[m] for m in members]
+            capacity = sum(configs[i].evolve.offspring for i in members)
+            try:
+                backend = make_backend(name, shared, batch_size=capacity, workers=workers, devices=devices, world=world,
+                                       gpu_share=share, handle_sizes=[configs[i].evolve.offspring for i in members])
+            except ValueError as e:
+                raise R.UsageError(str(e)) from None
+            for i in members:
+                of_run[i] = backend
     return of_run
 
 
 def run_stream(entries: list[tuple[R.RunConfig, Path]], resume: bool = True, workers: int | None = None, quiet: bool = False,
-               devices: int | None = None, progress_interval: float | None = None) -> list[R.RunState]:
-    """Run (or resume) every run in ``entries`` (config, run folder) in one stream."""
+               devices: int | None = None, progress_interval: float | None = None, calibration_dir: Path | None = None) -> list[R.RunState]:
+    """Run (or resume) every run in ``entries`` (config, run folder) in one stream; a
+    calibration of the backend is cached in ``calibration_dir`` (a study: its folder)."""
     states: list[R.RunState] = []
     backends: list = []
     try:
-        resolved = resolve_stream_backends([cfg for cfg, _ in entries], quiet)
-        for (cfg, folder), name in zip(entries, resolved):
-            states.append(R.RunState(cfg, folder, resume, name))
-        backends = make_stream_backends([s.cfg for s in states], workers, devices, quiet, resolved)
+        resolved = resolve_stream_backends([cfg for cfg, _ in entries], [folder for _, folder in entries], calibration_dir, workers, quiet)
+        for cfg, (_, folder) in zip(resolved, entries):
+            states.append(R.RunState(cfg, folder, resume, cfg.backend))
+        backends = make_stream_backends([s.cfg for s in states], workers, devices, quiet)
         for backend in _distinct(backends):
             # A template only grows: the newest of its runs' checkpoints holds every earlier one.
             saved = [s.checkpoint for s, b in zip(states, backends) if b is backend and s.checkpoint is not None]

@@ -248,7 +248,8 @@ def _run_one_stream(label: str, entries: list, out: str, workers: int | None, qu
     from mjxevo.stream import run_stream
 
     t0 = time.perf_counter()
-    states = run_stream([(cfg, Path(out) / group / cfg.name) for group, cfg in entries], resume=True, workers=workers, quiet=quiet)
+    states = run_stream([(cfg, Path(out) / group / cfg.name) for group, cfg in entries], resume=True, workers=workers, quiet=quiet,
+                        calibration_dir=Path(out))
     return {
         "stream": label,
         "runs": [f"{group}/{s.cfg.name}" for (group, _), s in zip(entries, states)],

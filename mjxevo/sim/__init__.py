@@ -5,7 +5,10 @@
 - ``warp``: the same templates on MuJoCo Warp, each control tick one captured CUDA graph
   (needs ``warp-lang``: ``pip install -e ".[warp]"``; runs on Warp's CPU device without a GPU).
 - ``mujoco``: MuJoCo C, one native MjModel per body, parallel over CPU cores.
-- ``auto``: whichever was measured fastest for the batch it will run (`choose_backend`).
+- ``hybrid``: each handle's bodies split between MuJoCo Warp and MuJoCo C by a stored share,
+  both running at once (`mjxevo.sim.hybrid`).
+- ``auto``: whichever this machine measures fastest for the batch it will run: MuJoCo C
+  without a GPU, else a short calibration of the run's own bodies (`mjxevo.sim.calibrate`).
 
 The backend contract (`Backend`; a new backend, e.g. MuJoCo Warp, implements it):
 
@@ -48,20 +51,10 @@ from mjxevo.config import BodyConfig, ControlConfig, FitnessConfig, PhysicsConfi
 from mjxevo.control import hinge_genes
 from mjxevo.sim.cpu import CpuJob, CpuPool
 
-BACKENDS = ("auto", "mjx", "warp", "mujoco")
-TEMPLATE_BACKENDS = ("mjx", "warp")  # many bodies in one template (`mjx_backend.TemplateHost`)
-
-# What `auto` weighs: 30-s evaluations per second by bodies per BO step on one GPU, and MuJoCo
-# C per host core.  PROVISIONAL: raw 20-module hills body, `fast` preset, H200 (issue 11's
-# table; MuJoCo C 85.9 on 16 cores).  To be replaced by padded-template figures from
-# bench/bench_backends.py (bench/RESULTS.md); the default is `euler` now (issue 14), whose
-# cost on the GPU is not measured yet: on MuJoCo C it costs what `fast` costs (0.095-0.099 vs
-# 0.083-0.112 CPU s per evaluation).  Between measured batches: log-log interpolation.
-MEASURED_EVALS30_PER_S: dict[str, dict[int, float]] = {
-    "warp": {10: 5.5, 150: 73.3, 900: 373.0, 4096: 943.0},
-    "mjx": {10: 1.37, 150: 17.4, 900: 64.5, 4096: 110.0},
-}
-MUJOCO_EVALS30_PER_S_PER_CORE = 85.9 / 16
+BACKENDS = ("auto", "mjx", "warp", "mujoco", "hybrid")
+TEMPLATE_BACKENDS = ("mjx", "warp", "hybrid")  # many bodies in one template (`mjx_backend.TemplateHost`; hybrid: its GPU share)
+# What `auto` chooses from is measured on this machine at the start of a run or study
+# (`mjxevo.sim.calibrate`), not read from a table measured on another one.
 
 
 def accelerator_present() -> bool:
@@ -76,46 +69,20 @@ def warp_installed() -> bool:
     return find_spec("warp") is not None
 
 
-def _interpolate(table: dict[int, float], batch: int) -> float:
-    """Throughput at ``batch`` from measured points: log-log between them; below the smallest
-    proportional to the batch (a step costs the same), above the largest flat (saturated)."""
-    sizes = sorted(table)
-    if batch <= sizes[0]:
-        return table[sizes[0]] * batch / sizes[0]
-    if batch >= sizes[-1]:
-        return table[sizes[-1]]
-    xs, ys = np.log(np.array(sizes, float)), np.log(np.array([table[k] for k in sizes], float))
-    return float(np.exp(np.interp(np.log(batch), xs, ys)))
-
-
-def choose_backend(batch_size: int, accelerator: bool, cpu_cores: int, warp: bool,
-                   table: dict[str, dict[int, float]] | None = None,
-                   mujoco_per_core: float = MUJOCO_EVALS30_PER_S_PER_CORE) -> tuple[str, str]:
-    """(backend, one-line reason): the fastest measured for ``batch_size`` bodies per BO step.
-
-    Without an accelerator MuJoCo C wins everywhere (MJX and Warp on a CPU are 10-50x slower
-    per step); with one, the GPU backends' measured throughput at this batch is weighed
-    against MuJoCo C's on this host's cores."""
-    if not accelerator:
-        return "mujoco", "no GPU/TPU: MuJoCo C on the CPU cores"
-    table = MEASURED_EVALS30_PER_S if table is None else table
-    estimate = {"mujoco": mujoco_per_core * cpu_cores}
-    for name, points in table.items():
-        if name != "warp" or warp:
-            estimate[name] = _interpolate(points, batch_size)
-    best = max(estimate, key=estimate.get)
-    others = ", ".join(f"{n} {v:.0f}" for n, v in sorted(estimate.items(), key=lambda kv: -kv[1]) if n != best)
-    missing = "" if warp else "; warp-lang not installed"
-    return best, (f"~{estimate[best]:.0f} 30-s evaluations/s measured for {batch_size} bodies per BO step "
-                  f"(vs {others}; mujoco on {cpu_cores} cores{missing}; bench/RESULTS.md)")
+NO_GPU_REASON = "no GPU/TPU: MuJoCo C on the CPU cores"
 
 
 def resolve_backend(name: str, batch_size: int = 1) -> tuple[str, str | None]:
-    """(backend, reason): ``auto`` resolved for this batch size, with why; else as asked."""
+    """(backend, reason) where no measurement is needed: a named backend as asked, ``auto``
+    without an accelerator MuJoCo C.  ``auto`` on a GPU machine and ``hybrid`` without a
+    stored share are decided by a calibration (`mjxevo.sim.calibrate.decide`); here they
+    raise."""
     if name not in BACKENDS:
         raise ValueError(f"--backend {name!r}: allowed {', '.join(BACKENDS)}")
     if name == "auto":
-        return choose_backend(batch_size, accelerator_present(), len(os.sched_getaffinity(0)), warp_installed())
+        if not accelerator_present():
+            return "mujoco", NO_GPU_REASON
+        raise ValueError("--backend auto on a GPU machine is decided by a calibration (mjxevo.sim.calibrate.decide)")
     return name, None
 
 
@@ -157,10 +124,10 @@ def split_results(fitness: np.ndarray, nonfinite: np.ndarray, sizes: list[int]) 
 class MujocoBackend(Backend):
     name = "mujoco"
 
-    def __init__(self, settings: SimSettings, batch_size: int, workers: int | None = None):
+    def __init__(self, settings: SimSettings, batch_size: int, workers: int | None = None, processes: bool = False):
         self.s = settings
         self.batch_size = batch_size
-        self.pool = CpuPool(settings.control, settings.fitness, settings.body.geometry.joint_range, workers)
+        self.pool = CpuPool(settings.control, settings.fitness, settings.body.geometry.joint_range, workers, processes)
 
     def prepare(self, bodies: list[Body], context: list[Body] = (), terrain: TerrainConfig | None = None):
         s = self.s
@@ -176,8 +143,14 @@ class MujocoBackend(Backend):
 
     def evaluate_many(self, requests):
         """Every body of every request in one map over the pool (load-balanced)."""
+        return self.start_many(requests)()
+
+    def start_many(self, requests):
+        """`evaluate_many` started on the pool; returns ``collect()``, which waits for its
+        results (the workers simulate meanwhile: `HybridBackend` runs the GPU share then)."""
         jobs = [job for handle, learned in requests for job in self._jobs(handle, learned)]
-        return split_results(*self.pool.map(jobs), [len(handle) for handle, _ in requests])
+        collect = self.pool.map_async(jobs)
+        return lambda: split_results(*collect(), [len(handle) for handle, _ in requests])
 
     def close(self) -> None:
         self.pool.close()
@@ -372,8 +345,18 @@ class WarpBackend(MjxBackend):
 
 
 def make_backend(name: str, settings: SimSettings, batch_size: int, workers: int | None = None, devices: int | None = None,
-                 world: TerrainConfig | None = None):
+                 world: TerrainConfig | None = None, gpu_share: float | None = None, handle_sizes: list[int] | None = None):
+    """The backend ``name`` (resolved: not auto) for batches of ``batch_size``; ``hybrid``
+    needs its ``gpu_share`` (and takes the sizes of one step's handles, `HybridBackend`)."""
     resolved, _ = resolve_backend(name, batch_size)
+    if resolved == "hybrid":
+        from mjxevo.sim.hybrid import HybridBackend
+
+        if gpu_share is None:
+            raise ValueError("--backend hybrid needs a gpu_share (mjxevo.sim.calibrate.decide measures one)")
+        if gpu_share > 0 and not warp_installed():
+            raise ValueError("--backend hybrid: its GPU share runs on MuJoCo Warp; pip install -e \".[warp]\"")
+        return HybridBackend(settings, batch_size, gpu_share, workers=workers, devices=devices, world=world, handle_sizes=handle_sizes)
     if resolved == "mjx":
         return MjxBackend(settings, batch_size, workers=workers, devices=devices, world=world)
     if resolved == "warp":

@@ -174,16 +174,25 @@ def _quiet_resource_tracker() -> None:
             sys.warnoptions.remove(option)
 
 
-class CpuPool:
-    """Evaluates CpuJobs over worker processes (``spawn``: safe next to a JAX parent)."""
+def _arrays(out: list[tuple[float, bool]]) -> tuple[np.ndarray, np.ndarray]:
+    return np.array([o[0] for o in out], dtype=float), np.array([o[1] for o in out], dtype=bool)
 
-    def __init__(self, control: ControlConfig, fitness_cfg: FitnessConfig, joint_range: float, workers: int | None = None):
+
+class CpuPool:
+    """Evaluates CpuJobs over worker processes (``spawn``: safe next to a JAX parent).
+
+    With one worker the jobs run in the calling process, unless ``processes`` (a pool that
+    works beside the caller, as `map_async` needs for the hybrid backend's CPU share)."""
+
+    def __init__(self, control: ControlConfig, fitness_cfg: FitnessConfig, joint_range: float, workers: int | None = None,
+                 processes: bool = False):
         self.settings = (control, fitness_cfg, joint_range)
         self.workers = workers or max(1, len(os.sched_getaffinity(0)))
+        self.processes = processes
         self._pool = None
 
     def _ensure(self):
-        if self._pool is None and self.workers > 1:
+        if self._pool is None and (self.workers > 1 or self.processes):
             ctx = mp.get_context("spawn")
             _quiet_resource_tracker()
             main_thread = threading.current_thread() is threading.main_thread()
@@ -191,18 +200,24 @@ class CpuPool:
         return self._pool
 
     def map(self, jobs: list[CpuJob]) -> tuple[np.ndarray, np.ndarray]:
+        return self.map_async(jobs)()
+
+    def map_async(self, jobs: list[CpuJob]):
+        """Start the jobs; returns ``collect() -> (fitness, nonfinite)``, which waits for them.
+        With a pool the workers run while the caller goes on (the pool's own threads send
+        the jobs and receive the results); without one the jobs run in ``collect``."""
         if not jobs:
-            return np.zeros(0), np.zeros(0, dtype=bool)
+            return lambda: (np.zeros(0), np.zeros(0, dtype=bool))
         pool = self._ensure()
         if pool is None:
-            _init_worker(self.settings)
-            out = [_run_job(j) for j in jobs]
-        else:
-            chunk = max(1, len(jobs) // (4 * self.workers))
-            out = pool.map(_run_job, jobs, chunksize=chunk)
-        fitness = np.array([o[0] for o in out], dtype=float)
-        nonfinite = np.array([o[1] for o in out], dtype=bool)
-        return fitness, nonfinite
+            def collect():
+                _init_worker(self.settings)
+                return _arrays([_run_job(j) for j in jobs])
+
+            return collect
+        chunk = max(1, len(jobs) // (4 * self.workers))
+        pending = pool.map_async(_run_job, jobs, chunksize=chunk)
+        return lambda: _arrays(pending.get())
 
     def close(self) -> None:
         if self._pool is not None:

@@ -1,0 +1,339 @@
+"""Which backend, and for ``hybrid`` which split, this machine runs fastest: measured, not a table.
+
+At the start of a run or study, ``--backend auto`` (on a machine with a GPU) and
+``--backend hybrid`` (without a given ``gpu_share``) time short rollouts of the run's own
+bodies (their initial populations) on each backend that can run here, at the batch the run
+will have (a study: the stream's width, one generation of every run):
+
+- MuJoCo C: seconds per body on the hybrid's worker count (its cost grows with the bodies:
+  a step of k bodies on W workers costs c x max(k, W) / W);
+- the GPU backend (MuJoCo Warp): a step at the run's batch and at a quarter of it (a GPU
+  step costs about the same whatever its batch: a + b x k through the two);
+
+each scaled from `CALIBRATION_DURATION` to the run's simulated seconds.  Then the share f
+of each step's bodies on the GPU that minimises max(T_gpu(f n), T_c((1 - f) n)) is weighed
+against each backend alone: the split is chosen where it is predicted at least
+`HYBRID_MARGIN` faster than the faster of the two, else the faster alone (``hybrid`` then
+runs with a share of 0 or 1).  Without a GPU ``auto`` is MuJoCo C at once (MuJoCo Warp and
+MJX on a CPU device are emulations, 10-50x slower per step: MJX-NOTES).
+
+The decision is printed with its figures and cached in the output folder
+(`CALIBRATION_FILE`, one entry per machine and batch).  What decides a run's results is
+stored with the run (its config's ``backend`` and ``gpu_share``); a resumed run or study
+uses the stored decision and measures nothing (`decide`'s ``stored``), so its database is
+reproducible whatever this machine measures today.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import os
+import platform
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from mjxevo.body.genotype import Body
+from mjxevo.config import TerrainConfig
+
+CALIBRATION_FILE = "calibration.json"
+CALIBRATION_DURATION = 1.0  # simulated seconds per timed rollout (the study's are 30)
+HYBRID_MARGIN = 0.10  # a split must be predicted at least 10 % faster than the faster backend alone
+DISTINCT_BODIES = 64  # distinct bodies a calibration simulates (repeated to fill the batch)
+CPU_DEVICE_WORLDS = 16  # MuJoCo Warp on a CPU device: timed at most at this many worlds (it is linear there)
+
+
+@dataclass(frozen=True)
+class Decision:
+    """What a run is simulated with: ``backend`` (resolved, never auto) and, for hybrid, the
+    share of each handle's bodies on the GPU; ``reason`` says why (one line)."""
+
+    backend: str
+    gpu_share: float | None = None
+    reason: str | None = None
+
+
+@dataclass
+class Sample:
+    """What the run (or the stream) will simulate: its shared settings and template world,
+    each run's terrain and initial bodies, the bodies per step and the handles of one step."""
+
+    settings: object  # SimSettings
+    world: TerrainConfig | None
+    runs: list  # [(terrain, [Body])]
+    batch: int
+    handle_sizes: list[int] = field(default_factory=list)
+
+    def key(self, request: str, workers: int | None) -> str:
+        """What the calibration's figures depend on besides the machine (its cache key)."""
+        bodies = hashlib.sha1("\n".join(b.to_json() for _, bs in self.runs for b in bs[:DISTINCT_BODIES]).encode()).hexdigest()
+        text = json.dumps([request, dataclasses.asdict(self.settings), None if self.world is None else dataclasses.asdict(self.world),
+                           sorted({json.dumps(dataclasses.asdict(t), sort_keys=True) for t, _ in self.runs}), self.batch,
+                           sorted(self.handle_sizes), workers, bodies, CALIBRATION_DURATION], sort_keys=True, default=str)
+        return hashlib.sha1(text.encode()).hexdigest()[:16]
+
+
+def machine() -> dict:
+    """What identifies this machine for the cache: host, cores, CPU model, accelerator."""
+    cpu = platform.processor() or ""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    out = {"host": platform.node(), "cores": len(os.sched_getaffinity(0)), "cpu": cpu}
+    try:
+        import jax
+
+        out["accelerator"] = sorted({d.device_kind for d in jax.devices()}) if jax.default_backend() != "cpu" else []
+    except Exception:  # noqa: BLE001  (no JAX device at all: no accelerator)
+        out["accelerator"] = []
+    return out
+
+
+def machine_key(m: dict) -> str:
+    return hashlib.sha1(json.dumps(m, sort_keys=True).encode()).hexdigest()[:16]
+
+
+# ---- the measurement -------------------------------------------------------------------------------
+
+
+def _short(settings, duration: float):
+    return dataclasses.replace(settings, control=dataclasses.replace(settings.control, duration=duration))
+
+
+def _pairs(sample: Sample, n: int) -> list[tuple[TerrainConfig, Body]]:
+    """Up to ``n`` distinct (terrain, body) pairs, dealt round-robin over the runs."""
+    out, k = [], 0
+    while len(out) < n and any(k < len(bs) for _, bs in sample.runs):
+        out += [(t, bs[k]) for t, bs in sample.runs if k < len(bs)]
+        k += 1
+    return out[:n]
+
+
+def _handles(backend, pairs, rows: int, size: int, context: list[Body], rng) -> list:
+    """Requests of ``rows`` rows in all: handles of ``size`` bodies of one terrain, each
+    prepared once (at most ~`DISTINCT_BODIES` bodies in all) and repeated."""
+    by_terrain: dict[str, list] = {}
+    for t, b in pairs:
+        by_terrain.setdefault(json.dumps(dataclasses.asdict(t), sort_keys=True), []).append((t, b))
+    prepared: dict[tuple[int, int], object] = {}
+    distinct = max(1, len(pairs) // size)
+    requests, k = [], 0
+    while rows > 0:
+        n = min(size, rows)
+        slot = (k % distinct, n)
+        if slot not in prepared:
+            group = list(by_terrain.values())[slot[0] % len(by_terrain)]
+            chosen = [group[(slot[0] * size + i) % len(group)] for i in range(n)]
+            prepared[slot] = backend.prepare([b for _, b in chosen], context, chosen[0][0])
+        requests.append((prepared[slot], rng.random((n, 40)).astype(np.float32)))
+        rows -= n
+        k += 1
+    return requests
+
+
+def _on_cpu_device(gpu: str) -> bool:
+    """Whether the GPU backend would run on a CPU device here (MuJoCo Warp or JAX without a GPU)."""
+    if gpu == "warp":
+        import warp as wp
+
+        wp.config.log_level = max(wp.config.log_level, wp.LOG_WARNING)
+        wp.init()
+        return bool(wp.get_preferred_device().is_cpu)
+    import jax
+
+    return jax.default_backend() == "cpu"
+
+
+def _best(fn, reps: int) -> float:
+    times = []
+    for _ in range(reps):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return min(times)
+
+
+def measure(sample: Sample, gpu: str | None, cpu_workers: int, duration: float = CALIBRATION_DURATION, log=None) -> dict:
+    """Seconds per step at the run's simulated duration: MuJoCo C per body on ``cpu_workers``
+    and, with ``gpu``, the GPU backend at the run's batch and a quarter of it."""
+    from mjxevo.sim import MujocoBackend, make_backend
+
+    log = log or (lambda msg: None)
+    scale = sample.settings.control.control_steps / _short(sample.settings, duration).control.control_steps
+    short = _short(sample.settings, duration)
+    rng = np.random.default_rng(0)
+    pairs = _pairs(sample, DISTINCT_BODIES)
+    out: dict = {"duration": duration, "scale_to_run": scale, "distinct_bodies": len(pairs), "cpu_workers": cpu_workers}
+    t0 = time.perf_counter()
+    c = MujocoBackend(short, sample.batch, cpu_workers, processes=True)
+    try:
+        rows = 4 * cpu_workers
+        requests = _handles(c, pairs[: max(8, min(len(pairs), 2 * cpu_workers))], rows, max(1, min(sample.handle_sizes or [rows])), [], rng)
+        for _ in range(2):  # starts the pool, compiles each body's model in (most) workers
+            c.evaluate_many(requests)
+        seconds = _best(lambda: c.evaluate_many(requests), 3)
+    finally:
+        c.close()
+    out["mujoco"] = {"rows": rows, "s": seconds, "s_per_body": seconds * cpu_workers / rows * scale, "calibration_s": time.perf_counter() - t0}
+    log(f"  mujoco: {rows} bodies on {cpu_workers} workers in {seconds * 1e3:.1f} ms ({duration:g}-s rollouts)")
+    if gpu is None:
+        return out
+    t0 = time.perf_counter()
+    on_cpu_device = _on_cpu_device(gpu)
+    big = min(sample.batch, CPU_DEVICE_WORLDS) if on_cpu_device else sample.batch  # linear on a CPU device
+    backend = make_backend(gpu, short, big, workers=1, world=sample.world)
+    try:
+        sizes = sorted({big, max(1, big // 4)})
+        context = [b for _, bs in sample.runs for b in bs]
+        points = {}
+        for rows in sizes:
+            requests = _handles(backend, pairs, rows, max(1, min(sample.handle_sizes or [rows])), context, rng)
+            backend.evaluate_many(requests)  # builds (captures) the program of this size
+            points[rows] = _best(lambda: backend.evaluate_many(requests), 2) * scale
+            log(f"  {gpu}: {rows} bodies per step {points[rows] / scale * 1e3:.1f} ms ({duration:g}-s rollouts)")
+    finally:
+        backend.close()
+    (k1, t1), (k2, t2) = sorted(points.items())[0], sorted(points.items())[-1]
+    slope = max(0.0, (t2 - t1) / (k2 - k1)) if k2 > k1 else 0.0
+    out[gpu] = {"points": {str(k): v for k, v in points.items()}, "a": max(0.0, t1 - slope * k1), "b": slope,
+                "device": "cpu" if on_cpu_device else "gpu", "calibration_s": time.perf_counter() - t0}
+    return out
+
+
+# ---- the choice ------------------------------------------------------------------------------------
+
+
+def t_cpu(measured: dict, bodies: int, workers: int) -> float:
+    """Predicted seconds of MuJoCo C for a step of ``bodies`` bodies on ``workers`` processes."""
+    return 0.0 if bodies <= 0 else measured["mujoco"]["s_per_body"] * max(bodies, workers) / workers
+
+
+def t_gpu(measured: dict, gpu: str, bodies: int) -> float:
+    g = measured[gpu]
+    return 0.0 if bodies <= 0 else g["a"] + g["b"] * bodies
+
+
+def choose(measured: dict, gpu: str | None, batch: int, cpu_workers_alone: int, cpu_workers_hybrid: int,
+           request: str) -> tuple[Decision, dict]:
+    """The decision for steps of ``batch`` bodies, and the predicted seconds per step (a split
+    only with MuJoCo Warp, the hybrid's GPU backend)."""
+    alone = {"mujoco": t_cpu(measured, batch, cpu_workers_alone)}
+    if gpu is None:
+        return Decision("mujoco" if request == "auto" else "hybrid", None if request == "auto" else 0.0), {"predicted_s": alone}
+    if gpu != "warp":
+        alone[gpu] = t_gpu(measured, gpu, batch)
+        return Decision(min(alone, key=alone.get)), {"predicted_s": alone}
+    alone[gpu] = t_gpu(measured, gpu, batch)
+    grid = np.round(np.linspace(0.0, 1.0, 101), 2)
+    split = [max(t_gpu(measured, gpu, int(round(f * batch))), t_cpu(measured, batch - int(round(f * batch)), cpu_workers_hybrid)) for f in grid]
+    best = int(np.argmin(split))
+    faster = min(alone, key=alone.get)
+    predicted = {"predicted_s": {**alone, "hybrid": split[best]}, "best_share": float(grid[best]),
+                 "ideal_s": 1.0 / (1.0 / alone["mujoco"] + 1.0 / alone[gpu]) if alone["mujoco"] and alone[gpu] else 0.0}
+    if 0 < grid[best] < 1 and split[best] <= (1 - HYBRID_MARGIN) * alone[faster]:
+        return Decision("hybrid", float(grid[best])), predicted
+    if request == "hybrid":
+        return Decision("hybrid", 1.0 if faster == gpu else 0.0), predicted
+    return Decision(faster), predicted
+
+
+def _summary(decision: Decision, predicted: dict, gpu: str | None, batch: int, cpu_workers_alone: int, cpu_workers_hybrid: int) -> str:
+    """What was chosen and the predicted figures it was chosen by (one line)."""
+    p = predicted["predicted_s"]
+    figures = ", ".join(f"{k} {v:.2f}" for k, v in sorted(p.items(), key=lambda kv: kv[1]))
+    if decision.backend == "hybrid" and decision.gpu_share not in (0.0, 1.0):
+        what = (f"{decision.gpu_share:.0%} of each step's bodies on {gpu}, the rest on MuJoCo C ({cpu_workers_hybrid} workers), "
+                f"both at once")
+    elif decision.backend == "hybrid":
+        what = f"gpu_share {decision.gpu_share:g}: every body on {gpu if decision.gpu_share else 'MuJoCo C'} (no split is {HYBRID_MARGIN:.0%} faster)"
+    else:
+        what = decision.backend + ("" if gpu else " (no GPU backend to time here)")
+    return (f"{what}; predicted s per step of {batch} bodies at the run's duration: {figures} (MuJoCo C alone on "
+            f"{cpu_workers_alone} workers)")
+
+
+# ---- deciding for a run or study ----------------------------------------------------------------------
+
+
+def _read(path: Path) -> dict:
+    try:
+        data = json.loads(path.read_text())
+        return data if isinstance(data, dict) and isinstance(data.get("entries"), list) else {"entries": []}
+    except (OSError, ValueError):
+        return {"entries": []}
+
+
+def decide(request: str, sample_fn, *, gpu_share: float | None = None, stored: Decision | None = None,
+           cache_dir: Path | None = None, workers: int | None = None, log=None) -> Decision:
+    """The backend (and split) a run or study is simulated with.
+
+    In this order: a named backend as asked; ``hybrid`` with a given ``gpu_share``; what the
+    run's database already stores (``stored``: a resumed run keeps its split); ``auto``
+    without a GPU: MuJoCo C; a calibration of this machine cached in ``cache_dir``; a new
+    calibration (``sample_fn()`` -> `Sample`: only then are the bodies made), cached there.
+    ``log`` (default: stderr) gets the calibration's figures."""
+    from mjxevo.sim import BACKENDS, NO_GPU_REASON, accelerator_present, warp_installed
+    from mjxevo.sim.hybrid import default_cpu_workers
+
+    if request not in BACKENDS:
+        raise ValueError(f"--backend {request!r}: allowed {', '.join(BACKENDS)}")
+    if request not in ("auto", "hybrid"):
+        return Decision(request)
+    if request == "hybrid" and gpu_share is not None:
+        return Decision("hybrid", float(gpu_share), f"gpu_share {gpu_share:g} as given")
+    if stored is not None and (request == "auto" or stored.backend == "hybrid"):
+        return Decision(stored.backend, stored.gpu_share, f"{_describe(stored)} as stored with the run (its database), not measured again")
+    accelerator = accelerator_present()
+    if request == "auto" and not accelerator:
+        return Decision("mujoco", None, NO_GPU_REASON)
+    gpu = "warp" if warp_installed() else ("mjx" if accelerator and request == "auto" else None)
+    if request == "hybrid" and gpu != "warp":
+        raise ValueError("--backend hybrid: its GPU share runs on MuJoCo Warp; pip install -e \".[warp]\"")
+    log = log or (lambda msg: print(msg, file=sys.stderr, flush=True))
+    cores = len(os.sched_getaffinity(0))
+    alone = workers or cores
+    hybrid = workers or default_cpu_workers()
+    sample = sample_fn()
+    here = machine()
+    key = sample.key(request, workers)
+    path = None if cache_dir is None else Path(cache_dir) / CALIBRATION_FILE
+    cache = _read(path) if path is not None else {"entries": []}
+    for e in cache["entries"]:
+        if e.get("machine_key") == machine_key(here) and e.get("key") == key:
+            d = e["decision"]
+            return Decision(d["backend"], d.get("gpu_share"), f"{e['summary']}; this machine's calibration of {e['date']}, cached in {path}")
+    t0 = time.perf_counter()
+    log(f"calibrating --backend {request} for {sample.batch} bodies per step ({gpu or 'no GPU backend'} and MuJoCo C, "
+        f"{CALIBRATION_DURATION:g}-s rollouts of the run's own bodies)")
+    measured = measure(sample, gpu, hybrid, log=log)
+    decision, predicted = choose(measured, gpu, sample.batch, alone, hybrid, request)
+    seconds = time.perf_counter() - t0
+    summary = _summary(decision, predicted, gpu, sample.batch, alone, hybrid)
+    where = f"cached in {path}" if path is not None else "not cached"
+    decision = dataclasses.replace(decision, reason=f"{summary}; calibrated in {seconds:.1f} s on this machine, {where}")
+    if path is not None:
+        cache["entries"].append({"machine": here, "machine_key": machine_key(here), "key": key, "request": request,
+                                 "batch": sample.batch, "decision": {"backend": decision.backend, "gpu_share": decision.gpu_share},
+                                 "summary": summary, "measured": measured, **predicted, "seconds": seconds,
+                                 "date": time.strftime("%Y-%m-%d %H:%M:%S")})
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_suffix(".tmp")
+        tmp.write_text(json.dumps(cache, indent=1, default=float))
+        tmp.replace(path)
+    return decision
+
+
+def _describe(d: Decision) -> str:
+    return f"hybrid, gpu_share {d.gpu_share:g}" if d.backend == "hybrid" else d.backend
+
+
+__all__ = ["CALIBRATION_FILE", "Decision", "Sample", "choose", "decide", "machine", "measure"]
