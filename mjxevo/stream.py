@@ -347,7 +347,8 @@ def make_stream_backends(configs: list[R.RunConfig], workers: int | None = None,
     (`resolve_stream_backends`)."""
     from mjxevo.sim import make_backend, shared_backends
 
-    configs = resolve_stream_backends(configs, cache_dir=cache_dir, workers=workers, quiet=quiet)
+    if any(c.backend == "auto" or (c.backend == "hybrid" and c.gpu_share is None) for c in configs):
+        configs = resolve_stream_backends(configs, cache_dir=cache_dir, workers=workers, quiet=quiet)
     settings = [R.sim_settings(c) for c in configs]
     of_run = [None] * len(configs)
     kinds: dict[tuple, list[int]] = {}  # runs of one backend and share

@@ -168,10 +168,12 @@ def measure(sample: Sample, gpu: str | None, cpu_workers: int, duration: float =
     from mjxevo.sim import MujocoBackend, make_backend
 
     log = log or (lambda msg: None)
-    scale = sample.settings.control.control_steps / _short(sample.settings, duration).control.control_steps
+    duration = min(duration, sample.settings.control.duration)
     short = _short(sample.settings, duration)
+    scale = sample.settings.control.control_steps / short.control.control_steps
     rng = np.random.default_rng(0)
-    pairs = _pairs(sample, DISTINCT_BODIES)
+    on_cpu_device = gpu is not None and _on_cpu_device(gpu)
+    pairs = _pairs(sample, CPU_DEVICE_WORLDS if on_cpu_device else DISTINCT_BODIES)  # MuJoCo Warp's prepare is slow on a CPU
     out: dict = {"duration": duration, "scale_to_run": scale, "distinct_bodies": len(pairs), "cpu_workers": cpu_workers}
     t0 = time.perf_counter()
     c = MujocoBackend(short, sample.batch, cpu_workers, processes=True)
@@ -188,7 +190,6 @@ def measure(sample: Sample, gpu: str | None, cpu_workers: int, duration: float =
     if gpu is None:
         return out
     t0 = time.perf_counter()
-    on_cpu_device = _on_cpu_device(gpu)
     big = min(sample.batch, CPU_DEVICE_WORLDS) if on_cpu_device else sample.batch  # linear on a CPU device
     backend = make_backend(gpu, short, big, workers=1, world=sample.world)
     try:
@@ -196,10 +197,14 @@ def measure(sample: Sample, gpu: str | None, cpu_workers: int, duration: float =
         context = [b for _, bs in sample.runs for b in bs]
         points = {}
         for rows in sizes:
+            t1 = time.perf_counter()
             requests = _handles(backend, pairs, rows, max(1, min(sample.handle_sizes or [rows])), context, rng)
+            t2 = time.perf_counter()
             backend.evaluate_many(requests)  # builds (captures) the program of this size
+            t3 = time.perf_counter()
             points[rows] = _best(lambda: backend.evaluate_many(requests), 2) * scale
-            log(f"  {gpu}: {rows} bodies per step {points[rows] / scale * 1e3:.1f} ms ({duration:g}-s rollouts)")
+            log(f"  {gpu}: {rows} bodies per step {points[rows] / scale * 1e3:.1f} ms ({duration:g}-s rollouts; "
+                f"prepare {t2 - t1:.1f} s, first rollout {t3 - t2:.1f} s)")
     finally:
         backend.close()
     (k1, t1), (k2, t2) = sorted(points.items())[0], sorted(points.items())[-1]
@@ -212,12 +217,13 @@ def measure(sample: Sample, gpu: str | None, cpu_workers: int, duration: float =
 # ---- the choice ------------------------------------------------------------------------------------
 
 
-def t_cpu(measured: dict, bodies: int, workers: int) -> float:
+def t_cpu(measured: dict, bodies: float, workers: int) -> float:
     """Predicted seconds of MuJoCo C for a step of ``bodies`` bodies on ``workers`` processes."""
     return 0.0 if bodies <= 0 else measured["mujoco"]["s_per_body"] * max(bodies, workers) / workers
 
 
-def t_gpu(measured: dict, gpu: str, bodies: int) -> float:
+def t_gpu(measured: dict, gpu: str, bodies: float) -> float:
+    """Predicted seconds of the GPU backend for a step of ``bodies`` bodies."""
     g = measured[gpu]
     return 0.0 if bodies <= 0 else g["a"] + g["b"] * bodies
 
@@ -233,8 +239,8 @@ def choose(measured: dict, gpu: str | None, batch: int, cpu_workers_alone: int, 
         alone[gpu] = t_gpu(measured, gpu, batch)
         return Decision(min(alone, key=alone.get)), {"predicted_s": alone}
     alone[gpu] = t_gpu(measured, gpu, batch)
-    grid = np.round(np.linspace(0.0, 1.0, 101), 2)
-    split = [max(t_gpu(measured, gpu, int(round(f * batch))), t_cpu(measured, batch - int(round(f * batch)), cpu_workers_hybrid)) for f in grid]
+    grid = np.round(np.linspace(0.0, 1.0, 101), 2)  # (a share of the bodies on average: `hybrid.gpu_count`)
+    split = [max(t_gpu(measured, gpu, f * batch), t_cpu(measured, (1 - f) * batch, cpu_workers_hybrid)) for f in grid]
     best = int(np.argmin(split))
     faster = min(alone, key=alone.get)
     predicted = {"predicted_s": {**alone, "hybrid": split[best]}, "best_share": float(grid[best]),
@@ -326,7 +332,7 @@ def decide(request: str, sample_fn, *, gpu_share: float | None = None, stored: D
                                  "summary": summary, "measured": measured, **predicted, "seconds": seconds,
                                  "date": time.strftime("%Y-%m-%d %H:%M:%S")})
         path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_suffix(".tmp")
+        tmp = path.with_suffix(f".{os.getpid()}.tmp")
         tmp.write_text(json.dumps(cache, indent=1, default=float))
         tmp.replace(path)
     return decision
