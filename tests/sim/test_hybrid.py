@@ -49,9 +49,10 @@ first_ridge = 0.3
 """
 RUNS = ["flat-b2/c1-s0", "hills-b2/c1-s0"]
 # What the calibration "measures" in these tests (instead of timing this shared machine): C
-# 1 s per body on its 1 worker, Warp 1 s per body per step, so that half of each step's 4
-# bodies go to Warp; `OTHER_FIGURES` (a slow GPU) would put every body on C.
-FIGURES = {"mujoco": {"s_per_body": 1.0}, "warp": {"a": 0.0, "b": 1.0}}
+# 1 s per body on its 1 worker, Warp 7/3 s per body per step, so that 30 % of each step's
+# bodies go to Warp: a handle of 2 puts floor(0.6 + u) of them there, 0 or 1 by its bodies;
+# `OTHER_FIGURES` (a slow GPU) would put every body on C.
+FIGURES = {"mujoco": {"s_per_body": 1.0}, "warp": {"a": 0.0, "b": 7 / 3}}
 OTHER_FIGURES = {"mujoco": {"s_per_body": 1.0}, "warp": {"a": 100.0, "b": 1.0}}
 CALIBRATED = f"from mjxevo.sim import calibrate; calibrate.measure = lambda *a, **k: {FIGURES!r}"
 
@@ -79,7 +80,7 @@ def test_each_body_is_what_its_backend_gives():
     another), the C share simulated with the GPU share's controller vectors (an offset
     error), a share simulated on the other backend, and a placement that differs from what
     `prepare` did."""
-    rng = np.random.default_rng(11)
+    rng = np.random.default_rng(12)
     flat = [random_body(rng, int(rng.integers(5, 9)), 1) for _ in range(4)]
     hills = [random_body(rng, int(rng.integers(5, 9)), 4) for _ in range(3)]
     xf, xh = rng.random((4, 40)).astype(np.float32), rng.random((3, 40)).astype(np.float32)
@@ -91,7 +92,9 @@ def test_each_body_is_what_its_backend_gives():
         hf, hh = hybrid.prepare(flat, context, FLAT), hybrid.prepare(hills, context, HILLS)
         kf, kh = hf.n_gpu, hh.n_gpu
         assert kf == gpu_count(flat, 0.5) and kh == gpu_count(hills, 0.5) and 0 < kf < 4 and 0 < kh < 3  # both sides hold bodies
-        assert hybrid.placement(flat) == ["warp"] * kf + ["mujoco"] * (4 - kf)
+        assert kh == 1 < 3 * 0.5  # premise: this handle's count is floor(share x n + u) = 1, not its ceiling 2
+        assert hybrid.placement(flat) == hf.row_backends("warp") == ["warp"] * kf + ["mujoco"] * (4 - kf)
+        assert hybrid.placement(hills) == hh.row_backends("warp") == ["warp", "mujoco", "mujoco"]
         got = hybrid.evaluate_many([(hf, xf), (hh, xh)])
         want_gpu = warp.evaluate_many([(warp.prepare(flat[:kf], context, FLAT), xf[:kf]), (warp.prepare(hills[:kh], context, HILLS), xh[:kh])])
         want_cpu = c.evaluate_many([(c.prepare(flat[kf:], terrain=FLAT), xf[kf:]), (c.prepare(hills[kh:], terrain=HILLS), xh[kh:])])
@@ -163,7 +166,7 @@ def test_two_runs_of_a_hybrid_study_write_the_same_databases(hybrid_study):
             assert a[table] == b[table], (name, table)
         with RunDatabase(root / "a" / name / "run.sqlite") as d:
             assert {r["backend"] for r in d._rows("SELECT backend FROM individuals")} == {"warp", "mujoco"}
-            assert '"gpu_share": 0.5' in d.get_meta("config")
+            assert '"gpu_share": 0.3' in d.get_meta("config")
     assert (root / "a" / "calibration.json").exists()
 
 
