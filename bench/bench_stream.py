@@ -66,13 +66,18 @@ def _best(fn, reps: int) -> tuple[float, float, object]:
     return first, min(times), out
 
 
-def plan(study: Path, seeds: str | None, duration: float, backend: str) -> list[R.RunConfig]:
+def plan(study: Path, seeds: str | None, duration: float, backend: str, workers: int | None = None) -> list[R.RunConfig]:
     data = S.load_study(study)
     if seeds is not None:
         data["seeds"] = seeds
     data["duration"] = duration
     data["backend"] = backend
-    return [cfg for g in S.plan_study(data, str(study)) for cfg in g.runs]
+    configs = [cfg for g in S.plan_study(data, str(study)) for cfg in g.runs]
+    if backend == "hybrid":  # the split the stream would calibrate for its width (groups get the same)
+        from mjxevo.stream import resolve_stream_backends
+
+        configs = resolve_stream_backends(configs, workers=workers, quiet=False)
+    return configs
 
 
 def initial_bodies(cfg: R.RunConfig) -> list:
@@ -109,7 +114,7 @@ def measure_sim(configs, workers, reps, log) -> dict:
         members = group_members[env] = [c for c in configs if c.terrain.name == env and c.learn.budget == smallest]
         first = members[0]
         backend = make_backend(first.backend, SimSettings(first.body, first.terrain, C.physics_preset(first.physics), first.control, first.fitness),
-                               batch_size=first.evolve.offspring * len(members), workers=workers)
+                               batch_size=first.evolve.offspring * len(members), workers=workers, gpu_share=first.gpu_share)
         group_backends.append(backend)
         chunk = [b for c in members for b in bodies[id(c)][: c.evolve.offspring]]
         x = np.concatenate([x_of[id(c)] for c in members])
@@ -154,7 +159,7 @@ def measure_sim(configs, workers, reps, log) -> dict:
         entry, rows = out["stream"][name], out["stream"][name]["batch"]
         entry["bucket"] = next((b for b in buckets if b >= rows), None) if buckets else None
         entry["host_s"] = 0.0
-        if sim is not None and hasattr(sim, "device_batch") and rows <= buckets[-1]:  # template backends: the step's rows into one batch
+        if sim is not None and hasattr(sim, "device_batch") and buckets and rows <= buckets[-1]:  # template backends: the step's rows into one batch
             parts = [h.host for h, _ in requests if h.host is not None]
             # MJX: concatenated and put on the device; MuJoCo Warp: concatenated on the host
             # (written into the program's arrays at the start of its rollout, timed there).
@@ -366,7 +371,7 @@ def bench_backend(name: str, a, log) -> dict:
     import jax
 
     t_start = time.perf_counter()
-    configs = plan(a.study, a.seeds, a.duration, name)
+    configs = plan(a.study, a.seeds, a.duration, name, a.workers)
     log(f"[{name}] {len(configs)} runs of {a.study.name}, {a.duration} s per evaluation (scaled to {STUDY_DURATION:.0f} s)")
     sim = measure_sim(configs, a.workers, a.reps, log)
     backend = sim.pop("_backend")
