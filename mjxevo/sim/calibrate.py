@@ -8,7 +8,8 @@ will have (a study: the stream's width, one generation of every run):
 - MuJoCo C: seconds per body on the hybrid's worker count (its cost grows with the bodies:
   a step of k bodies on W workers costs c x max(k, W) / W);
 - the GPU backend (MuJoCo Warp): a step at the run's batch and at a quarter of it (a GPU
-  step costs about the same whatever its batch: a + b x k through the two);
+  step costs about the same whatever its batch: a + b x k through the two); on a CPU device
+  (throughput-bound) one step of at most `CPU_DEVICE_WORLDS` worlds, b = its time per world;
 
 each scaled from `CALIBRATION_DURATION` to the run's simulated seconds.  Then the share f
 of each step's bodies on the GPU that minimises max(T_gpu(f n), T_c((1 - f) n)) is weighed
@@ -193,7 +194,9 @@ def measure(sample: Sample, gpu: str | None, cpu_workers: int, duration: float =
     big = min(sample.batch, CPU_DEVICE_WORLDS) if on_cpu_device else sample.batch  # linear on a CPU device
     backend = make_backend(gpu, short, big, workers=1, world=sample.world)
     try:
-        sizes = sorted({big, max(1, big // 4)})
+        # On a GPU a step costs about the same whatever its batch: two sizes give a + b x k.  A
+        # CPU device is throughput-bound (a = 0): one size, one program to build.
+        sizes = [big] if on_cpu_device else sorted({big, max(1, big // 4)})
         context = [b for _, bs in sample.runs for b in bs]
         points = {}
         for rows in sizes:
@@ -208,7 +211,7 @@ def measure(sample: Sample, gpu: str | None, cpu_workers: int, duration: float =
     finally:
         backend.close()
     (k1, t1), (k2, t2) = sorted(points.items())[0], sorted(points.items())[-1]
-    slope = max(0.0, (t2 - t1) / (k2 - k1)) if k2 > k1 else 0.0
+    slope = max(0.0, (t2 - t1) / (k2 - k1)) if k2 > k1 else t2 / k2
     out[gpu] = {"points": {str(k): v for k, v in points.items()}, "a": max(0.0, t1 - slope * k1), "b": slope,
                 "device": "cpu" if on_cpu_device else "gpu", "calibration_s": time.perf_counter() - t0}
     return out
