@@ -806,6 +806,11 @@ def step_generation(backend, runs: list[RunState], progress: Progress | None) ->
         n = len(plan.bodies)
         commit_generation(run, plan, outs, names if isinstance(names, str) else names[start : start + n], timing, backend_state(backend, generation))
         start += n
+    if progress is not None:
+        best = max(max(m.fitness for m in r.population) for r in runs)
+        mean = float(np.mean([np.mean([m.fitness for m in r.population]) for r in runs]))
+        progress.update(generation, sum(r.evaluations for r in runs), best, mean, n_evals_all / max(wall, 1e-9),
+                        time.perf_counter() - t0, sum(len(p.bodies) for p in plans))
 
 
 def row_backends(backend, bodies: list[Body], chunk: int) -> str | list[str]:
@@ -817,11 +822,6 @@ def row_backends(backend, bodies: list[Body], chunk: int) -> str | list[str]:
     from mjxevo.lifetime import chunk_slices
 
     return [name for part in chunk_slices(len(bodies), chunk) for name in placement(bodies[part])]
-    if progress is not None:
-        best = max(max(m.fitness for m in r.population) for r in runs)
-        mean = float(np.mean([np.mean([m.fitness for m in r.population]) for r in runs]))
-        progress.update(generation, sum(r.evaluations for r in runs), best, mean, n_evals_all / max(wall, 1e-9),
-                        time.perf_counter() - t0, sum(len(p.bodies) for p in plans))
 
 
 def backend_state(backend, generation: int) -> dict:

@@ -195,8 +195,9 @@ def measure(sample: Sample, gpu: str | None, cpu_workers: int, duration: float =
     backend = make_backend(gpu, short, big, workers=1, world=sample.world)
     try:
         # On a GPU a step costs about the same whatever its batch: two sizes give a + b x k.  A
-        # CPU device is throughput-bound (a = 0): one size, one program to build.
-        sizes = [big] if on_cpu_device else sorted({big, max(1, big // 4)})
+        # CPU device is throughput-bound (a = 0): one size, one program to build.  MJX (only
+        # weighed against MuJoCo C at the run's batch, never split) one size: one compile.
+        sizes = [big] if on_cpu_device or gpu != "warp" else sorted({big, max(1, big // 4)})
         context = [b for _, bs in sample.runs for b in bs]
         points = {}
         for rows in sizes:
