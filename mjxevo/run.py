@@ -475,6 +475,11 @@ class RunState:
         if last_db is None:
             return
         ckpt = latest_checkpoint(self.checkpoint_dir)
+        if ckpt is None and last_db == 0:
+            # Killed between generation 0's transaction and its checkpoint (the order a commit
+            # writes them in): nothing to resume from, and generation 0 recomputes the same rows.
+            self.db.truncate_after(None)
+            return
         if ckpt is None:
             raise UsageError(f"--resume: {self.checkpoint_dir} holds no readable checkpoint for a run with {last_db + 1} generations in its database")
         gen, state = ckpt
