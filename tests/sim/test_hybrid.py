@@ -20,6 +20,7 @@ import pytest
 pytest.importorskip("warp")
 
 from mjxevo import study  # noqa: E402
+from mjxevo.run import row_backends  # noqa: E402
 from mjxevo.body import random_body  # noqa: E402
 from mjxevo.config import BodyConfig, ControlConfig, FitnessConfig, TerrainConfig, physics_preset  # noqa: E402
 from mjxevo.sim import MujocoBackend, SimSettings, WarpBackend, make_backend  # noqa: E402
@@ -133,6 +134,10 @@ def test_the_split_depends_on_the_handle_and_the_share_only():
     only_c = make_backend("hybrid", SETTINGS, batch_size=4, workers=1, gpu_share=0.0)
     try:
         assert only_c.gpu is None and only_c.sim is None and only_c.placement(handles[0]) == ["mujoco"] * 10
+        only_c.share = 0.63  # the database's names: a placement per handle of the lockstep path's chunks
+        bodies = [b for h in handles[:3] for b in h]
+        names = row_backends(only_c, bodies, 10)
+        assert names == [n for h in handles[:3] for n in only_c.placement(h)] and names.count("warp") == sum(counts[:3])
     finally:
         only_c.close()
 
@@ -188,7 +193,7 @@ def test_a_killed_hybrid_study_resumes_to_the_same_databases(hybrid_study, tmp_p
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     dbs = [out / name / "run.sqlite" for name in RUNS]
     deadline = time.time() + 240
-    while max(_gens(d) for d in dbs) < 2 and proc.poll() is None and time.time() < deadline:
+    while max(_gens(d) for d in dbs) < 1 and proc.poll() is None and time.time() < deadline:
         time.sleep(0.02)
     assert proc.poll() is None, "the study finished before it could be killed"
     proc.send_signal(signal.SIGKILL)
