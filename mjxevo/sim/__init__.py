@@ -33,14 +33,14 @@ The backend contract (`Backend`; a new backend, e.g. MuJoCo Warp, implements it)
   default loops over `evaluate`; MuJoCo C maps every body over one process pool; MJX
   concatenates the handles' template rows into rollouts of a few fixed batch sizes
   (`bucket_sizes`), so compiles stay bounded, and starts them before it runs the MuJoCo C
-  fallback bodies, so that both overlap.
+  fallback bodies, so that both overlap; hybrid starts its C share on the pool
+  (`MujocoBackend.start_many`), runs its GPU share meanwhile, and joins the two in order.
 - `shared_backends` says which runs may share one backend (and so one rollout per step).
 """
 
 from __future__ import annotations
 
 import dataclasses
-import os
 from dataclasses import dataclass
 
 import numpy as np
