@@ -144,17 +144,33 @@ class HybridBackend(Backend):
 
     def evaluate_many(self, requests):
         """The C share started on the pool, the GPU share run meanwhile, both joined in order."""
+        return self.start_many(requests)()
+
+    def start_many(self, requests):
+        """`evaluate_many` started: the C share handed to the pool, then the GPU share launched
+        (with its backend's own ``start_many`` where it has one, else run here to the end);
+        returns ``collect()``, which waits for both and joins them in order."""
         cpu = [(h.cpu, x[h.n_gpu : h.n]) for h, x in requests if h.cpu is not None]
-        collect = self.cpu.start_many(cpu) if cpu else list
+        collect_cpu = self.cpu.start_many(cpu) if cpu else list
         gpu = [(h.gpu, x[: h.n_gpu]) for h, x in requests if h.gpu is not None]
-        gpu_out = iter(self.gpu.evaluate_many(gpu) if gpu else [])
-        cpu_out = iter(collect())
-        out = []
-        for h, _ in requests:
-            parts = ([next(gpu_out)] if h.gpu is not None else []) + ([next(cpu_out)] if h.cpu is not None else [])
-            out.append((np.concatenate([np.asarray(f, dtype=float) for f, _ in parts]),
-                        np.concatenate([np.asarray(b, dtype=bool) for _, b in parts])))
-        return out
+        if not gpu:
+            collect_gpu = list
+        elif hasattr(self.gpu, "start_many"):
+            collect_gpu = self.gpu.start_many(gpu)
+        else:
+            done = self.gpu.evaluate_many(gpu)
+            collect_gpu = lambda: done  # noqa: E731
+
+        def collect():
+            gpu_out, cpu_out = iter(collect_gpu()), iter(collect_cpu())
+            out = []
+            for h, _ in requests:
+                parts = ([next(gpu_out)] if h.gpu is not None else []) + ([next(cpu_out)] if h.cpu is not None else [])
+                out.append((np.concatenate([np.asarray(f, dtype=float) for f, _ in parts]),
+                            np.concatenate([np.asarray(b, dtype=bool) for _, b in parts])))
+            return out
+
+        return collect
 
     def close(self) -> None:
         for b in (self.gpu, self.cpu):

@@ -32,13 +32,13 @@ FLAT = TerrainConfig("flat")
 HILLS = TerrainConfig("hills", first_ridge=0.3)  # a ridge under the spawn: the terrain matters at once
 SETTINGS = SimSettings(BodyConfig(), HILLS, physics_preset("euler"), ControlConfig(duration=0.5), FitnessConfig())
 
-# A tiny hybrid study: flat and hills, budget 2, 2 runs; its split is calibrated (`FIGURES`).
+# A tiny hybrid study: flat and hills, budget 1, 2 runs; its split is calibrated (`FIGURES`).
 STUDY = """name = "hybrid"
 envs = ["flat", "hills"]
-budgets = [2]
+budgets = [1]
 controllers = [1]
 seeds = "0"
-generations = 4
+generations = 8
 population = 4
 offspring = 2
 duration = 0.5
@@ -48,7 +48,7 @@ workers = 1
 [terrain]
 first_ridge = 0.3
 """
-RUNS = ["flat-b2/c1-s0", "hills-b2/c1-s0"]
+RUNS = ["flat-b1/c1-s0", "hills-b1/c1-s0"]
 # What the calibration "measures" in these tests (instead of timing this shared machine): C
 # 1 s per body on its 1 worker, Warp 7/3 s per body per step, so that 30 % of each step's
 # bodies go to Warp: a handle of 2 puts floor(0.6 + u) of them there, 0 or 1 by its bodies;
@@ -198,7 +198,7 @@ def test_a_killed_hybrid_study_resumes_to_the_same_databases(hybrid_study, tmp_p
     assert proc.poll() is None, "the study finished before it could be killed"
     proc.send_signal(signal.SIGKILL)
     proc.wait()
-    assert min(_gens(d) for d in dbs) < 5
+    assert min(_gens(d) for d in dbs) < 9
     (out / calibrate.CALIBRATION_FILE).unlink()
     mp.setattr(calibrate, "measure", lambda *a, **k: OTHER_FIGURES)
     try:
@@ -209,4 +209,4 @@ def test_a_killed_hybrid_study_resumes_to_the_same_databases(hybrid_study, tmp_p
         a, b = _dump(out / name / "run.sqlite"), _dump(root / "a" / name / "run.sqlite")
         for table in a:
             assert a[table] == b[table], (name, table)
-        assert len(a["generations"]) == 5
+        assert len(a["generations"]) == 9
