@@ -77,7 +77,7 @@ def _requests(backend, bodies, batch: int, context, rng, size: int = 10) -> list
 
 def _host_work(settings, bodies, workers: int, reps: int) -> dict:
     """The C share's host work in the main process, per C body: MJCF text (prepare), the main
-    thread's CPU in `start_many` (jobs, hand-over) and in collecting, the pool's own threads'
+    thread's CPU in `submit` (jobs, hand-over) and in collecting, the pool's own threads'
     CPU (pickling the jobs, unpickling results: what they can take of the GIL from the main
     thread); and a fixed main-thread workload (MJCF text of 20 bodies) alone and beside a
     running C share, wall and CPU (wall > CPU: the thread waited, for a core or the GIL)."""
@@ -107,12 +107,12 @@ def _host_work(settings, bodies, workers: int, reps: int) -> dict:
             w, cpu = workload()
             rec["alone_wall"].append(w), rec["alone_cpu"].append(cpu)
             p0, c0 = time.process_time(), time.thread_time()
-            collect = c.start_many(requests)
+            run = c.submit(requests)
             c1 = time.thread_time()
             w, cpu = workload()
             rec["beside_wall"].append(w), rec["beside_cpu"].append(cpu)
             c2 = time.thread_time()
-            collect()
+            run.result()
             c3, p3 = time.thread_time(), time.process_time()
             rec["start_cpu"].append(c1 - c0), rec["collect_cpu"].append(c3 - c2)
             rec["pool_threads_cpu"].append((p3 - p0) - (c3 - c0))  # the process's CPU but the main thread's

@@ -17,6 +17,7 @@ import os
 import signal
 import sys
 import threading
+import time
 from collections import OrderedDict
 from dataclasses import dataclass
 
@@ -174,15 +175,11 @@ def _quiet_resource_tracker() -> None:
             sys.warnoptions.remove(option)
 
 
-def _arrays(out: list[tuple[float, bool]]) -> tuple[np.ndarray, np.ndarray]:
-    return np.array([o[0] for o in out], dtype=float), np.array([o[1] for o in out], dtype=bool)
-
-
 class CpuPool:
     """Evaluates CpuJobs over worker processes (``spawn``: safe next to a JAX parent).
 
     With one worker the jobs run in the calling process, unless ``processes`` (a pool that
-    works beside the caller, as `map_async` needs for the hybrid backend's CPU share)."""
+    works beside the caller, as `submit` needs for the hybrid backend's CPU share)."""
 
     def __init__(self, control: ControlConfig, fitness_cfg: FitnessConfig, joint_range: float, workers: int | None = None,
                  processes: bool = False):
@@ -200,24 +197,23 @@ class CpuPool:
         return self._pool
 
     def map(self, jobs: list[CpuJob]) -> tuple[np.ndarray, np.ndarray]:
-        return self.map_async(jobs)()
-
-    def map_async(self, jobs: list[CpuJob]):
-        """Start the jobs; returns ``collect() -> (fitness, nonfinite)``, which waits for them.
-        With a pool the workers run while the caller goes on (the pool's own threads send
-        the jobs and receive the results); without one the jobs run in ``collect``."""
         if not jobs:
-            return lambda: (np.zeros(0), np.zeros(0, dtype=bool))
+            return np.zeros(0), np.zeros(0, dtype=bool)
         pool = self._ensure()
         if pool is None:
-            def collect():
-                _init_worker(self.settings)
-                return _arrays([_run_job(j) for j in jobs])
+            _init_worker(self.settings)
+            out = [_run_job(j) for j in jobs]
+        else:
+            chunk = max(1, len(jobs) // (4 * self.workers))
+            out = pool.map(_run_job, jobs, chunksize=chunk)
+        fitness = np.array([o[0] for o in out], dtype=float)
+        nonfinite = np.array([o[1] for o in out], dtype=bool)
+        return fitness, nonfinite
 
-            return collect
-        chunk = max(1, len(jobs) // (4 * self.workers))
-        pending = pool.map_async(_run_job, jobs, chunksize=chunk)
-        return lambda: _arrays(pending.get())
+    def submit(self, jobs: list[CpuJob]) -> "PoolRun":
+        """`map` in the background: the workers run while the caller goes on (without worker
+        processes, the jobs run here and now).  ``PoolRun.result()`` waits for them."""
+        return PoolRun(self, jobs)
 
     def close(self) -> None:
         if self._pool is not None:
@@ -230,3 +226,44 @@ class CpuPool:
 
     def __exit__(self, *exc):
         self.close()
+
+
+class PoolRun:
+    """Jobs in flight on a `CpuPool`: ``evaluated`` counts those done, ``seconds`` is the time
+    from submission to the last one, ``result()`` waits and returns (fitness, nonfinite)."""
+
+    def __init__(self, pool: CpuPool, jobs: list[CpuJob]):
+        self.evaluated, self.seconds = 0, 0.0
+        self._out: list = [None] * len(jobs)
+        self._error: BaseException | None = None
+        t0 = time.perf_counter()
+        workers = pool._ensure() if jobs else None
+        if workers is None:  # no worker processes: here and now
+            if jobs:
+                _init_worker(pool.settings)
+            for i, job in enumerate(jobs):
+                self._out[i] = _run_job(job)
+                self.evaluated += 1
+            self.seconds, self._thread = time.perf_counter() - t0, None
+            return
+        chunk = max(1, len(jobs) // (4 * pool.workers))
+
+        def consume():
+            try:
+                for i, out in enumerate(workers.imap(_run_job, jobs, chunksize=chunk)):
+                    self._out[i] = out
+                    self.evaluated += 1
+            except BaseException as e:  # re-raised by result(), in the caller's thread
+                self._error = e
+            self.seconds = time.perf_counter() - t0
+
+        self._thread = threading.Thread(target=consume, name="mujoco-pool", daemon=True)
+        self._thread.start()
+
+    def result(self) -> tuple[np.ndarray, np.ndarray]:
+        if self._thread is not None:
+            self._thread.join()
+        if self._error is not None:
+            raise self._error
+        return (np.array([o[0] for o in self._out], dtype=float).reshape(-1),
+                np.array([o[1] for o in self._out], dtype=bool).reshape(-1))

@@ -4,10 +4,10 @@ A GPU machine's host cores sit idle while the GPU runs, and at the batch of a st
 (a few hundred bodies) MuJoCo C on 16 cores is faster than the GPU's latency per step
 allows (issue 20).  `HybridBackend` puts a fixed share of every handle's bodies on the GPU
 backend (MuJoCo Warp; any template backend of the `Backend` contract) and the rest on
-MuJoCo C, and runs both at once: `evaluate_many` hands the C share to the process pool
-(`CpuPool.map_async`: the workers simulate while the main thread drives the GPU, the pool's
-own threads send the jobs and receive the results), then runs the GPU share, then joins the
-two in order.
+MuJoCo C, and runs both at once: `submit` hands the C share to the process pool
+(`CpuPool.submit`: the workers simulate while the main thread drives the GPU, the pool's
+own threads send the jobs and receive the results), then launches the GPU share; its
+``result()`` joins the two in order.
 
 The split never depends on timing.  ``gpu_share`` comes from the calibration
 (`mjxevo.sim.calibrate`), is stored with the run (its config's ``gpu_share``) and read back
@@ -28,7 +28,7 @@ import numpy as np
 
 from mjxevo.body.genotype import Body
 from mjxevo.config import TerrainConfig
-from mjxevo.sim import Backend, MujocoBackend, SimSettings
+from mjxevo.sim import Backend, MujocoBackend, SimSettings, Submitted
 
 GPU_BACKENDS = ("warp", "mjx")
 
@@ -144,33 +144,31 @@ class HybridBackend(Backend):
 
     def evaluate_many(self, requests):
         """The C share started on the pool, the GPU share run meanwhile, both joined in order."""
-        return self.start_many(requests)()
+        return self.submit(requests).result()
 
-    def start_many(self, requests):
-        """`evaluate_many` started: the C share handed to the pool, then the GPU share launched
-        (with its backend's own ``start_many`` where it has one, else run here to the end);
-        returns ``collect()``, which waits for both and joins them in order."""
+    def submit(self, requests) -> Submitted:
+        """`evaluate_many`, started: the C share handed to the pool (its workers simulate while
+        the main thread goes on), then the GPU share launched on the device; ``result()``
+        waits for both and joins them in order.  ``device_seconds``: the longer of the two."""
         cpu = [(h.cpu, x[h.n_gpu : h.n]) for h, x in requests if h.cpu is not None]
-        collect_cpu = self.cpu.start_many(cpu) if cpu else list
         gpu = [(h.gpu, x[: h.n_gpu]) for h, x in requests if h.gpu is not None]
-        if not gpu:
-            collect_gpu = list
-        elif hasattr(self.gpu, "start_many"):
-            collect_gpu = self.gpu.start_many(gpu)
-        else:
-            done = self.gpu.evaluate_many(gpu)
-            collect_gpu = lambda: done  # noqa: E731
+        cpu_run = self.cpu.submit(cpu) if cpu else None
+        gpu_run = self.gpu.submit(gpu) if gpu else None
+        runs = [r for r in (gpu_run, cpu_run) if r is not None]
 
-        def collect():
-            gpu_out, cpu_out = iter(collect_gpu()), iter(collect_cpu())
+        def finish():
+            gpu_out = iter(gpu_run.result() if gpu_run is not None else [])
+            cpu_out = iter(cpu_run.result() if cpu_run is not None else [])
             out = []
             for h, _ in requests:
                 parts = ([next(gpu_out)] if h.gpu is not None else []) + ([next(cpu_out)] if h.cpu is not None else [])
                 out.append((np.concatenate([np.asarray(f, dtype=float) for f, _ in parts]),
                             np.concatenate([np.asarray(b, dtype=bool) for _, b in parts])))
+            submitted.device_seconds = max((r.device_seconds for r in runs), default=0.0)
             return out
 
-        return collect
+        submitted = Submitted(finish, sum(len(h) for h, _ in requests), lambda: sum(r.evaluated() for r in runs))
+        return submitted
 
     def close(self) -> None:
         for b in (self.gpu, self.cpu):
