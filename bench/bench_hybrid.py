@@ -120,7 +120,7 @@ def _host_work(settings, bodies, workers: int, reps: int) -> dict:
         c.close()
     best = {k: float(min(v)) for k, v in rec.items()}
     n = len(bodies)
-    return {"prepare_ms_per_body": prepare_ms, "start_many_main_thread_ms_per_body": best["start_cpu"] / n * 1e3,
+    return {"prepare_ms_per_body": prepare_ms, "submit_main_thread_ms_per_body": best["start_cpu"] / n * 1e3,
             "collect_main_thread_ms_per_body": best["collect_cpu"] / n * 1e3, "pool_threads_ms_per_body": best["pool_threads_cpu"] / n * 1e3,
             "workload_alone_wall_s": best["alone_wall"], "workload_alone_cpu_s": best["alone_cpu"],
             "workload_beside_wall_s": best["beside_wall"], "workload_beside_cpu_s": best["beside_cpu"],
@@ -172,15 +172,15 @@ def main() -> int:
     t_start = time.perf_counter()
     res["host_work"] = _host_work(settings, distinct[:40], hybrid_workers, a.reps)
     h = res["host_work"]
-    print(f"host work of the C share per body: MJCF text {h['prepare_ms_per_body']:.2f} ms (prepare); main thread {h['start_many_main_thread_ms_per_body']:.3f} ms "
-          f"(start) + {h['collect_main_thread_ms_per_body']:.3f} ms (collect); the pool's threads {h['pool_threads_ms_per_body']:.3f} ms.  A main-thread workload "
+    print(f"host work of the C share per body: MJCF text {h['prepare_ms_per_body']:.2f} ms (prepare); main thread {h['submit_main_thread_ms_per_body']:.3f} ms "
+          f"(submit) + {h['collect_main_thread_ms_per_body']:.3f} ms (result); the pool's threads {h['pool_threads_ms_per_body']:.3f} ms.  A main-thread workload "
           f"alone {h['workload_alone_wall_s'] * 1e3:.1f} ms wall / {h['workload_alone_cpu_s'] * 1e3:.1f} ms CPU, beside a running C share of "
           f"{h['c_share_bodies']} bodies on {h['c_workers']} workers {h['workload_beside_wall_s'] * 1e3:.1f} / {h['workload_beside_cpu_s'] * 1e3:.1f} ms", flush=True)
     write()
     print("\n| bodies | warp s | mujoco s | ideal s | hybrid s (share) | hybrid / ideal | hybrid / faster alone | its GPU / C share alone s | "
           "predicted hybrid s | calibration s | C share's main-thread CPU s |")
     print("|---|---|---|---|---|---|---|---|---|---|---|")
-    for batch in [int(v) for v in a.batches.split(",")]:
+    for batch in [int(v) for v in a.batches.split(",") if v]:  # --batches "": the host work only
         row = {"batch": batch}
         w = WarpBackend(settings, batch, workers=1)
         try:
