@@ -104,13 +104,18 @@ def _best(fn, reps: int) -> tuple[float, float, object]:
     return first, min(times), out
 
 
-def plan(study: Path, seeds: str | None, duration: float, backend: str) -> list[R.RunConfig]:
+def plan(study: Path, seeds: str | None, duration: float, backend: str, workers: int | None = None) -> list[R.RunConfig]:
     data = S.load_study(study)
     if seeds is not None:
         data["seeds"] = seeds
     data["duration"] = duration
     data["backend"] = backend
-    return [cfg for g in S.plan_study(data, str(study)) for cfg in g.runs]
+    configs = [cfg for g in S.plan_study(data, str(study)) for cfg in g.runs]
+    if backend == "hybrid":  # the split the stream would calibrate for its width (groups get the same)
+        from mjxevo.stream import resolve_stream_backends
+
+        configs = resolve_stream_backends(configs, workers=workers, quiet=False)
+    return configs
 
 
 def initial_bodies(cfg: R.RunConfig) -> list:
@@ -169,7 +174,7 @@ def measure_sim(full, measured, workers, reps, log) -> dict:
         members = group_members[env] = [i for i, c in enumerate(full) if c.terrain.name == env and c.learn.budget == smallest]
         first = full[members[0]]
         backend = make_backend(first.backend, SimSettings(first.body, first.terrain, C.physics_preset(first.physics), first.control, first.fitness),
-                               batch_size=first.evolve.offspring * len(members), workers=workers)
+                               batch_size=first.evolve.offspring * len(members), workers=workers, gpu_share=first.gpu_share)
         group_backends.append(backend)
         chunk = [b for i in members for b in bodies[id(of[i])][: full[i].evolve.offspring]]
         x = np.concatenate([x_of[i] for i in members])
@@ -214,7 +219,7 @@ def measure_sim(full, measured, workers, reps, log) -> dict:
         entry, rows = out["stream"][name], out["stream"][name]["batch"]
         entry["bucket"] = next((b for b in buckets if b >= rows), None) if buckets else None
         entry["host_s"] = 0.0
-        if sim is not None and hasattr(sim, "device_batch") and rows <= buckets[-1]:  # template backends: the step's rows into one batch
+        if sim is not None and hasattr(sim, "device_batch") and buckets and rows <= buckets[-1]:  # template backends: the step's rows into one batch
             parts = [h.host for h, _ in requests if h.host is not None]
             # MJX: concatenated and put on the device; MuJoCo Warp: concatenated on the host
             # (written into the program's arrays at the start of its rollout, timed there).
@@ -665,8 +670,8 @@ def bench_backend(name: str, a, log) -> dict:
 
     t_start = time.perf_counter()
     studies = a.study
-    full = plan(studies[0], None, a.duration, name)
-    measured = plan(studies[0], a.seeds, a.duration, name) if a.seeds is not None else full
+    full = plan(studies[0], None, a.duration, name, a.workers)
+    measured = plan(studies[0], a.seeds, a.duration, name, a.workers) if a.seeds is not None else full
     # Host work: on the given seeds' runs, else on one run of each (terrain, budget, controllers).
     first_seed = {}
     for c in full:

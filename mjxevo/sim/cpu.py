@@ -176,15 +176,20 @@ def _quiet_resource_tracker() -> None:
 
 
 class CpuPool:
-    """Evaluates CpuJobs over worker processes (``spawn``: safe next to a JAX parent)."""
+    """Evaluates CpuJobs over worker processes (``spawn``: safe next to a JAX parent).
 
-    def __init__(self, control: ControlConfig, fitness_cfg: FitnessConfig, joint_range: float, workers: int | None = None):
+    With one worker the jobs run in the calling process, unless ``processes`` (a pool that
+    works beside the caller, as `submit` needs for the hybrid backend's CPU share)."""
+
+    def __init__(self, control: ControlConfig, fitness_cfg: FitnessConfig, joint_range: float, workers: int | None = None,
+                 processes: bool = False):
         self.settings = (control, fitness_cfg, joint_range)
         self.workers = workers or max(1, len(os.sched_getaffinity(0)))
+        self.processes = processes
         self._pool = None
 
     def _ensure(self):
-        if self._pool is None and self.workers > 1:
+        if self._pool is None and (self.workers > 1 or self.processes):
             ctx = mp.get_context("spawn")
             _quiet_resource_tracker()
             main_thread = threading.current_thread() is threading.main_thread()
