@@ -168,15 +168,21 @@ def test_contact_cap_drops_only_empty_contact_slots(padded):
 
 
 def test_new_bodies_in_the_template_do_not_recompile(padded):
+    """Catches batch shapes or static fields that follow the bodies (a recompile per batch),
+    a template regrown for bodies it already hosts, and rows read from another body.
+
+    The rollout here is the fixture's (record="joints"), already compiled: the production
+    one (record=False) is the same function of the same batch with fewer outputs, and a
+    compile costs ~40 s per terrain on 2 cores (test_stream_backends counts its compiles)."""
     sim, bodies, learned, fit = (padded[k] for k in ("sim", "bodies", "learned", "fit"))
-    sim.rollout(sim.stack(bodies), learned)  # the production (non-recording) rollout: compiled once here
+    sim.rollout(sim.stack(bodies), learned, record="joints")  # a batch stacked without verify: the same program
     before = compile_count()
     # Same bodies in another order, and a new body that fits the template.
     rng = np.random.default_rng(11)
     fresh = next(b for b in (random_body(rng, int(rng.integers(3, 7)), 4) for _ in range(200)) if sim.fits(b))
     growths = sim.template_growths
-    f2, bad2 = sim.rollout(sim.stack([fresh] + bodies[::-1][1:]), learned[[0, 2, 1, 0]])
-    f3, _ = sim.rollout(sim.stack(bodies[::-1]), learned[::-1])
+    f2, bad2 = sim.rollout(sim.stack([fresh] + bodies[::-1][1:]), learned[[0, 2, 1, 0]], record="joints")[:2]
+    f3, _ = sim.rollout(sim.stack(bodies[::-1]), learned[::-1], record="joints")[:2]
     assert compile_count() == before and sim.template_growths == growths
     assert np.allclose(np.asarray(f3)[::-1], fit, atol=1e-6)
 
@@ -185,7 +191,7 @@ def test_nonfinite_physics_gives_zero_and_flag(padded):
     sim, bodies, learned = (padded[k] for k in ("sim", "bodies", "learned"))
     bad_learned = learned.copy()
     bad_learned[1] = np.nan
-    f, bad = sim.rollout(sim.stack(bodies), bad_learned)
+    f, bad = sim.rollout(sim.stack(bodies), bad_learned, record="joints")[:2]  # the fixture's program
     f, bad = np.asarray(f), np.asarray(bad)
     assert bad[1] and f[1] == 0.0
     assert not bad[[0, 2, 3]].any()

@@ -77,9 +77,11 @@ def test_size_pressure_growth_is_bounded_and_the_cap_counts_fallbacks():
     """Selection for size (fitness = hinges), 150 generations.  Uncapped, the policy itself
     needed 8 / 9 templates (seeds 0 / 1; bound stated here: 12).  With a cap that binds (3),
     the bodies that no longer fit are counted (and simulated by MuJoCo C on the host), never
-    silently dropped: fit() returns them, and they are few."""
+    silently dropped: fit() returns them, and they are few.  The capped run is 30
+    generations: its cap binds at generation 4 and bodies fall back from generation 8 on
+    (seed 0, measured; 152 by generation 30), and each generation costs ~0.4 s of Python."""
     sim, fallback = _simulate(150, lambda b, rng: b.n_hinges + rng.random())
     assert sim.template_growths <= 12 and fallback == 0
-    capped, fallback = _simulate(150, lambda b, rng: b.n_hinges + rng.random(), max_templates=3)
+    capped, fallback = _simulate(30, lambda b, rng: b.n_hinges + rng.random(), max_templates=3)
     assert capped.template_growths == 3
-    assert 0 < fallback < 50 + 150 * 10  # the bodies outside the capped template are counted
+    assert 0 < fallback < 50 + 30 * 10  # the bodies outside the capped template are counted

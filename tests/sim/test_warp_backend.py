@@ -24,8 +24,8 @@ from mjxevo.sim.cpu import CpuJob, rollout  # noqa: E402
 from mjxevo.sim.warp_backend import WarpSimulator, compile_count, module_loads  # noqa: E402
 # The converged physics, 1-s control and terrains of the MJX backend's tests (hills with the
 # first ridge under the robots, so that slopes are touched within 1 s).
-# The same bodies too: in one pytest process MJX-JAX's rollout of their template is then
-# compiled once for both files (~40 s per terrain on 2 cores).
+# The same bodies too, hence the same templates (MJX-JAX's rollout below has the Euler
+# physics, so it is a compile of its own: ~40 s per terrain on 2 cores).
 from test_mjx_backend import BODY, CONTROL, FIT, N, _bodies, _terrain, c_model  # noqa: E402
 from test_mjx_backend import CONVERGED as MJX_CONVERGED  # noqa: E402
 from test_mjx_backend import C_TOL as MJX_C_TOL  # noqa: E402  (MJX-JAX vs MuJoCo C)
