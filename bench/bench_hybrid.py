@@ -45,6 +45,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from mjxevo import run as R  # noqa: E402
+from mjxevo.sim.calibrate import best_time  # noqa: E402
 from mjxevo import study as S  # noqa: E402
 
 STUDY_DURATION = 30.0
@@ -52,12 +53,7 @@ STUDY_DURATION = 30.0
 
 def _best(fn, reps: int) -> float:
     fn()  # warm-up: compiles, captures, fills the workers' model caches
-    times = []
-    for _ in range(reps):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return min(times)
+    return best_time(fn, reps)
 
 
 def _requests(backend, bodies, batch: int, context, rng, size: int = 10) -> list:

@@ -154,7 +154,8 @@ def _on_cpu_device(gpu: str) -> bool:
     return jax.default_backend() == "cpu"
 
 
-def _best(fn, reps: int) -> float:
+def best_time(fn, reps: int) -> float:
+    """The shortest of ``reps`` timed calls of ``fn`` (seconds)."""
     times = []
     for _ in range(reps):
         t0 = time.perf_counter()
@@ -183,7 +184,7 @@ def measure(sample: Sample, gpu: str | None, cpu_workers: int, duration: float =
         requests = _handles(c, pairs[: max(8, min(len(pairs), 2 * cpu_workers))], rows, max(1, min(sample.handle_sizes or [rows])), [], rng)
         for _ in range(2):  # starts the pool, compiles each body's model in (most) workers
             c.evaluate_many(requests)
-        seconds = _best(lambda: c.evaluate_many(requests), 3)
+        seconds = best_time(lambda: c.evaluate_many(requests), 3)
     finally:
         c.close()
     out["mujoco"] = {"rows": rows, "s": seconds, "s_per_body": seconds * cpu_workers / rows * scale, "calibration_s": time.perf_counter() - t0}
@@ -206,7 +207,7 @@ def measure(sample: Sample, gpu: str | None, cpu_workers: int, duration: float =
             t2 = time.perf_counter()
             backend.evaluate_many(requests)  # builds (captures) the program of this size
             t3 = time.perf_counter()
-            points[rows] = _best(lambda: backend.evaluate_many(requests), 2) * scale
+            points[rows] = best_time(lambda: backend.evaluate_many(requests), 2) * scale
             log(f"  {gpu}: {rows} bodies per step {points[rows] / scale * 1e3:.1f} ms ({duration:g}-s rollouts; "
                 f"prepare {t2 - t1:.1f} s, first rollout {t3 - t2:.1f} s)")
     finally:
