@@ -20,52 +20,8 @@ from typing import Iterator
 
 import numpy as np
 
-CORE, BRICK, HINGE = "core", "brick", "hinge"
-MODULE_TYPES = (CORE, BRICK, HINGE)
-
-# Face directions in the module's local frame.
-FACE_DIRECTIONS: dict[str, np.ndarray] = {
-    "front": np.array([1, 0, 0]),
-    "back": np.array([-1, 0, 0]),
-    "left": np.array([0, 1, 0]),
-    "right": np.array([0, -1, 0]),
-    "up": np.array([0, 0, 1]),
-    "down": np.array([0, 0, -1]),
-}
-CHILD_FACES: dict[str, tuple[str, ...]] = {
-    CORE: ("front", "right", "back", "left", "up", "down"),
-    BRICK: ("front", "left", "right", "up", "down"),
-    HINGE: ("front",),
-}
-CORE_FACES = CHILD_FACES[CORE]
-
-
-def _rz(quarter_turns: int) -> np.ndarray:
-    c, s = [(1, 0), (0, 1), (-1, 0), (0, -1)][quarter_turns % 4]
-    return np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])
-
-
-def _ry(quarter_turns: int) -> np.ndarray:
-    c, s = [(1, 0), (0, 1), (-1, 0), (0, -1)][quarter_turns % 4]
-    return np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]])
-
-
-def rx(quarter_turns: int) -> np.ndarray:
-    c, s = [(1, 0), (0, 1), (-1, 0), (0, -1)][quarter_turns % 4]
-    return np.array([[1, 0, 0], [0, c, -s], [0, s, c]])
-
-
-# Rotation that takes a module's +x onto the face direction (exact integer matrices).
-FACE_ROTATION: dict[str, np.ndarray] = {
-    "front": _rz(0),
-    "back": _rz(2),
-    "left": _rz(1),
-    "right": _rz(3),
-    "up": _ry(3),
-    "down": _ry(1),
-}
-for _face, _rot in FACE_ROTATION.items():
-    assert (_rot @ np.array([1, 0, 0]) == FACE_DIRECTIONS[_face]).all()
+from mjxevo.body.grid import BRICK, CHILD_FACES, CORE, CORE_FACES, FACE_DIRECTIONS, FACE_ROTATION, HINGE, MODULE_TYPES, rx
+from mjxevo.body.layout import cached_layout, rest_overlaps
 
 
 @dataclass
@@ -188,8 +144,6 @@ class Body:
         if len(set(cells)) != len(cells):
             return False
         if geometry is not None:
-            from mjxevo.body.layout import cached_layout, rest_overlaps  # layout imports this module
-
             if rest_overlaps(cached_layout(self, geometry)):
                 return False
         if self.core.type != CORE or any(m.type == CORE for m in list(self.modules())[1:]):
@@ -357,8 +311,6 @@ def add_random_module(body: Body, rng: np.random.Generator, brick_probability: f
 
 def _fits_at_rest(body: Body, path: tuple[str, ...], face: str, module: Module, geometry) -> bool:
     """Whether ``module`` at (path, face) leaves the body free of interpenetration at rest."""
-    from mjxevo.body.layout import cached_layout, rest_overlaps  # layout imports this module
-
     parent = body.module_at(path)
     parent.children[face] = module
     try:

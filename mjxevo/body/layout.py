@@ -13,11 +13,15 @@ built from the same `BodyLayout`, so the two backends simulate identical geometr
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 
-from mjxevo.body.genotype import BRICK, CORE, FACE_DIRECTIONS, Body
+from mjxevo.body.grid import BRICK, CORE, FACE_DIRECTIONS
 from mjxevo.config import ModuleGeometry
+
+if TYPE_CHECKING:  # annotations only: genotype imports this module to check a body at rest
+    from mjxevo.body.genotype import Body
 
 
 @dataclass(frozen=True)
