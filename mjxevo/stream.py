@@ -1,6 +1,6 @@
 """One stream for a whole study: every run in flight shares each rollout.
 
-`mjxevo.run.run_group` advances runs of one terrain and budget in lockstep, and a study
+`mjxevo.run.group.run_group` advances runs of one terrain and budget in lockstep, and a study
 used to run its groups one after another, so its wall time was the sum of the groups'
 sequential BO steps.  A `Stream` keeps every run of a study in flight in one process.
 At every *step* it collects each run's pending evaluations (the next BO step of each chunk
@@ -41,7 +41,11 @@ from pathlib import Path
 
 import numpy as np
 
-from mjxevo import run as R
+from mjxevo.run.backends import backend_state, decide_backends, restore_backend, sim_settings
+from mjxevo.run.config import RunConfig, UsageError
+from mjxevo.run.generation import GenerationPlan, GenerationRecord, commit_generation, evaluations_per_body, plan_generation, record_generation, row_backends, write_generation
+from mjxevo.run.progress import hms
+from mjxevo.run.state import RunState
 
 PROGRESS_INTERVAL = 10.0  # seconds between progress lines (and one whenever a run finishes)
 
@@ -60,7 +64,7 @@ class _Chunk:
 class _Flight:
     """A run's generation in flight."""
 
-    plan: R.GenerationPlan
+    plan: GenerationPlan
     chunks: list[_Chunk]
     started: float
     evaluations0: int  # the stream's evaluation count when it started
@@ -71,14 +75,14 @@ class _Flight:
 class StreamRun:
     """A run of the stream: its state on disk and in memory, and its backend."""
 
-    state: R.RunState
+    state: RunState
     backend: object
     flight: _Flight | None = None
     deferred: bool = False  # its next generation starts beside the next rollout (`Stream._slack`)
 
     @property
     def evals_per_body(self) -> int:
-        return R.evaluations_per_body(self.state.cfg.learn)
+        return evaluations_per_body(self.state.cfg.learn)
 
     def remaining_steps(self) -> int:
         """Sequential steps this run still needs (its generations one after another; the
@@ -132,19 +136,19 @@ class Writer:
         self.max_pending = max_pending
         self.busy_seconds = 0.0  # time the thread spent writing
 
-    def submit(self, run: R.RunState, record: R.GenerationRecord, timing: dict, checkpoint_state: dict) -> None:
+    def submit(self, run: RunState, record: GenerationRecord, timing: dict, checkpoint_state: dict) -> None:
         while self._pending and (self._pending[0].done() or len(self._pending) >= self.max_pending):
             self._pending.popleft().result()  # re-raises a failed write here, in the main thread
         self._pending.append(self._pool.submit(self._write, run.db_path, run.checkpoint_dir, record, timing, checkpoint_state))
 
-    def _write(self, db_path: Path, checkpoint_dir: Path, record: R.GenerationRecord, timing: dict, state: dict) -> None:
+    def _write(self, db_path: Path, checkpoint_dir: Path, record: GenerationRecord, timing: dict, state: dict) -> None:
         from mjxevo.store import RunDatabase
 
         t0 = time.perf_counter()
         db = self._dbs.get(db_path)
         if db is None:
             db = self._dbs[db_path] = RunDatabase(db_path)
-        R.write_generation(db, checkpoint_dir, record, timing, state)
+        write_generation(db, checkpoint_dir, record, timing, state)
         self.busy_seconds += time.perf_counter() - t0
 
     def close(self) -> None:
@@ -211,7 +215,7 @@ class StreamProgress:
             if self.quiet or (not force and now - self.last_print < self.interval):
                 return None
             self.last_print = now
-            line = self.line(stream, now) if stream is not None else f"[stream] {self.setup} | elapsed {R._hms(now - self.start)}"
+            line = self.line(stream, now) if stream is not None else f"[stream] {self.setup} | elapsed {hms(now - self.start)}"
         print(line, file=sys.stderr, flush=True)
         return line
 
@@ -283,7 +287,7 @@ class StreamProgress:
         return (
             f"[stream] runs {done}/{len(stream.runs)} done, {len(live)} in flight | step {stream.steps:,} "
             f"({s_per_step:.2f} s/step, {stream.last_rows} bodies) | evals {stream.evaluations:,} ({evals_per_s:,.1f}/s) "
-            f"| {busy} | elapsed {R._hms(now - self.start)} | ETA {R._hms(eta) if eta is not None else '?'}"
+            f"| {busy} | elapsed {hms(now - self.start)} | ETA {hms(eta) if eta is not None else '?'}"
             + (f" | now: {doing}" if doing else "")
         )
 
@@ -406,7 +410,7 @@ class Stream:
         plans = []
         for r in starting:
             self._phase = f"planning generations: {len(plans)}/{len(starting)} runs"
-            plans.append(R.plan_generation(r.state))
+            plans.append(plan_generation(r.state))
         t1 = time.perf_counter()
         self.seconds["plan"] += t1 - t0
         # What a template backend grows for: every population it serves, and the initial
@@ -448,12 +452,12 @@ class Stream:
         timing = {"wall_s": wall, "evals_per_s": (self.evaluations - f.evaluations0) / max(wall, 1e-9),
                   "compiles": _compiles(r.backend) - f.compiles0}
         outcomes = [o for c in f.chunks for o in c.outcomes]
-        names = [n for c in f.chunks for n in _names(R.row_backends(r.backend, c.bodies, len(c.bodies)), len(c.bodies))]
-        state = R.backend_state(r.backend, f.plan.generation)  # a snapshot now, if written later
+        names = [n for c in f.chunks for n in _names(row_backends(r.backend, c.bodies, len(c.bodies)), len(c.bodies))]
+        state = backend_state(r.backend, f.plan.generation)  # a snapshot now, if written later
         if self.writer is None:
-            R.commit_generation(r.state, f.plan, outcomes, names, timing, state)
+            commit_generation(r.state, f.plan, outcomes, names, timing, state)
         else:
-            self.writer.submit(r.state, R.record_generation(r.state, f.plan, outcomes, names), timing, state)
+            self.writer.submit(r.state, record_generation(r.state, f.plan, outcomes, names), timing, state)
         r.flight = None
         if self.auditor is not None:  # mjxevo.audit: a finished run's audit starts; those done are stored
             self.auditor.start(r.state, r.backend)
@@ -479,18 +483,18 @@ def _distinct(backends: list) -> list:
 # ---- building a stream from run configs ------------------------------------------------------------
 
 
-def resolve_stream_backends(configs: list[R.RunConfig], folders: list[Path] | None = None, cache_dir: Path | None = None,
-                            workers: int | None = None, quiet: bool = True) -> list[R.RunConfig]:
+def resolve_stream_backends(configs: list[RunConfig], folders: list[Path] | None = None, cache_dir: Path | None = None,
+                            workers: int | None = None, quiet: bool = True) -> list[RunConfig]:
     """Each run's config with its backend resolved (`run.decide_backends`): ``auto`` and
     ``hybrid`` are decided for the stream's width (one generation of every run at once: the
     batch a stream step has) and its handles (each run's offspring), as the runs' databases
     store it or by a calibration cached in ``cache_dir``; says once which and why."""
     width = sum(cfg.evolve.offspring for cfg in configs)
-    return R.decide_backends(configs, folders or [None] * len(configs), width, [cfg.evolve.offspring for cfg in configs],
+    return decide_backends(configs, folders or [None] * len(configs), width, [cfg.evolve.offspring for cfg in configs],
                              cache_dir, workers, quiet)
 
 
-def make_stream_backends(configs: list[R.RunConfig], workers: int | None = None, devices: int | None = None,
+def make_stream_backends(configs: list[RunConfig], workers: int | None = None, devices: int | None = None,
                          quiet: bool = False, cache_dir: Path | None = None) -> list:
     """One backend per set of runs that can share rollouts (`mjxevo.sim.shared_backends`);
     returns the backend of each run.  A backend's batch is the sum of its runs' offspring,
@@ -500,7 +504,7 @@ def make_stream_backends(configs: list[R.RunConfig], workers: int | None = None,
 
     if any(c.backend == "auto" or (c.backend == "hybrid" and c.gpu_share is None) for c in configs):
         configs = resolve_stream_backends(configs, cache_dir=cache_dir, workers=workers, quiet=quiet)
-    settings = [R.sim_settings(c) for c in configs]
+    settings = [sim_settings(c) for c in configs]
     of_run = [None] * len(configs)
     kinds: dict[tuple, list[int]] = {}  # runs of one backend and share
     for i, c in enumerate(configs):
@@ -513,17 +517,17 @@ def make_stream_backends(configs: list[R.RunConfig], workers: int | None = None,
                 backend = make_backend(name, shared, batch_size=capacity, workers=workers, devices=devices, world=world,
                                        gpu_share=share, handle_sizes=[configs[i].evolve.offspring for i in members])
             except ValueError as e:
-                raise R.UsageError(str(e)) from None
+                raise UsageError(str(e)) from None
             for i in members:
                 of_run[i] = backend
     return of_run
 
 
-def run_stream(entries: list[tuple[R.RunConfig, Path]], resume: bool = True, workers: int | None = None, quiet: bool = False,
-               devices: int | None = None, progress_interval: float | None = None, calibration_dir: Path | None = None) -> list[R.RunState]:
+def run_stream(entries: list[tuple[RunConfig, Path]], resume: bool = True, workers: int | None = None, quiet: bool = False,
+               devices: int | None = None, progress_interval: float | None = None, calibration_dir: Path | None = None) -> list[RunState]:
     """Run (or resume) every run in ``entries`` (config, run folder) in one stream; a
     calibration of the backend is cached in ``calibration_dir`` (a study: its folder)."""
-    states: list[R.RunState] = []
+    states: list[RunState] = []
     backends: list = []
     stream_started = time.perf_counter()
     progress = StreamProgress(quiet, PROGRESS_INTERVAL if progress_interval is None else progress_interval)
@@ -533,13 +537,13 @@ def run_stream(entries: list[tuple[R.RunConfig, Path]], resume: bool = True, wor
         resolved = resolve_stream_backends([cfg for cfg, _ in entries], [folder for _, folder in entries], calibration_dir, workers, quiet)
         for cfg, (_, folder) in zip(resolved, entries):
             progress.setup = f"opening runs: {len(states)}/{len(entries)}"
-            states.append(R.RunState(cfg, folder, resume, cfg.backend))
+            states.append(RunState(cfg, folder, resume, cfg.backend))
         progress.setup = "making the backends"
         backends = make_stream_backends([s.cfg for s in states], workers, devices, quiet)
         for backend in _distinct(backends):
             # A template only grows: the newest of its runs' checkpoints holds every earlier one.
             saved = [s.checkpoint for s, b in zip(states, backends) if b is backend and s.checkpoint is not None]
-            R.restore_backend(backend, max(saved, key=lambda c: int(c.get("template_growths", 0)), default=None))
+            restore_backend(backend, max(saved, key=lambda c: int(c.get("template_growths", 0)), default=None))
         writer = Writer()
         stream = Stream([StreamRun(s, b) for s, b in zip(states, backends)], progress, writer)
         from mjxevo.audit import Auditor  # each finished run's physics audit, in the background on its backend's MuJoCo C pool
@@ -554,7 +558,7 @@ def run_stream(entries: list[tuple[R.RunConfig, Path]], resume: bool = True, wor
         if not quiet:
             spent = ", ".join(f"{k} {v:.1f}" for k, v in stream.seconds.items())
             wall = time.perf_counter() - stream_started
-            print(f"[stream] {stream.steps:,} steps, {stream.evaluations:,} evaluations in {R._hms(wall)}; device busy "
+            print(f"[stream] {stream.steps:,} steps, {stream.evaluations:,} evaluations in {hms(wall)}; device busy "
                   f"{100 * stream.device_seconds / max(wall, 1e-9):.0f} % ({stream.device_seconds:.1f} s); seconds: {spent}; writer "
                   f"{writer.busy_seconds:.1f} (background); compiles {max(_compiles(b) for b in stream.backends)}",
                   file=sys.stderr, flush=True)  # MJX counts per process

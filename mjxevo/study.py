@@ -31,7 +31,7 @@ Schedules (``--schedule``)
 budget, terrain or controller count, in one batched rollout.  A run's results are those
 it has alone (``python -m mjxevo.run`` with its seed; with MuJoCo C row for row).
 ``groups``: one group after another, the runs of a group in lockstep
-(``mjxevo.run.run_group``), as before the stream; kept for comparison.
+(``mjxevo.run.group.run_group``), as before the stream; kept for comparison.
 
 Output: ``DIR/<label><env>-b<budget>/c<C>-s<seed>/run.sqlite`` (and ``checkpoint/``) and
 ``DIR/<group>/group.toml``: the group's settings as a ``--config`` file, so that
@@ -64,7 +64,10 @@ from pathlib import Path
 
 import numpy as np
 
-from mjxevo import run as R
+from mjxevo.run.cli import build_parser as run_parser
+from mjxevo.run.config import SECTION_TYPES, TOP_LEVEL_FILE_KEYS, UsageError, configs_from_args
+from mjxevo.run.group import run_group
+from mjxevo.run.state import make_folder
 
 EXIT_USAGE = 2
 
@@ -149,7 +152,7 @@ def _as_list(value, key: str, where: str) -> list:
     if isinstance(value, (str, int)) and not isinstance(value, bool):
         value = [value]
     if not isinstance(value, list) or not value:
-        raise R.UsageError(f"{where}: {key} must be a non-empty list, e.g. {key} = [\"flat\", \"hills\"]" if key == "envs" else f"{where}: {key} must be a non-empty list of integers, e.g. {key} = [1, 30, 50]")
+        raise UsageError(f"{where}: {key} must be a non-empty list, e.g. {key} = [\"flat\", \"hills\"]" if key == "envs" else f"{where}: {key} must be a non-empty list of integers, e.g. {key} = [1, 30, 50]")
     return value
 
 
@@ -157,26 +160,26 @@ def load_study(path: Path) -> dict:
     try:
         data = tomllib.loads(Path(path).read_text())
     except FileNotFoundError:
-        raise R.UsageError(f"{path}: no such study file") from None
+        raise UsageError(f"{path}: no such study file") from None
     except IsADirectoryError:
-        raise R.UsageError(f"{path}: is a folder, expected a study .toml file") from None
+        raise UsageError(f"{path}: is a folder, expected a study .toml file") from None
     except tomllib.TOMLDecodeError as e:
-        raise R.UsageError(f"{path}: not valid TOML ({e})") from None
+        raise UsageError(f"{path}: not valid TOML ({e})") from None
     return data
 
 
 def plan_study(data: dict, source: str = "study", overrides: dict | None = None) -> list[Group]:
     """Validate a study dict and expand it into groups of RunConfigs (via run.configs_from_args).
     ``overrides``: run keys set in every group over the file's (the command line's --audit)."""
-    run_keys = R._TOP_LEVEL_FILE_KEYS | set(R._SECTION_TYPES)
+    run_keys = TOP_LEVEL_FILE_KEYS | set(SECTION_TYPES)
     allowed = (run_keys - _PER_GROUP) | STUDY_KEYS
     for key in data:
         if key not in allowed:
-            raise R.UsageError(f"{source}: unknown key {key!r}; allowed: {', '.join(sorted(allowed))}")
+            raise UsageError(f"{source}: unknown key {key!r}; allowed: {', '.join(sorted(allowed))}")
     shared = {k: v for k, v in data.items() if k not in STUDY_KEYS}
     experiments = data.get("experiment", [{}])
     if not isinstance(experiments, list) or not all(isinstance(e, dict) for e in experiments) or not experiments:
-        raise R.UsageError(f"{source}: 'experiment' must be an array of tables ([[experiment]])")
+        raise UsageError(f"{source}: 'experiment' must be an array of tables ([[experiment]])")
     exp_allowed = (run_keys - _PER_GROUP) | EXPERIMENT_KEYS
     groups: list[Group] = []
     seen: dict[str, str] = {}
@@ -184,25 +187,25 @@ def plan_study(data: dict, source: str = "study", overrides: dict | None = None)
         where = f"{source} [[experiment]] #{n + 1}" if "experiment" in data else source
         for key in exp:
             if key not in exp_allowed:
-                raise R.UsageError(f"{where}: unknown key {key!r}; allowed: {', '.join(sorted(exp_allowed))}")
+                raise UsageError(f"{where}: unknown key {key!r}; allowed: {', '.join(sorted(exp_allowed))}")
         envs = _as_list(exp.get("envs", data.get("envs", ["flat"])), "envs", where)
         budgets = _as_list(exp.get("budgets", data.get("budgets", [30])), "budgets", where)
         label = str(exp.get("label", ""))
         merged = _merge(shared, {k: v for k, v in exp.items() if k not in EXPERIMENT_KEYS})
         for table, key, study_key in (("learn", "budget", "budgets"), ("terrain", "name", "envs")):
             if isinstance(merged.get(table), dict) and key in merged[table]:
-                raise R.UsageError(f"{where}: [{table}] {key}: a study sets it per group; give {study_key} = [...] instead")
+                raise UsageError(f"{where}: [{table}] {key}: a study sets it per group; give {study_key} = [...] instead")
         for env in envs:
             for budget in budgets:
                 if isinstance(budget, bool) or not isinstance(budget, int):
-                    raise R.UsageError(f"{where}: budgets: {budget!r} is not an integer")
+                    raise UsageError(f"{where}: budgets: {budget!r} is not an integer")
                 settings = {"env": env, "budget": budget, **merged, **(overrides or {})}
                 name = f"{label}{env}-b{budget}"
-                ns = R.build_parser().parse_args([])
+                ns = run_parser().parse_args([])
                 ns.config = _Text(to_toml(settings), f"{where} (env {env}, budget {budget})")
-                runs, host = R.configs_from_args(ns)  # its errors name the study file and the group
+                runs, host = configs_from_args(ns)  # its errors name the study file and the group
                 if name in seen:
-                    raise R.UsageError(f"{where}: group {name!r} is already made by {seen[name]}; give the experiment a distinct label")
+                    raise UsageError(f"{where}: group {name!r} is already made by {seen[name]}; give the experiment a distinct label")
                 seen[name] = where
                 groups.append(Group(name, str(env), int(budget), settings, runs, host["workers"]))
     return groups
@@ -238,7 +241,7 @@ def run_status(out: Path, group: Group, cfg) -> str:
 def _run_one_group(group_name: str, runs: list, out: str, workers: int | None, quiet: bool) -> dict:
     """Run (or resume) the unfinished runs of one group; returns a summary.  Also the Ray task."""
     t0 = time.perf_counter()
-    states = R.run_group(runs, Path(out) / group_name, resume=True, workers=workers, quiet=quiet)
+    states = run_group(runs, Path(out) / group_name, resume=True, workers=workers, quiet=quiet)
     return {
         "group": group_name,
         "runs": [s.cfg.name for s in states],
@@ -280,7 +283,7 @@ def split_runs(entries: list, parts: int) -> list[list]:
 
 
 def _prepare_out(out: Path, study_path: Path, groups: list[Group]) -> None:
-    R.make_folder(out, "--out")
+    make_folder(out, "--out")
     target = out / "study.toml"
     if not target.exists() or target.read_bytes() != Path(study_path).read_bytes():
         shutil.copyfile(study_path, target)
@@ -313,7 +316,7 @@ def run_study(study_path: Path, out: Path, ray_address: str | None = None, cpus_
               quiet: bool = False, dry_run: bool = False, schedule: str = "stream", resume: bool = False,
               audit: str | None = None) -> list[dict]:
     if schedule not in SCHEDULES:
-        raise R.UsageError(f"--schedule {schedule!r}: allowed {', '.join(SCHEDULES)}")
+        raise UsageError(f"--schedule {schedule!r}: allowed {', '.join(SCHEDULES)}")
     groups = plan_study(load_study(study_path), str(study_path), _overrides(audit))
     if dry_run:
         print(describe(out, groups))
@@ -323,7 +326,7 @@ def run_study(study_path: Path, out: Path, ray_address: str | None = None, cpus_
                   f"while all are in flight")
         return []
     if resume and not (out / "study.toml").exists():
-        raise R.UsageError(f"--resume: {out} holds no study (no study.toml); run without --resume to start it")
+        raise UsageError(f"--resume: {out} holds no study (no study.toml); run without --resume to start it")
     _prepare_out(out, study_path, groups)
     todo = []
     for g in groups:
@@ -358,7 +361,7 @@ def _import_ray():
     try:
         import ray
     except ImportError:
-        raise R.UsageError("--ray-address: Ray is not installed; pip install 'mjxevo[ray]' (or run without --ray-address)") from None
+        raise UsageError("--ray-address: Ray is not installed; pip install 'mjxevo[ray]' (or run without --ray-address)") from None
     return ray
 
 
@@ -369,7 +372,7 @@ def _connect_ray(address: str, quiet: bool) -> tuple:
         try:
             ray.init(address=address, log_to_driver=not quiet)
         except Exception as e:  # ConnectionError and friends
-            raise R.UsageError(f"--ray-address {address}: cannot connect ({type(e).__name__}: {e})".splitlines()[0]) from None
+            raise UsageError(f"--ray-address {address}: cannot connect ({type(e).__name__}: {e})".splitlines()[0]) from None
     resources = ray.cluster_resources()
     return ray, resources, int(resources.get("GPU", 0))
 
@@ -475,7 +478,7 @@ def _overrides(audit: str | None) -> dict:
     if audit is None:
         return {}
     if audit not in MODES:
-        raise R.UsageError(f"--audit {audit!r}: allowed {', '.join(MODES)}")
+        raise UsageError(f"--audit {audit!r}: allowed {', '.join(MODES)}")
     return {"audit": audit}
 
 
@@ -483,12 +486,12 @@ def main(argv: list[str] | None = None) -> int:
     a = build_parser().parse_args(argv)
     try:
         if a.cpus_per_group < 1:
-            raise R.UsageError(f"--cpus-per-group {a.cpus_per_group}: must be >= 1")
+            raise UsageError(f"--cpus-per-group {a.cpus_per_group}: must be >= 1")
         run_study(a.study, a.out, a.ray_address, a.cpus_per_group, a.quiet, a.dry_run, a.schedule, a.resume, a.audit)
         if not a.dry_run:
             for line in summary_lines(a.out, plan_study(load_study(a.study), str(a.study), _overrides(a.audit))):
                 print(line, file=sys.stderr)
-    except R.UsageError as e:
+    except UsageError as e:
         print(f"error: {e}", file=sys.stderr)
         return EXIT_USAGE
     except GroupsFailed as e:

@@ -32,7 +32,13 @@ FLOORS: list[tuple[str, ...]] = [
     ("mjxevo.store",),  # a run's database
     ("mjxevo.analysis",),  # read-only views of stored runs
     ("mjxevo.audit",),  # re-simulating a run's elites (reads stored runs, runs the CPU simulator)
-    ("mjxevo.run",),  # a run: its config, state, generations, progress, the lockstep group
+    # A run's rooms (mjxevo/run/): each stands on the ones before it.
+    ("mjxevo.run.config",),  # RunConfig, the flags and the --config file
+    ("mjxevo.run.state", "mjxevo.run.progress"),  # a run's folder, database meta and checkpoints; progress lines
+    ("mjxevo.run.generation",),  # one generation: plan, evaluate, record, commit
+    ("mjxevo.run.backends",),  # which simulator a run uses (reads stored runs), and its checkpointed state
+    ("mjxevo.run.group", "mjxevo.run.resume"),  # the lockstep group; --resume
+    ("mjxevo.run",),  # the command line (cli, __main__) and the package that re-exports the rooms
     ("mjxevo.stream", "mjxevo.study"),  # many runs in one stream; a study's groups
     ("mjxevo.report", "mjxevo.render", "mjxevo.export"),  # what people read of finished runs
 ]

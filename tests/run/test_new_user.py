@@ -165,7 +165,7 @@ def test_a_run_that_completed_no_generation_does_not_block_the_rerun(tmp_path, m
     def broken(*a, **k):
         raise RuntimeError("first generation failed")
 
-    monkeypatch.setattr(R, "step_generation", broken)
+    monkeypatch.setattr(R.group, "step_generation", broken)  # where run_group looks it up
     with pytest.raises(RuntimeError):
         main([*small, "--duration", "2"])
     with sqlite3.connect(out / "c1-s0" / "run.sqlite") as conn:  # a run folder with a stored config and no generation
@@ -255,7 +255,7 @@ def test_resume_never_starts_a_run(seed4_run, tmp_path, capsys):
 def test_progress_inside_a_generation(tmp_path, monkeypatch, capsys):
     """Catches: a generation that prints nothing until it ends (the paper's generation 0 was
     silent for 80 s)."""
-    monkeypatch.setattr(R, "PROGRESS_EVERY_S", 0.0, raising=False)
+    monkeypatch.setattr(R.progress, "PROGRESS_EVERY_S", 0.0)  # where Progress reads it
     assert main(["--budget", "3", "--generations", "1", "--population", "6", "--offspring", "4", "--duration", "1",
                  "--out", str(tmp_path / "o"), "--backend", "mujoco", "--workers", "2"]) == 0
     err = capsys.readouterr().err

@@ -1,0 +1,85 @@
+"""The lockstep group: runs of one terrain and learning budget that advance together,
+one generation at a time, and share every batched rollout of one backend.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from mjxevo.run.backends import backend_state, decide_backends, restore_backend, sim_settings
+from mjxevo.run.config import RunConfig, UsageError
+from mjxevo.run.generation import commit_generation, evaluate_group, evaluations_per_body, plan_generation, row_backends
+from mjxevo.run.progress import Progress
+from mjxevo.run.state import RunState
+
+
+def step_generation(backend, runs: list[RunState], progress: Progress | None) -> None:
+    """Advance every run (all at the same generation) by one generation and commit it."""
+    generation = runs[0].next_generation
+    t0 = time.perf_counter()
+    compiles0 = backend.compiles
+    plans = [plan_generation(run) for run in runs]
+    if progress is not None:
+        progress.start_generation(generation, sum(len(p.bodies) for p in plans) * evaluations_per_body(runs[0].cfg.learn))
+    outcomes = evaluate_group(backend, runs, plans, None if progress is None else progress.evaluated)
+    wall = time.perf_counter() - t0
+    n_evals_all = sum(len(o.samples_y) for outs in outcomes for o in outs)
+    timing = {"wall_s": wall, "evals_per_s": n_evals_all / max(wall, 1e-9), "compiles": backend.compiles - compiles0}
+    names = row_backends(backend, [b for plan in plans for b in plan.bodies], backend.batch_size)
+    start = 0
+    for run, plan, outs in zip(runs, plans, outcomes):
+        n = len(plan.bodies)
+        commit_generation(run, plan, outs, names if isinstance(names, str) else names[start : start + n], timing, backend_state(backend, generation))
+        start += n
+    if progress is not None:
+        best = max(max(m.fitness for m in r.population) for r in runs)
+        mean = float(np.mean([np.mean([m.fitness for m in r.population]) for r in runs]))
+        progress.update(generation, sum(r.evaluations for r in runs), best, mean, n_evals_all / max(wall, 1e-9),
+                        time.perf_counter() - t0, sum(len(p.bodies) for p in plans))
+
+
+def run_group(runs_cfg: list[RunConfig], out: Path, resume: bool, workers: int | None = None, quiet: bool = False, devices: int | None = None) -> list[RunState]:
+    """Run (or resume) several runs that share the same learning budget and terrain."""
+    from mjxevo.sim import make_backend
+
+    batch_size = runs_cfg[0].evolve.offspring * len(runs_cfg)
+    runs_cfg = decide_backends(runs_cfg, [out / cfg.name for cfg in runs_cfg], batch_size, [batch_size], out, workers, quiet)
+    first = runs_cfg[0]
+    runs: list[RunState] = []
+    try:
+        for cfg in runs_cfg:
+            runs.append(RunState(cfg, out / cfg.name, resume, cfg.backend, quiet))
+        settings = sim_settings(first)
+        try:
+            backend = make_backend(first.backend, settings, batch_size=batch_size, workers=workers, devices=devices, gpu_share=first.gpu_share)
+        except ValueError as e:
+            raise UsageError(str(e)) from None
+    except BaseException:
+        for r in runs:
+            r.db.close()
+        raise
+    if not quiet:
+        for r in runs:
+            if r.done:
+                print(f"{r.cfg.name}: complete ({r.next_generation} generations); a larger --generations extends it", file=sys.stderr)
+            elif r.next_generation > 0:
+                print(f"resuming {r.folder} from generation {r.next_generation} (of {r.cfg.generations})", file=sys.stderr)
+    restore_backend(backend, next((r.checkpoint for r in runs if r.checkpoint is not None), None))
+    label = f"{first.terrain.name} B{first.learn.budget} {len(runs)} run{'s' if len(runs) > 1 else ''}"
+    progress = Progress(label, first.generations, quiet, batch_size)
+    try:
+        while not all(r.done for r in runs):
+            g = min(r.next_generation for r in runs if not r.done)
+            step_generation(backend, [r for r in runs if r.next_generation == g and not r.done], progress)
+        from mjxevo.audit import at_end  # each finished run's physics audit, on the backend's MuJoCo C pool
+
+        at_end(runs, [backend] * len(runs), workers, quiet)
+    finally:
+        backend.close()
+        for r in runs:
+            r.db.close()
+    return runs

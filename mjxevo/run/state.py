@@ -1,0 +1,209 @@
+"""A run's state on disk and in memory: its folder, its database's stored config, its
+checkpoints, and the checks that decide whether a folder may be started or resumed.
+
+`RunState` opens (or creates) a run's database, refuses a folder that holds another run,
+and on --resume restores the population of the last generation that both the database and
+a checkpoint hold.  The folder helpers give one-line `UsageError`s for the other commands
+too (mjxevo.study, mjxevo.report, mjxevo.render).
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from mjxevo import config as C
+from mjxevo.body.genotype import Body
+from mjxevo.run.config import RunConfig, UsageError
+
+
+@dataclass
+class Member:
+    id: int
+    body: Body
+    fitness: float
+    params: tuple = ()  # its learned controller (what the end-of-run audit simulates again)
+
+
+class RunState:
+    """One run: its database, its population, and where it is."""
+
+    def __init__(self, cfg: RunConfig, folder: Path, resume: bool, resolved_backend: str, quiet: bool = True):
+        from mjxevo.store import RunDatabase
+
+        self.cfg = cfg
+        self.folder = folder
+        self.db_path = folder / "run.sqlite"
+        self.checkpoint_dir = folder / "checkpoint"
+        stored = dict(cfg.deterministic_dict(), backend=resolved_backend)
+        exists = self.db_path.exists()
+        if exists and stored_run(folder).generations == 0:
+            # Nothing of it was completed (e.g. a config that failed in its first generation):
+            # starting it again loses nothing, and must not need the folder deleted by hand.
+            if not quiet:
+                print(f"note: {folder} holds a run that completed no generation; starting it again", file=sys.stderr)
+            _remove_run_files(folder)
+            exists = False
+        if exists and not resume:
+            raise UsageError(f"--out: {folder} already holds a run; pass --resume to continue it, or choose another --out")
+        make_folder(folder, "--out")
+        try:
+            self.db = RunDatabase(self.db_path)
+        except ValueError as e:
+            raise UsageError(f"--resume: {self.db_path}: {e}") from None
+        except Exception as e:  # sqlite3.DatabaseError: not a database, corrupt
+            raise UsageError(f"--resume: {self.db_path} is not a readable run database ({e})") from None
+        self.population: list[Member] = []
+        self.next_generation = 0
+        self.next_id = 0
+        self.evaluations = 0
+        self.bodies = 0
+        self.checkpoint: dict | None = None
+        previous = self.db.get_meta("config") if exists else None
+        if previous is None:
+            # The physics a run was simulated with, readable without parsing the config.
+            self.db.write_meta(config=stored, seed=cfg.seed, physics=stored["physics_settings"], self_collision=cfg.body.self_collision)
+            return
+        old = json.loads(previous) if isinstance(previous, str) else previous
+        if old.get("config_version") != C.CONFIG_VERSION:
+            raise UsageError(f"--resume: {folder} was written by config version {old.get('config_version')}, this mjxevo reads version {C.CONFIG_VERSION}")
+        diff = config_differences(old, stored)
+        if diff:
+            raise UsageError(f"--resume: {folder} was run with a different config ({'; '.join(diff)}); use the same flags or another --out")
+        self._restore()
+
+    def _restore(self) -> None:
+        last_db = self.db.last_complete_generation()
+        if last_db is None:
+            return
+        ckpt = latest_checkpoint(self.checkpoint_dir)
+        if ckpt is None and last_db == 0:
+            # Killed between generation 0's transaction and its checkpoint (the order a commit
+            # writes them in): nothing to resume from, and generation 0 recomputes the same rows.
+            self.db.truncate_after(None)
+            return
+        if ckpt is None:
+            raise UsageError(f"--resume: {self.checkpoint_dir} holds no readable checkpoint for a run with {last_db + 1} generations in its database")
+        gen, state = ckpt
+        last = min(gen, last_db)
+        if gen > last_db:
+            raise UsageError(f"--resume: checkpoint generation {gen} is newer than the database ({last_db}); the run folder is inconsistent")
+        self.db.truncate_after(last)
+        self.checkpoint = state
+        rows = self.db.load_population(last)
+        self.population = [Member(int(r["id"]), Body.from_json(r["genotype"]), float(r["fitness"]), tuple(r["learned_params"] or ()))
+                           for r in rows]
+        stats = {s["generation"]: s for s in self.db.generation_stats()}[last]
+        self.evaluations, self.bodies = int(stats["evaluations"]), int(stats["bodies"])
+        self.next_id = self.db.max_individual_id() + 1
+        self.next_generation = last + 1
+
+    @property
+    def done(self) -> bool:
+        return self.next_generation > self.cfg.generations
+
+
+RESUMABLE_CHANGES = {"generations", "audit"}  # a resumed run may be extended, and audited or not
+
+
+def config_differences(stored, asked, path: str = "") -> list[str]:
+    """Every difference between two stored-config dicts ('path: stored X, asked Y'), except
+    the ones a resumed run may change."""
+    if isinstance(stored, dict) and isinstance(asked, dict):
+        out = []
+        for k in sorted(set(stored) | set(asked)):
+            if k not in RESUMABLE_CHANGES:
+                out += config_differences(stored.get(k), asked.get(k), f"{path}.{k}" if path else k)
+        return out
+    if isinstance(stored, (list, tuple)) and isinstance(asked, (list, tuple)):
+        stored, asked = list(stored), list(asked)
+    return [] if stored == asked else [f"{path}: stored {stored!r}, asked {asked!r}"]
+
+
+def check_folder(folder: Path, flag: str) -> None:
+    """A one-line UsageError when a file stands where ``folder`` or one of its parents would be."""
+    for p in (folder, *folder.parents):
+        if p.exists() and not p.is_dir():
+            raise UsageError(f"{flag} {folder}: {'it' if p == folder else p} is a file, not a folder")
+
+
+def check_output_file(path: Path, flag: str) -> None:
+    """A one-line UsageError when an output file's name is a folder, or a file stands where
+    one of its folders would be."""
+    path = Path(path)
+    if path.is_dir():
+        raise UsageError(f"{flag} {path}: is a folder; give a file name")
+    check_folder(path.parent, flag)
+
+
+def make_folder(folder: Path, flag: str) -> None:
+    """mkdir -p, with a one-line UsageError when a file (or no permission) is in the way."""
+    check_folder(folder, flag)
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise UsageError(f"{flag} {folder}: cannot create the folder ({e.strerror or e})") from None
+
+
+@dataclass(frozen=True)
+class StoredRun:
+    folder: Path
+    config: dict | None  # meta 'config' (None: never written)
+    generations: int  # completed generations
+
+
+def stored_run(folder: Path) -> StoredRun:
+    """A run folder's stored config and completed generations; UsageError when its database
+    cannot be read.  Opened read-write (never created) so that SQLite can roll back the hot
+    journal a kill -9 during a commit leaves, as RunDatabase would."""
+    import sqlite3
+
+    db = folder / "run.sqlite"
+    try:
+        conn = sqlite3.connect(f"file:{db.absolute()}?mode=rw", uri=True, timeout=30)
+        try:
+            tables = {r[0] for r in conn.execute("SELECT name FROM sqlite_master WHERE type = 'table'")}
+            meta = conn.execute("SELECT value FROM meta WHERE key = 'config'").fetchone() if "meta" in tables else None
+            done = conn.execute("SELECT COUNT(*) FROM generations").fetchone()[0] if "generations" in tables else 0
+        finally:
+            conn.close()
+        config = json.loads(meta[0]) if meta is not None else None
+    except (sqlite3.Error, json.JSONDecodeError) as e:
+        raise UsageError(f"{db} is not a readable run database ({e})") from None
+    return StoredRun(folder, config, int(done))
+
+
+def _remove_run_files(folder: Path) -> None:
+    for name in ("run.sqlite", "run.sqlite-journal", "run.sqlite-wal", "run.sqlite-shm"):
+        (folder / name).unlink(missing_ok=True)
+    shutil.rmtree(folder / "checkpoint", ignore_errors=True)
+
+
+def save_checkpoint(folder: Path, generation: int, state: dict) -> None:
+    """Orbax checkpoint of the run's array state, written after the generation's commit."""
+    import orbax.checkpoint as ocp
+
+    folder.mkdir(parents=True, exist_ok=True)
+    target = folder / f"gen-{generation:06d}"
+    if target.exists():
+        shutil.rmtree(target)
+    ocp.PyTreeCheckpointer().save(target.absolute(), {k: np.asarray(v) for k, v in state.items()})
+    for old in sorted(folder.glob("gen-*"))[:-2]:  # keep the newest two
+        shutil.rmtree(old, ignore_errors=True)
+
+
+def latest_checkpoint(folder: Path) -> tuple[int, dict] | None:
+    import orbax.checkpoint as ocp
+
+    for path in sorted(folder.glob("gen-*"), reverse=True):
+        try:
+            state = ocp.PyTreeCheckpointer().restore(path.absolute())
+            return int(path.name.split("-")[1]), {k: np.asarray(v) for k, v in state.items()}
+        except Exception:  # a partial or corrupt checkpoint: try the previous one
+            continue
+    return None
