@@ -85,7 +85,7 @@ def compute(study_dir: Path, target: float = A.PAPER_EVALUATIONS, audit: str = "
         "best_per_experiment": A.best_per_experiment(with_data),
         "physics": physics_of(runs),
     }
-    from mjxevo.audit import study_audit
+    from mjxevo.audit_report import study_audit
 
     result["audit"] = study_audit(with_data, audit, workers, audit_cache, quiet=False)
     return result, with_data
@@ -244,7 +244,7 @@ def markdown(res: dict) -> str:
         L.append(f"| {r['run']} | {r['env']} | {r['budget']} | {r['controllers']} | {r['seed']} | {r['generations_done']}/{r['generations_expected']} | "
                  f"{f.get('evaluations', 0):,} | {_f(f.get('mean_fitness'))} | {_f(f.get('best_fitness'))} |")
     if "audit" in res:
-        from mjxevo.audit import markdown as audit_markdown
+        from mjxevo.audit_report import markdown as audit_markdown
 
         L += audit_markdown(res["audit"])
     return "\n".join(L) + "\n"
