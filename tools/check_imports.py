@@ -39,7 +39,7 @@ FLOORS: list[tuple[str, ...]] = [
     ("mjxevo.run.backends",),  # which simulator a run uses (reads stored runs), and its checkpointed state
     ("mjxevo.run.group", "mjxevo.run.resume"),  # the lockstep group; --resume
     ("mjxevo.run",),  # the command line (cli, __main__) and the package that re-exports the rooms
-    ("mjxevo.stream_progress",),  # a stream's progress line
+    ("mjxevo.stream_progress", "mjxevo.study_plan"),  # a stream's progress line; a study file -> its groups
     ("mjxevo.stream", "mjxevo.study"),  # many runs in one stream; a study's groups
     ("mjxevo.audit_report", "mjxevo.report", "mjxevo.render", "mjxevo.export"),  # what people read of finished runs
 ]
