@@ -37,6 +37,8 @@ import sys
 import time
 from pathlib import Path
 
+from harness import first_and_best, write_json
+
 ROOT = Path(__file__).resolve().parents[1]
 IMPLS = ("warp", "mujoco", "mjx-warp", "mjx-jax")
 # Share of the time box per process, in the order they run (unused time carries over).
@@ -92,19 +94,6 @@ def _batch_bodies(s, model: str, batch: int):
     return [s["bodies"][i] for i in idx], s["learned"][idx], s["bodies"]
 
 
-def _timed(fn, repeats: int = 2) -> tuple[float, float]:
-    """(first call incl. compile/capture, best of ``repeats`` later calls) in seconds."""
-    t0 = time.perf_counter()
-    fn()
-    first = time.perf_counter() - t0
-    best = math.inf
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        best = min(best, time.perf_counter() - t0)
-    return first, best
-
-
 # ---- one process per impl ----------------------------------------------------------------
 
 
@@ -121,7 +110,7 @@ def _warp_rows(s, impl, model, env, batch):
     def run():
         out["f"], out["bad"] = sim.rollout(stacked, learned)
 
-    first, run_s = _timed(run)
+    first, run_s = first_and_best(run, repeats=2)
     program = next(iter(sim._programs.values()))
     return dict(first_s=first, run_s=run_s, nodes=sim.template.n_nodes, geoms=sim.template.n_geoms, device=sim.device.name,
                 nonfinite=int(out["bad"].sum()), overflow_worlds=int((sim.last_overflow != 0).sum()),
@@ -137,7 +126,7 @@ def _mjx_jax_rows(s, impl, model, env, batch):
     bodies, learned, context = _batch_bodies(s, model, batch)
     sim.fit(context)
     stacked = sim.stack(bodies)
-    first, run_s = _timed(lambda: jax.block_until_ready(sim.rollout(stacked, learned)))
+    first, run_s = first_and_best(lambda: jax.block_until_ready(sim.rollout(stacked, learned)), repeats=2)
     return dict(first_s=first, run_s=run_s, nodes=sim.template.n_nodes, geoms=sim.template.n_geoms, device=str(jax.devices()[0].device_kind))
 
 
@@ -195,7 +184,7 @@ def _mjx_warp_rows(s, impl, model, env, batch):
     args = (mx, d0, jnp.asarray(stacked.rows["qpos0"]), jnp.asarray(learned), jnp.asarray(stacked.set_slot),
             jnp.asarray(stacked.hinge_active), jnp.asarray(stacked.neighbours.astype(bool)))
     out = {}
-    first, run_s = _timed(lambda: out.update(x=jax.block_until_ready(rollout(*args))))
+    first, run_s = first_and_best(lambda: out.update(x=jax.block_until_ready(rollout(*args))), repeats=2)
     row = dict(first_s=first, run_s=run_s, nodes=host.template.n_nodes, geoms=host.template.n_geoms, device=str(jax.devices()[0].device_kind))
     if batch == min(int(b) for b in s["batches"]):  # the same bodies on the warp backend: both are MuJoCo Warp
         row["x_diff_vs_warp_m"] = np.abs(np.asarray(out["x"]) - host.rollout(stacked, learned)[0]).tolist()
@@ -350,12 +339,12 @@ def main() -> int:
         result["rows"].extend(rows)
         for row in rows:
             _print_row(row, _vs_c(result["rows"], row))
-        a.out.write_text(json.dumps(result, indent=1))
+        write_json(a.out, result)
     # Ratios against MuJoCo C once every row is in.
     for row in result["rows"]:
         row["vs_mujoco"] = _vs_c(result["rows"], row)
     result["wall_s"] = time.time() - start
-    a.out.write_text(json.dumps(result, indent=1))
+    write_json(a.out, result)
     print(f"\n{'impl':10} {'model':6} {'env':5} {'batch':>6} {'compile s':>9} {'ms/step':>9} {'evals30/s':>10} {'vs C':>7}  device")
     for row in sorted(result["rows"], key=lambda r: (r["model"], r["env"], r["batch"], r["impl"])):
         _print_row(row, row.get("vs_mujoco"))

@@ -12,12 +12,13 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import sys
 import time
 from pathlib import Path
 
 import numpy as np
+
+from harness import write_json
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
@@ -65,7 +66,7 @@ def main() -> int:
         total = sum(r["ticks_at_cap"] for r in per_env), sum(r["ticks"] for r in per_env)
         print(f"{env:6} all: {total[0]} of {total[1]} ticks at the cap ({100 * total[0] / total[1]:.2f} %)")
         a.out.parent.mkdir(parents=True, exist_ok=True)
-        a.out.write_text(json.dumps(result, indent=1))
+        write_json(a.out, result)
     print(f"wrote {a.out}")
     return 0
 

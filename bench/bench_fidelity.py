@@ -13,7 +13,6 @@ one whose rho stays >= 0.9.
 from __future__ import annotations
 
 import argparse
-import json
 import multiprocessing as mp
 import os
 import sys
@@ -21,6 +20,8 @@ import time
 from pathlib import Path
 
 import numpy as np
+
+from harness import write_json
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
@@ -90,7 +91,7 @@ def main() -> int:
                     row["spearman_vs_reference"] = spearman(fit[name], fit["reference"])
                 result["rows"].append(row)
                 print(f"{env:6} {name:16} {secs[name]:7.3f} s/eval  rho={row.get('spearman_vs_reference', 1.0):.3f}  nonfinite={nonfinite}", flush=True)
-                a.out.write_text(json.dumps(result, indent=1))
+                write_json(a.out, result)
             if a.mjx:
                 from mjxevo.sim.mjx_backend import MjxSimulator
 
@@ -105,7 +106,7 @@ def main() -> int:
                     row["spearman_vs_reference"] = spearman(f, fit["reference"])
                 result["rows"].append(row)
                 print(f"{env:6} mjx-{a.mjx_preset:12} rho vs reference={row.get('spearman_vs_reference', float('nan')):.3f} vs C {a.mjx_preset}={row['spearman_vs_mujoco_same_preset']:.3f}", flush=True)
-                a.out.write_text(json.dumps(result, indent=1))
+                write_json(a.out, result)
     print(f"wrote {a.out}")
     return 0
 

@@ -28,6 +28,8 @@ import sys
 import time
 from pathlib import Path
 
+from harness import Table, first_and_best, write_json
+
 ROOT = Path(__file__).resolve().parents[1]
 _GRAPHS = "--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,WHILE,CONDITIONAL --xla_gpu_graph_min_graph_size=1"
 VARIANTS = {
@@ -36,6 +38,7 @@ VARIANTS = {
     "unroll": ({}, 10),
     "graphs_unroll": ({"XLA_FLAGS": _GRAPHS}, 10),
 }
+TABLE = Table([("variant", 8, ""), ("env", 6, ""), ("batch", 6, "d"), ("compile s", 9, ".1f"), ("ms/step", 8, ".3f"), ("s/30-s eval", 11, ".2f")])
 
 
 def child(env: str, batches: list[int], unroll: int, duration: float) -> list[dict]:
@@ -59,15 +62,7 @@ def child(env: str, batches: list[int], unroll: int, duration: float) -> list[di
         sim.fit(bodies)
         idx = np.arange(batch) % len(bodies)
         stacked = sim.stack([bodies[i] for i in idx])
-        t0 = time.perf_counter()
-        jax.block_until_ready(sim.rollout(stacked, learned[idx]))
-        first = time.perf_counter() - t0
-        times = []
-        for _ in range(3):
-            t0 = time.perf_counter()
-            jax.block_until_ready(sim.rollout(stacked, learned[idx]))
-            times.append(time.perf_counter() - t0)
-        run = min(times)
+        first, run = first_and_best(lambda: jax.block_until_ready(sim.rollout(stacked, learned[idx])), repeats=3)
         rows.append(dict(env=env, batch=batch, unroll=unroll, compile_s=max(0.0, first - run), run_s=run,
                          ms_per_step=1e3 * run / steps, s_per_30s_eval=run * 30.0 / duration,
                          device=str(jax.devices()[0].device_kind)))
@@ -93,8 +88,7 @@ def main() -> int:
     if unknown:
         p.error(f"--variants {','.join(sorted(unknown))}: allowed {', '.join(VARIANTS)}")
     result = {"bench": "latency", "date": time.strftime("%Y-%m-%d %H:%M:%S"), "argv": sys.argv[1:], "rows": []}
-    a.out.parent.mkdir(parents=True, exist_ok=True)
-    print(f"{'variant':8} {'env':6} {'batch':>6} {'compile s':>9} {'ms/step':>8} {'s/30-s eval':>11}")
+    TABLE.print_header()
     for name in a.variants.split(","):
         extra, unroll = VARIANTS[name]
         for env in a.envs.split(","):
@@ -111,8 +105,8 @@ def main() -> int:
             for r in rows or []:
                 r["variant"] = name
                 result["rows"].append(r)
-                print(f"{name:8} {env:6} {r['batch']:6d} {r['compile_s']:9.1f} {r['ms_per_step']:8.3f} {r['s_per_30s_eval']:11.2f}", flush=True)
-            a.out.write_text(json.dumps(result, indent=1))
+                TABLE.print_row(name, env, r["batch"], r["compile_s"], r["ms_per_step"], r["s_per_30s_eval"])
+            write_json(a.out, result)
     print(f"wrote {a.out}")
     return 0
 

@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import os
 import platform
 import sys
@@ -23,6 +22,8 @@ import time
 from pathlib import Path
 
 import numpy as np
+
+from harness import write_json
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
@@ -107,7 +108,7 @@ def main() -> int:
     a.out.parent.mkdir(parents=True, exist_ok=True)
 
     def save():
-        a.out.write_text(json.dumps(result, indent=1))
+        write_json(a.out, result)
 
     print(f"{'env':6} {'backend':8} {'batch':>6} {'nodes':>5} {'geoms':>5} {'compile s':>9} {'run s':>8} {'evals30/s':>10} {'Msteps/s':>9} {'vs raw':>7}")
     for env in a.envs.split(","):

@@ -1,0 +1,57 @@
+"""What the bench scripts share: timing a callable, the result file, the printed table.
+
+A bench script says what it measures (which bodies, which simulator, which batches) and
+hands the rest here:
+
+- `first_and_best`: the first call of a callable (it compiles, captures or warms caches)
+  and the best of some later calls, in seconds;
+- `write_json`: the result dict written as indented JSON, its folder made (scripts write
+  after every row, so that a killed run keeps what it measured);
+- `Table`: fixed-width columns, printed as a header and then one line per row, flushed so
+  that a long bench shows its rows as they come.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from pathlib import Path
+
+
+def first_and_best(fn, repeats: int) -> tuple[float, float]:
+    """(first call incl. compile/capture, best of ``repeats`` later calls) in seconds."""
+    t0 = time.perf_counter()
+    fn()
+    first = time.perf_counter() - t0
+    best = math.inf
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        best = min(best, time.perf_counter() - t0)
+    return first, best
+
+
+def write_json(path: Path, result: dict) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(result, indent=1))
+
+
+class Table:
+    """Columns of (title, width, format): a format of "" or "s" is text (left-aligned),
+    any other (``"d"``, ``".3f"``) a right-aligned number."""
+
+    def __init__(self, columns: list[tuple[str, int, str]]):
+        self.columns = columns
+
+    def header(self) -> str:
+        return " ".join(f"{title:{width}}" if fmt in ("", "s") else f"{title:>{width}}" for title, width, fmt in self.columns)
+
+    def line(self, *values) -> str:
+        return " ".join(f"{v:{width}{fmt}}" for v, (_, width, fmt) in zip(values, self.columns))
+
+    def print_header(self) -> None:
+        print(self.header(), flush=True)
+
+    def print_row(self, *values) -> None:
+        print(self.line(*values), flush=True)
