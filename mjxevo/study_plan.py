@@ -9,12 +9,11 @@ the runs that command makes), and the tiny TOML writer those settings are writte
 from __future__ import annotations
 
 import json
-import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 
 from mjxevo.run.cli import build_parser as run_parser
-from mjxevo.run.config import SECTION_TYPES, TOP_LEVEL_FILE_KEYS, UsageError, configs_from_args
+from mjxevo.run.config import SECTION_TYPES, TOP_LEVEL_FILE_KEYS, UsageError, configs_from_args, read_toml
 
 STUDY_KEYS = {"name", "description", "envs", "budgets", "experiment"}
 EXPERIMENT_KEYS = {"envs", "budgets", "label"}
@@ -95,15 +94,7 @@ def _as_list(value, key: str, where: str) -> list:
 
 
 def load_study(path: Path) -> dict:
-    try:
-        data = tomllib.loads(Path(path).read_text())
-    except FileNotFoundError:
-        raise UsageError(f"{path}: no such study file") from None
-    except IsADirectoryError:
-        raise UsageError(f"{path}: is a folder, expected a study .toml file") from None
-    except tomllib.TOMLDecodeError as e:
-        raise UsageError(f"{path}: not valid TOML ({e})") from None
-    return data
+    return read_toml(Path(path), str(path), "study file", "a study .toml file")
 
 
 def plan_study(data: dict, source: str = "study", overrides: dict | None = None) -> list[Group]:

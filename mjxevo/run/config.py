@@ -128,15 +128,22 @@ C.RULES["RunConfig"] = {
 }
 
 
-def load_config_file(path: Path) -> dict:
+def read_toml(path, label: str, missing: str, expected: str) -> dict:
+    """A TOML file's contents (``path``: anything with read_text()); a one-line UsageError
+    that starts with ``label`` when it is absent ("no such <missing>"), a folder ("expected
+    <expected>") or not TOML."""
     try:
-        data = tomllib.loads(path.read_text())
+        return tomllib.loads(path.read_text())
     except FileNotFoundError:
-        raise UsageError(f"--config {path}: no such file") from None
+        raise UsageError(f"{label}: no such {missing}") from None
     except IsADirectoryError:
-        raise UsageError(f"--config {path}: is a folder, expected a TOML file") from None
+        raise UsageError(f"{label}: is a folder, expected {expected}") from None
     except tomllib.TOMLDecodeError as e:
-        raise UsageError(f"--config {path}: not valid TOML ({e})") from None
+        raise UsageError(f"{label}: not valid TOML ({e})") from None
+
+
+def load_config_file(path: Path) -> dict:
+    data = read_toml(path, f"--config {path}", "file", "a TOML file")
     for key in data:
         if key not in SECTION_TYPES and key not in TOP_LEVEL_FILE_KEYS:
             raise UsageError(f"--config {path}: unknown key {key!r}; allowed: {', '.join(sorted(TOP_LEVEL_FILE_KEYS | set(SECTION_TYPES)))}")
