@@ -64,6 +64,7 @@ from mjxevo.run.state import (  # noqa: F401
     RunState,
     StoredRun,
     check_folder,
+    config_differences,
     check_output_file,
     latest_checkpoint,
     make_folder,
