@@ -20,7 +20,8 @@ from typing import Iterator
 
 import numpy as np
 
-from mjxevo.body.grid import BRICK, CHILD_FACES, CORE, CORE_FACES, FACE_DIRECTIONS, FACE_ROTATION, HINGE, MODULE_TYPES, rx
+from mjxevo.body.grid import (BRICK, CHILD_FACES, CHILD_ROTATION, CORE, CORE_FACES, FACE_DIRECTIONS, FACE_ROTATION, FACE_STEP, HINGE,
+                               IDENTITY_ROTATION, MODULE_TYPES, ROTATIONS, rx)
 from mjxevo.body.layout import cached_layout, rest_overlaps
 
 
@@ -54,7 +55,10 @@ class Module:
     def copy(self) -> "Module":
         """A deep copy of the subtree (what copy.deepcopy gives, ~10x faster: the EA copies
         every parent it varies)."""
-        return Module(self.type, self.rotation, self.controller, {f: c.copy() for f, c in self.children.items()})
+        new = object.__new__(Module)  # a valid module's copy is valid: no __post_init__ checks
+        new.type, new.rotation, new.controller = self.type, self.rotation, self.controller
+        new.children = {f: c.copy() for f, c in self.children.items()}
+        return new
 
     @staticmethod
     def from_dict(d: dict) -> "Module":
@@ -98,20 +102,23 @@ class Body:
     # ---- traversal -----------------------------------------------------------------
     def placed(self) -> list[PlacedModule]:
         """Modules in depth-first order (core first, children in CHILD_FACES order)."""
-        out: list[PlacedModule] = []
+        return [PlacedModule(m, path, cell, ROTATIONS[rot], parent, depth) for m, path, cell, rot, parent, depth in self._placement()]
 
-        def visit(m: Module, path, cell, rot, parent, depth):
-            out.append(PlacedModule(m, path, tuple(int(c) for c in cell), rot, parent, depth))
-            me = len(out) - 1
-            for face in CHILD_FACES[m.type]:
+    def _placement(self) -> list[tuple]:
+        """`placed` with rotations as indices into `grid.ROTATIONS` (table look-ups, no
+        matrix products): (module, path, cell, rotation, parent index, depth)."""
+        out: list[tuple] = []
+        stack = [(self.core, (), (0, 0, 0), IDENTITY_ROTATION, -1, 0)]
+        while stack:
+            m, path, cell, rot, parent, depth = stack.pop()
+            me = len(out)
+            out.append((m, path, cell, rot, parent, depth))
+            for face in reversed(CHILD_FACES[m.type]):  # popped in CHILD_FACES order
                 child = m.children.get(face)
-                if child is None:
-                    continue
-                crot = rot @ FACE_ROTATION[face] @ rx(child.rotation)
-                ccell = np.asarray(cell) + rot @ FACE_DIRECTIONS[face]
-                visit(child, path + (face,), ccell, crot, me, depth + 1)
-
-        visit(self.core, (), (0, 0, 0), np.eye(3, dtype=int), -1, 0)
+                if child is not None:
+                    step = FACE_STEP[rot, face]
+                    stack.append((child, path + (face,), (cell[0] + step[0], cell[1] + step[1], cell[2] + step[2]),
+                                  CHILD_ROTATION[rot, face, child.rotation % 4], me, depth + 1))
         return out
 
     def modules(self) -> Iterator[Module]:
@@ -135,7 +142,7 @@ class Body:
         return [p for p in self.placed() if p.module.type == HINGE]
 
     def cells(self) -> list[tuple[int, int, int]]:
-        return [p.cell for p in self.placed()]
+        return [p[2] for p in self._placement()]
 
     def is_valid(self, max_modules: int | None = None, geometry=None) -> bool:
         """No two modules on one cell, one core at the root, controller indices in range,
@@ -161,16 +168,16 @@ class Body:
 
     def free_slots(self) -> list[tuple[tuple[str, ...], str]]:
         """(path of parent, face) pairs where a new module could go without overlap."""
-        placed = self.placed()
-        occupied = {p.cell for p in placed}
+        placement = self._placement()
+        occupied = {p[2] for p in placement}
         slots = []
-        for p in placed:
-            for face in CHILD_FACES[p.module.type]:
-                if face in p.module.children:
+        for m, path, cell, rot, _, _ in placement:
+            for face in CHILD_FACES[m.type]:
+                if face in m.children:
                     continue
-                cell = tuple(int(c) for c in np.asarray(p.cell) + p.rotation_matrix @ FACE_DIRECTIONS[face])
-                if cell not in occupied:
-                    slots.append((p.path, face))
+                step = FACE_STEP[rot, face]
+                if (cell[0] + step[0], cell[1] + step[1], cell[2] + step[2]) not in occupied:
+                    slots.append((path, face))
         return slots
 
     # ---- controller layout ------------------------------------------------------------

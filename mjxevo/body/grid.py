@@ -56,3 +56,37 @@ FACE_ROTATION: dict[str, np.ndarray] = {
 }
 for _face, _rot in FACE_ROTATION.items():
     assert (_rot @ np.array([1, 0, 0]) == FACE_DIRECTIONS[_face]).all()
+
+
+# ---- the 24 grid rotations as indices ---------------------------------------------------
+# A body's placement multiplies small integer matrices once per module (`Body.placed`), on
+# every validation and free-slot search of the EA and every look-ahead of a template growth;
+# with the rotations numbered, a child's rotation and a face's step are table look-ups.
+def _rotation_group() -> list[np.ndarray]:
+    found: dict[bytes, np.ndarray] = {}
+    frontier = [np.eye(3, dtype=int)]
+    generators = [rx(1), _ry(1), _rz(1)]
+    while frontier:
+        r = frontier.pop()
+        if r.tobytes() in found:
+            continue
+        found[r.tobytes()] = r
+        frontier.extend(r @ g for g in generators)
+    return list(found.values())
+
+
+ROTATIONS: tuple[np.ndarray, ...] = tuple(_rotation_group())
+for _r in ROTATIONS:
+    _r.setflags(write=False)  # shared by every placed module: never edited in place
+_ROTATION_INDEX = {r.tobytes(): i for i, r in enumerate(ROTATIONS)}
+IDENTITY_ROTATION = _ROTATION_INDEX[np.eye(3, dtype=int).tobytes()]
+# (rotation, face, child's quarter turns) -> the child's rotation: rot @ FACE_ROTATION[face] @ rx(turns)
+CHILD_ROTATION: dict[tuple[int, str, int], int] = {
+    (i, face, turns): _ROTATION_INDEX[(r @ FACE_ROTATION[face] @ rx(turns)).tobytes()]
+    for i, r in enumerate(ROTATIONS) for face in FACE_ROTATION for turns in range(4)
+}
+# (rotation, face) -> the grid step to the cell beyond that face: rot @ FACE_DIRECTIONS[face]
+FACE_STEP: dict[tuple[int, str], tuple[int, int, int]] = {
+    (i, face): tuple(int(c) for c in r @ d) for i, r in enumerate(ROTATIONS) for face, d in FACE_DIRECTIONS.items()
+}
+assert len(ROTATIONS) == 24

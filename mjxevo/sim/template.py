@@ -17,6 +17,7 @@ old one and the bodies that did not fit, plus headroom (see docs/design.md).
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 from typing import NamedTuple
 
 import numpy as np
@@ -54,9 +55,13 @@ class _Node:
     geoms: int
     children: list["_Node"]
     index: int = -1  # template node or body cluster index it stands for
+    shape: int = -1  # a body node's interned shape (`_Shapes`); template nodes have none
+    _size: int = 0  # the subtree's node count, once computed (0: not yet; `_merge` resets it)
 
     def size(self) -> int:
-        return 1 + sum(c.size() for c in self.children)
+        if not self._size:
+            self._size = 1 + sum(c.size() for c in self.children)
+        return self._size
 
 
 def _from_parents(parents, geoms) -> _Node:
@@ -130,22 +135,28 @@ def _to_template(root: _Node) -> Template:
 
 
 class _Matcher:
-    """Does template subtree t host body subtree b?  Memoised bipartite matching."""
+    """Does template subtree t host body subtree b?  Memoised bipartite matching, over body
+    subtree *shapes* (`_Shapes`): bodies share most of their subtrees (a hinge with nothing
+    on it, ...), so a union over thousands of bodies matches each shape against a node once.
+    The memo holds while the template tree stands still: `forget` it when the tree grows."""
 
     def __init__(self) -> None:
-        self.memo: dict[tuple[int, int], dict | None] = {}
+        self.memo: dict[tuple[int, int], bool] = {}
 
-    def match(self, t: _Node, b: _Node) -> dict | None:
-        """{template child: body child} embedding b's children into t's, or None."""
-        key = (id(t), id(b))
-        if key not in self.memo:
-            self.memo[key] = self._match(t, b)
-        return self.memo[key]
+    def forget(self) -> None:
+        self.memo.clear()
 
-    def _match(self, t: _Node, b: _Node) -> dict | None:
+    def match(self, t: _Node, b: _Node) -> bool:
+        key = (id(t), b.shape)
+        hit = self.memo.get(key)
+        if hit is None:
+            hit = self.memo[key] = self._match(t, b)
+        return hit
+
+    def _match(self, t: _Node, b: _Node) -> bool:
         if b.geoms > t.geoms or len(b.children) > len(t.children) or b.size() > t.size():
-            return None
-        ok = [[self.match(tc, bc) is not None for tc in t.children] for bc in b.children]
+            return False
+        ok = [[self.match(tc, bc) for tc in t.children] for bc in b.children]
         owner: dict[int, int] = {}  # template child position -> body child position
 
         def augment(k: int, seen: set) -> bool:
@@ -157,26 +168,50 @@ class _Matcher:
                         return True
             return False
 
-        if not all(augment(k, set()) for k in range(len(b.children))):
-            return None
-        return {t.children[j]: b.children[k] for j, k in owner.items()}
+        return all(augment(k, set()) for k in range(len(b.children)))
+
+
+class _Shapes:
+    """Interned shapes of body subtrees: (geom count, children's shapes in order) -> an id."""
+
+    def __init__(self) -> None:
+        self.ids: dict[tuple, int] = {}
+
+    def mark(self, root: _Node) -> _Node:
+        """Give every node of a body tree its shape id (children before parents)."""
+        order, stack = [], [root]
+        while stack:
+            n = stack.pop()
+            order.append(n)
+            stack.extend(n.children)
+        for n in reversed(order):
+            key = (n.geoms, tuple(c.shape for c in n.children))
+            n.shape = self.ids.setdefault(key, len(self.ids))
+        return root
 
 
 def _merge(into: _Node, other: _Node, matcher: _Matcher) -> None:
-    """Grow ``into`` in place until it hosts ``other`` (greedy union of unordered trees)."""
-    into.geoms = max(into.geoms, other.geoms)
+    """Grow ``into`` in place until it hosts ``other`` (greedy union of unordered trees).
+
+    ``matcher``'s memo is forgotten whenever a node grows, so that no answer about a grown
+    subtree is read again."""
+    if other.geoms > into.geoms:
+        into.geoms = other.geoms
+        matcher.forget()
     free = list(into.children)
     for child in sorted(other.children, key=lambda c: -c.size()):
-        hosts = [t for t in free if matcher.match(t, child) is not None]
+        hosts = [t for t in free if matcher.match(t, child)]
         if hosts:
             free.remove(min(hosts, key=lambda t: t.size()))
         elif free:
             # Grow the most similar free subtree rather than adding a new branch.
             best = max(free, key=lambda t: (min(t.size(), child.size()), -abs(t.geoms - child.geoms)))
             free.remove(best)
-            _merge(best, child, _Matcher())  # shapes change: a fresh memo
+            _merge(best, child, matcher)
         else:
             into.children.append(_copy(child))
+            matcher.forget()
+    into._size = 0  # it may have grown: its size is counted again when asked
 
 
 def _copy(n: _Node) -> _Node:
@@ -184,10 +219,17 @@ def _copy(n: _Node) -> _Node:
 
 
 def union(template: Template | None, layouts: list[BodyLayout | ClusterTree], geom_headroom: int = 0) -> Template:
-    """The smallest-we-can-greedily-find template hosting ``template`` and every layout."""
+    """The smallest-we-can-greedily-find template hosting ``template`` and every layout.
+
+    Trees are merged largest first; a tree that the union so far already hosts is not
+    merged at all (a greedy merge of it could only add nodes), so a growth over thousands
+    of bodies costs a memoised match for most of them."""
     root = _from_template(template) if template is not None else _Node(0, [])
-    for tree in sorted(map(_tree, layouts), key=lambda t: -len(t.parents)):
-        _merge(root, _from_layout(tree), _Matcher())
+    matcher, shapes = _Matcher(), _Shapes()
+    for tree in sorted(dict.fromkeys(map(_tree, layouts)), key=lambda t: -len(t.parents)):  # repeats once, in order
+        body = shapes.mark(_from_layout(tree))
+        if not matcher.match(root, body):
+            _merge(root, body, matcher)
     if geom_headroom:
         stack = [root]
         while stack:
@@ -197,21 +239,96 @@ def union(template: Template | None, layouts: list[BodyLayout | ClusterTree], ge
     return _to_template(root)
 
 
+class _Embedder:
+    """`embed` into one template, with every answer kept: which template node hosts which
+    body subtree, memoised over subtree *shapes* (a subtree's geom count and its children's
+    shapes in order, interned), so the many bodies written into one template share their
+    matching (a template growth re-embeds every live body).  The matching is `_Matcher`'s,
+    step for step, so a body gets the same nodes as from it."""
+
+    def __init__(self, template: Template):
+        self.geoms = template.geom_slots
+        self.children: list[list[int]] = [[] for _ in template.parents]
+        for i, p in enumerate(template.parents):
+            if p >= 0:
+                self.children[p].append(i)
+        self.size = [1] * template.n_nodes
+        for i in range(template.n_nodes - 1, 0, -1):  # preorder: children after their parent
+            self.size[template.parents[i]] += self.size[i]
+        self.shapes: dict[tuple, int] = {}  # (geoms, child shape ids) -> shape id
+        self.shape_geoms: list[int] = []
+        self.shape_children: list[tuple[int, ...]] = []
+        self.shape_size: list[int] = []
+        self.memo: dict[tuple[int, int], tuple[int, ...] | None] = {}  # (node, shape) -> node of each child
+
+    def _shape(self, geoms: int, children: tuple[int, ...]) -> int:
+        key = (geoms, children)
+        sid = self.shapes.get(key)
+        if sid is None:
+            sid = self.shapes[key] = len(self.shape_geoms)
+            self.shape_geoms.append(geoms)
+            self.shape_children.append(children)
+            self.shape_size.append(1 + sum(self.shape_size[c] for c in children))
+        return sid
+
+    def match(self, t: int, s: int) -> tuple[int, ...] | None:
+        """The template child hosting each child of shape ``s`` under node ``t``, or None."""
+        key = (t, s)
+        if key in self.memo:
+            return self.memo[key]
+        kids, t_kids = self.shape_children[s], self.children[t]
+        out = None
+        if self.shape_geoms[s] <= self.geoms[t] and len(kids) <= len(t_kids) and self.shape_size[s] <= self.size[t]:
+            ok = [[self.match(tc, bc) is not None for tc in t_kids] for bc in kids]
+            owner: dict[int, int] = {}  # template child position -> body child position
+
+            def augment(k: int, seen: set) -> bool:
+                for j, can in enumerate(ok[k]):
+                    if can and j not in seen:
+                        seen.add(j)
+                        if j not in owner or augment(owner[j], seen):
+                            owner[j] = k
+                            return True
+                return False
+
+            if all(augment(k, set()) for k in range(len(kids))):
+                hosts = [0] * len(kids)
+                for j, k in owner.items():
+                    hosts[k] = t_kids[j]
+                out = tuple(hosts)
+        self.memo[key] = out
+        return out
+
+    def __call__(self, tree: ClusterTree) -> list[int] | None:
+        n = len(tree.parents)
+        children: list[list[int]] = [[] for _ in range(n)]
+        for i, p in enumerate(tree.parents):
+            if p >= i or (p < 0) != (i == 0):
+                raise ValueError("cluster tree: clusters must be numbered parents first, the root alone at 0")
+            if p >= 0:
+                children[p].append(i)
+        shape = [0] * n
+        for i in range(n - 1, -1, -1):  # clusters are numbered parents first
+            shape[i] = self._shape(tree.geoms[i], tuple(shape[c] for c in children[i]))
+        if self.match(0, shape[0]) is None:
+            return None
+        mapping = [-1] * n
+        stack = [(0, 0)]  # (template node, body cluster)
+        while stack:
+            t, b = stack.pop()
+            mapping[b] = t
+            stack.extend(zip(self.match(t, shape[b]), children[b]))
+        return mapping
+
+
+@lru_cache(maxsize=16)
+def _embedder(template: Template) -> _Embedder:
+    return _Embedder(template)
+
+
 def embed(template: Template, lay: BodyLayout | ClusterTree) -> list[int] | None:
     """Map each cluster of the body to a template node, or None when it does not fit."""
-    t_root, b_root = _from_template(template), _from_layout(lay)
-    matcher = _Matcher()
-    if matcher.match(t_root, b_root) is None:
-        return None
-    mapping = [-1] * b_root.size()
-
-    def assign(t: _Node, b: _Node):
-        mapping[b.index] = t.index
-        for tc, bc in matcher.match(t, b).items():
-            assign(tc, bc)
-
-    assign(t_root, b_root)
-    return mapping
+    return _embedder(template)(_tree(lay))
 
 
 # Where parked geoms sit, in their node's frame: every geom slot of the template gets its own

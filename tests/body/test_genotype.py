@@ -147,3 +147,22 @@ def test_module_walk_is_the_placement_order():
         walked = list(b.modules())
         assert [id(m) for m in walked] == [id(p.module) for p in b.placed()]
         assert b.n_modules == len(b.placed()) and b.n_hinges == len(b.hinges())
+
+
+def test_placement_tables_equal_the_matrix_products():
+    """`placed()` reads each child's rotation and grid step off the tables of `grid`; they
+    must equal the convention's products (parent @ FACE_ROTATION[face] @ Rx(turns), and the
+    parent's rotation applied to the face direction).  Catches tables composed in the other
+    order (FACE_ROTATION @ parent), a quarter turn read the wrong way, or a wrong step."""
+    from mjxevo.body.grid import FACE_ROTATION, rx
+
+    rng = np.random.default_rng(5)
+    for _ in range(200):
+        body = random_body(rng, int(rng.integers(2, 31)), 3)
+        placed = body.placed()
+        for p in placed[1:]:
+            parent = placed[p.parent_index]
+            face = p.path[-1]
+            expected = parent.rotation_matrix @ FACE_ROTATION[face] @ rx(p.module.rotation)
+            assert (p.rotation_matrix == expected).all()
+            assert p.cell == tuple(int(c) for c in np.asarray(parent.cell) + parent.rotation_matrix @ FACE_DIRECTIONS[face])

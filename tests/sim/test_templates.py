@@ -95,3 +95,30 @@ def test_cluster_tree_from_the_module_tree_equals_the_layouts():
     for i in range(200):
         b = random_body(rng, int(rng.integers(1, 31)), 3, geometry=BodyConfig().geometry if i % 2 else None)
         assert tm.body_cluster_tree(b) == tm.cluster_tree(layout(b, BodyConfig().geometry)), b.to_json()
+
+
+def test_embedding_is_the_same_whatever_was_embedded_before():
+    """`embed` keeps its matching per template over subtree shapes, shared by every body
+    embedded into it; a body must get the same nodes as into a fresh template object, in
+    any order of bodies, and a body that does not fit must say so even when its subtrees
+    were matched before.  Catches a memo keyed by too little (geom counts without the
+    children, a subtree's size) or by a body's own nodes (ids reused across bodies)."""
+    rng = np.random.default_rng(3)
+    trees = [tm.body_cluster_tree(random_body(rng, int(rng.integers(1, 25)), 2)) for _ in range(120)]
+    t = tm.union(None, trees[:60])
+    fresh = []
+    for tree in trees:
+        alone = tm.Template(tuple(t.parents), tuple(t.geom_slots))  # an equal template: hashed alike, so use a cleared cache
+        tm._embedder.cache_clear()
+        fresh.append(tm.embed(alone, tree))
+    tm._embedder.cache_clear()
+    for order in (range(len(trees)), reversed(range(len(trees)))):
+        tm._embedder.cache_clear()
+        got = {i: tm.embed(t, trees[i]) for i in order}
+        assert [got[i] for i in range(len(trees))] == fresh
+    assert all(m is not None for m in fresh[:60]) and any(m is None for m in fresh[60:])
+    for tree, m in zip(trees, fresh):
+        if m is not None:
+            assert len(set(m)) == len(m) and m[0] == 0
+            assert all(tree.geoms[c] <= t.geom_slots[m[c]] for c in range(len(m)))
+            assert all(t.parents[m[c]] == m[p] for c, p in enumerate(tree.parents) if p >= 0)
