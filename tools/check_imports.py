@@ -24,7 +24,8 @@ from pathlib import Path
 # prefix wins).  What each floor needs from the ones below it says why it is where it is.
 ROOT = "mjxevo"
 FLOORS: list[tuple[str, ...]] = [
-    ("mjxevo", "mjxevo.config", "mjxevo.linalg"),  # the study's parameters; plain arithmetic
+    ("mjxevo.config_checks",),  # how a user-given config value is checked (names the config classes only by name)
+    ("mjxevo", "mjxevo.config", "mjxevo.linalg"),  # the study's parameters (re-exporting their checks); plain arithmetic
     ("mjxevo.body",),  # genotypes, their layout in space, MJCF, terrains
     ("mjxevo.control", "mjxevo.learn"),  # controllers of a body; the learners (GP, BO, evosearch)
     ("mjxevo.sim",),  # simulators of bodies with controllers
