@@ -1,0 +1,235 @@
+"""The template backends: `TemplateBackend`, what MJX (`MjxBackend`) and MuJoCo Warp
+(`WarpBackend`) share, with its handles (`_TemplateHandle`) and the rollout sizes it pads a step
+to (`bucket_sizes`).
+
+They stand on the contract in `mjxevo.sim` (`Backend`, `Submitted`) and on `MujocoBackend`, the
+fallback for the rare body that does not fit a template.  `mjxevo.sim` imports this module once
+those exist and re-exports its names, so ``from mjxevo.sim import MjxBackend`` keeps working.
+The simulators themselves are `mjxevo.sim.mjx_backend` and `mjxevo.sim.warp_backend`.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from mjxevo.body.genotype import Body
+from mjxevo.config import TerrainConfig
+from mjxevo.sim import Backend, MujocoBackend, SimSettings, Submitted
+
+
+class _TemplateHandle:
+    """Bodies prepared for a template backend: template rows (rewritten when the template
+    grows) and the rare bodies that did not fit, prepared for the MuJoCo C fallback."""
+
+    def __init__(self, bodies, terrain, on_mjx, host, on_cpu, cpu):
+        self.bodies, self.terrain = bodies, terrain
+        self.on_mjx, self.host = on_mjx, host
+        self.on_cpu, self.cpu = on_cpu, cpu
+        self.device = None  # the lockstep path's Batch, built on first use
+
+    def __len__(self) -> int:
+        return len(self.bodies)
+
+
+def bucket_sizes(capacity: int, n_devices: int, count: int = 4) -> tuple[int, ...]:
+    """Batch sizes of `MjxBackend.evaluate_many`'s rollouts: ``capacity`` and up to
+    ``count - 1`` halvings, each a multiple of the devices.  A step is padded up to the
+    smallest that holds it, so compiles stay bounded (at most ``count`` per template)."""
+    return tuple(sorted({-(-max(1, -(-capacity // 2**k)) // n_devices) * n_devices for k in range(count)}))
+
+
+class TemplateBackend(Backend):
+    """What MJX and MuJoCo Warp share (`mjxevo.sim.template_host.TemplateHost` on the host):
+    every body that fits the template goes into the simulator's rollouts; once the template
+    budget is spent, the rare body that does not fit is simulated by MuJoCo C on the host
+    (counted).  A subclass makes ``self.sim`` (its simulator) and ``self.buckets``.
+
+    ``world`` (box-built hills): the template carries its ridge boxes in every world, parked
+    for flat ones, so runs on flat ground and on these hills share rollouts."""
+
+    def __init__(self, settings: SimSettings, batch_size: int, sim, buckets: tuple[int, ...], workers: int | None = None):
+        self.s = settings
+        self.batch_size = batch_size
+        self.sim = sim
+        self.buckets = buckets
+        self.fallback = MujocoBackend(settings, batch_size, workers)
+        self.fallback_bodies = 0
+
+    def prepare(self, bodies: list[Body], context: list[Body] = (), terrain: TerrainConfig | None = None):
+        terrain = self.s.terrain if terrain is None else terrain
+        keys = [b.morphology_key() for b in bodies]  # once for fitting and writing
+        missing = set(self.sim.fit(bodies, list(context), keys))
+        self.fallback_bodies += len(missing)
+        on_mjx = [i for i in range(len(bodies)) if i not in missing]
+        on_cpu = sorted(missing)
+        host = self.sim.host_batch([bodies[i] for i in on_mjx], terrain, keys=[keys[i] for i in on_mjx]) if on_mjx else None
+        cpu = self.fallback.prepare([bodies[i] for i in on_cpu], terrain=terrain) if on_cpu else None
+        return _TemplateHandle(bodies, terrain, on_mjx, host, on_cpu, cpu)
+
+    def _current(self, handle: _TemplateHandle) -> None:
+        """Rewrite the handle's rows if the template grew since they were written."""
+        if handle.host is not None and handle.host.growth != self.sim.template_growths:
+            handle.host = self.sim.host_batch([handle.bodies[i] for i in handle.on_mjx], handle.terrain)
+            handle.device = None
+
+    def evaluate(self, handle: _TemplateHandle, learned: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        self._current(handle)
+        fitness = np.zeros(len(handle))
+        bad = np.zeros(len(fitness), bool)
+        if handle.host is not None:
+            if handle.device is None:
+                handle.device = self.sim.device_batch([handle.host], self.batch_size)
+            n = len(handle.on_mjx)
+            x = np.zeros((self.batch_size, learned.shape[1]), np.float32)
+            x[:n] = learned[handle.on_mjx]
+            f, nf = self.sim.rollout(handle.device, x)
+            fitness[handle.on_mjx] = np.asarray(f, dtype=float)[:n]
+            bad[handle.on_mjx] = np.asarray(nf)[:n]
+        if handle.cpu is not None:
+            fitness[handle.on_cpu], bad[handle.on_cpu] = self.fallback.evaluate(handle.cpu, learned[handle.on_cpu])
+        return fitness, bad
+
+    def evaluate_many(self, requests):
+        return self.submit(requests).result()
+
+    def submit(self, requests):
+        """The template rows of all requests in rollouts of the largest bucket (padded up to
+        the smallest bucket that holds the last one), started on the device; fallback bodies
+        in one background map over the CPU pool while the device runs."""
+        groups, rows = [[]], 0  # requests packed whole into rollouts of <= buckets[-1] rows
+        for k, (handle, _) in enumerate(requests):
+            self._current(handle)
+            n = 0 if handle.host is None else len(handle.host)
+            if n > self.buckets[-1]:
+                raise ValueError(f"a handle of {n} bodies exceeds the largest batch {self.buckets[-1]}")
+            if n and rows + n > self.buckets[-1]:
+                groups.append([])
+                rows = 0
+            if n:
+                groups[-1].append(k)
+                rows += n
+        before = self._before()
+        launched, results = [], []
+        for group in groups:
+            if not group:
+                continue
+            n = sum(len(requests[k][0].host) for k in group)
+            size = next(b for b in self.buckets if b >= n)
+            batch = self.sim.device_batch([requests[k][0].host for k in group], size)
+            x = np.zeros((size, requests[group[0]][1].shape[1]), np.float32)
+            x[:n] = np.concatenate([requests[k][1][requests[k][0].on_mjx] for k in group])
+            if launched and not self.sim.concurrent_launches:  # the next launch would overwrite it
+                results.append(self.sim.collect(launched[-1][1]))
+            launched.append((group, self.sim.launch(batch, x)))  # the device runs while the host goes on
+        cpu = [k for k, (handle, _) in enumerate(requests) if handle.cpu is not None]
+        cpu_run = self.fallback.submit([(requests[k][0].cpu, requests[k][1][requests[k][0].on_cpu]) for k in cpu]) if cpu else None
+
+        def finish():
+            out = [(np.zeros(len(h)), np.zeros(len(h), bool)) for h, _ in requests]
+            collected = results + [self.sim.collect(job) for _, job in launched[len(results):]]
+            for (group, job), (f, nf) in zip(launched, collected):
+                f, nf = np.asarray(f, dtype=float), np.asarray(nf)
+                start = 0
+                for k in group:
+                    handle = requests[k][0]
+                    n = len(handle.on_mjx)
+                    out[k][0][handle.on_mjx], out[k][1][handle.on_mjx] = f[start : start + n], nf[start : start + n]
+                    start += n
+            if cpu_run is not None:
+                for k, (f, nf) in zip(cpu, cpu_run.result()):
+                    handle = requests[k][0]
+                    out[k][0][handle.on_cpu], out[k][1][handle.on_cpu] = f, nf
+            device = sum(job.seconds or 0.0 for _, job in launched)
+            submitted.device_seconds = max(device, cpu_run.device_seconds) if cpu_run is not None else device
+            self._finished(before)
+            return out
+
+        submitted = Submitted(finish, sum(len(h) for h, _ in requests))
+        return submitted
+
+    def _before(self):
+        """What `_finished` compares against once a submission's results are in."""
+        return None
+
+    def _finished(self, before) -> None:
+        pass
+
+    def close(self) -> None:
+        self.fallback.close()
+
+
+class MjxBackend(TemplateBackend):
+    """MJX-JAX (`mjxevo.sim.mjx_backend`): the template's rollout vmapped over the batch,
+    sharded over ``devices``."""
+
+    name = "mjx"
+
+    def __init__(self, settings: SimSettings, batch_size: int, max_templates: int = 8, workers: int | None = None,
+                 devices: int | None = None, world: TerrainConfig | None = None):
+        from mjxevo.sim import sharding
+        from mjxevo.sim.mjx_backend import MjxSimulator
+
+        s = settings
+        # Every device gets an equal share of the batch (padding repeats body 0).
+        local = sharding.local_devices(devices)
+        batch_size = sharding.round_up_batch(batch_size, local)
+        sim = MjxSimulator(s.body, s.terrain, s.physics, s.control, s.fitness, batch_size, max_templates=max_templates,
+                           devices=devices, world=world)
+        super().__init__(settings, batch_size, sim, bucket_sizes(batch_size, len(local)), workers)
+
+    @property
+    def compiles(self) -> int:
+        from mjxevo.sim.mjx_backend import compile_count
+
+        return compile_count()
+
+
+class WarpBackend(TemplateBackend):
+    """MuJoCo Warp (`mjxevo.sim.warp_backend`): one device, no sharding.  Contact/constraint
+    buffer overflows (MuJoCo Warp flags them per world) are counted and warned about once."""
+
+    name = "warp"
+
+    def __init__(self, settings: SimSettings, batch_size: int, max_templates: int = 8, workers: int | None = None,
+                 device: str | None = None, world: TerrainConfig | None = None):
+        from mjxevo.sim.warp_backend import WarpSimulator
+
+        s = settings
+        sim = WarpSimulator(s.body, s.terrain, s.physics, s.control, s.fitness, batch_size, max_templates=max_templates,
+                            device=device, world=world)
+        super().__init__(settings, batch_size, sim, bucket_sizes(batch_size, 1), workers)
+
+    @property
+    def compiles(self) -> int:
+        from mjxevo.sim.warp_backend import compile_count
+
+        return compile_count()
+
+    @property
+    def overflow_evaluations(self) -> int:
+        """Body evaluations whose contact/constraint buffers overflowed (padding worlds not counted)."""
+        return self.sim.overflowed_bodies
+
+    def evaluate(self, handle, learned: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        before = self.overflow_evaluations
+        out = super().evaluate(handle, learned)
+        self._report_overflow(before)
+        return out
+
+    def _before(self) -> int:
+        return self.overflow_evaluations
+
+    def _finished(self, before: int) -> None:
+        self._report_overflow(before)
+
+    def _report_overflow(self, before: int) -> None:
+        n = self.overflow_evaluations - before
+        if n and not before:
+            import warnings
+
+            warnings.warn(
+                f"warp backend: the contact/constraint buffers overflowed for {n} bodies (MuJoCo Warp flags "
+                f"{sorted(set(int(f) for f in self.sim.last_overflow if f))}); contacts beyond physics.max_contacts = "
+                f"{self.s.physics.max_contacts} per body were dropped. Raise max_contacts.",
+                RuntimeWarning, stacklevel=3,
+            )
