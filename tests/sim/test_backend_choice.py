@@ -1,6 +1,7 @@
 """`--backend auto` and `--backend hybrid`: decided by what this machine measures (issue 20),
 not by a table measured on another one."""
 
+import dataclasses
 import time
 
 import pytest
@@ -67,8 +68,8 @@ def test_a_calibration_of_this_machine_is_short_cached_and_picks_mujoco_c(tmp_pa
     machine."""
     pytest.importorskip("warp")
     cfg = run.RunConfig(backend="hybrid", generations=1)  # 30-s evaluations
-    cfg = run.dataclasses.replace(cfg, evolve=run.dataclasses.replace(cfg.evolve, population=4, offspring=2))
-    configs = [cfg, run.dataclasses.replace(cfg, seed=1)]
+    cfg = dataclasses.replace(cfg, evolve=dataclasses.replace(cfg.evolve, population=4, offspring=2))
+    configs = [cfg, dataclasses.replace(cfg, seed=1)]
 
     def sample():
         return run.calibration_sample(configs, 4, [2, 2])
