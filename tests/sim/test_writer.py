@@ -121,17 +121,17 @@ def test_a_grown_template_rewrites_rows_from_the_kept_layouts():
     first = sim.template
     assert sim.fit(large) == [] and sim.template != first
     sim.host_batch(small[:1])  # the MJX reference of the new template
-    import mjxevo.sim.writer as writer_module
+    import mjxevo.sim.body_arrays as arrays_module
 
     def recomputed(*args):
         raise AssertionError("a body's template arrays were computed again")
 
-    real = writer_module._arrays
-    writer_module._arrays = recomputed
+    real = arrays_module._arrays
+    arrays_module._arrays = recomputed
     try:
         assert _differences(sim, small + large, FLAT, sim._row_fields) == {}
     finally:
-        writer_module._arrays = real
+        arrays_module._arrays = real
 
 
 def test_kept_layouts_follow_an_edited_body():
