@@ -156,19 +156,25 @@ class _Matcher:
     def _match(self, t: _Node, b: _Node) -> bool:
         if b.geoms > t.geoms or len(b.children) > len(t.children) or b.size() > t.size():
             return False
-        ok = [[self.match(tc, bc) for tc in t.children] for bc in b.children]
-        owner: dict[int, int] = {}  # template child position -> body child position
+        return _assignment([[self.match(tc, bc) for tc in t.children] for bc in b.children]) is not None
 
-        def augment(k: int, seen: set) -> bool:
-            for j, can in enumerate(ok[k]):
-                if can and j not in seen:
-                    seen.add(j)
-                    if j not in owner or augment(owner[j], seen):
-                        owner[j] = k
-                        return True
-            return False
 
-        return all(augment(k, set()) for k in range(len(b.children)))
+def _assignment(ok: list[list[bool]]) -> dict[int, int] | None:
+    """A perfect matching of rows (body children) into columns (template children) where
+    ``ok[row][column]``: {column: row}, by augmenting paths (rows in order, columns in
+    order, so the same ``ok`` gives the same matching), or None when there is none."""
+    owner: dict[int, int] = {}
+
+    def augment(k: int, seen: set) -> bool:
+        for j, can in enumerate(ok[k]):
+            if can and j not in seen:
+                seen.add(j)
+                if j not in owner or augment(owner[j], seen):
+                    owner[j] = k
+                    return True
+        return False
+
+    return owner if all(augment(k, set()) for k in range(len(ok))) else None
 
 
 class _Shapes:
@@ -279,19 +285,8 @@ class _Embedder:
         kids, t_kids = self.shape_children[s], self.children[t]
         out = None
         if self.shape_geoms[s] <= self.geoms[t] and len(kids) <= len(t_kids) and self.shape_size[s] <= self.size[t]:
-            ok = [[self.match(tc, bc) is not None for tc in t_kids] for bc in kids]
-            owner: dict[int, int] = {}  # template child position -> body child position
-
-            def augment(k: int, seen: set) -> bool:
-                for j, can in enumerate(ok[k]):
-                    if can and j not in seen:
-                        seen.add(j)
-                        if j not in owner or augment(owner[j], seen):
-                            owner[j] = k
-                            return True
-                return False
-
-            if all(augment(k, set()) for k in range(len(kids))):
+            owner = _assignment([[self.match(tc, bc) is not None for tc in t_kids] for bc in kids])
+            if owner is not None:
                 hosts = [0] * len(kids)
                 for j, k in owner.items():
                     hosts[k] = t_kids[j]
