@@ -28,6 +28,7 @@ from mjxevo import audit  # noqa: E402
 from mjxevo import config as C  # noqa: E402
 from mjxevo.run import RunConfig  # noqa: E402
 from mjxevo.sim.cpu import CpuPool  # noqa: E402
+from harness import write_json  # noqa: E402  (bench/ on the path)
 
 
 def main() -> int:
@@ -58,8 +59,8 @@ def main() -> int:
               f"CPU s per evaluation: reference {m['reference_cpu_s_per_eval']:.3f}, own {m['own_cpu_s_per_eval']:.3f}; "
               f"replay off by at most {m['max_replay_difference']:.2g} m", flush=True)
         out.append({"env": env, "seed": a.seed, "metrics": m, "rows": rows})
-    a.out.write_text(json.dumps({"bench": "audit_cost", "date": time.strftime("%Y-%m-%d %H:%M:%S"), "command": " ".join(sys.argv),
-                                 "machine": f"{platform.node()} {platform.machine()}", "results": out}, indent=1))
+    write_json(a.out, {"bench": "audit_cost", "date": time.strftime("%Y-%m-%d %H:%M:%S"), "command": " ".join(sys.argv),
+                       "machine": f"{platform.node()} {platform.machine()}", "results": out})
     print(f"wrote {a.out}")
     return 0
 

@@ -57,6 +57,7 @@ from mjxevo import config as C  # noqa: E402
 from mjxevo.body.genotype import Body  # noqa: E402
 from mjxevo.run import RunConfig, parse_int_list, run_group  # noqa: E402
 from mjxevo.sim import MujocoBackend, SimSettings  # noqa: E402
+from harness import write_json  # noqa: E402  (bench/ on the path)
 
 PERTURBATION = 1e-6  # m added to the spawn clearance
 TOP = 10
@@ -440,8 +441,7 @@ def main() -> int:
     a = p.parse_args()
     if a.merge:
         result = merge(a.merge)
-        a.out.parent.mkdir(parents=True, exist_ok=True)
-        a.out.write_text(json.dumps(result, indent=1))
+        write_json(a.out, result)
         print(table(result))
         print(f"wrote {a.out} ({len(result['runs'])} runs from {len(a.merge)} files)")
         return 0
@@ -482,12 +482,12 @@ def main() -> int:
                   + f"  [{r['evolve_wall_s']:.0f} + {r['rescore_wall_s']:.0f} s]", flush=True)
         result["summary"] = summary(result["runs"])
         result["date"] = time.strftime("%Y-%m-%d %H:%M:%S")
-        a.out.write_text(json.dumps(result, indent=1))
+        write_json(a.out, result)
     result["summary"] = summary(result["runs"])
     over = over or (a.time_budget is not None and time.perf_counter() - started > a.time_budget)
     if a.cost_bodies and not over and result["runs"]:
         result["cost"] = cost(result, list(dict.fromkeys([*(s["preset"] for s in result["summary"]), "reference"])), a.cost_bodies)
-    a.out.write_text(json.dumps(result, indent=1))
+    write_json(a.out, result)
     print(table(result))
     print(f"wrote {a.out}")
     return 0

@@ -32,7 +32,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import os
 import platform
 import sys
@@ -47,6 +46,7 @@ sys.path.insert(0, str(ROOT))
 from mjxevo import run as R  # noqa: E402
 from mjxevo.sim.calibrate import best_time  # noqa: E402
 from mjxevo import study as S  # noqa: E402
+from harness import write_json  # noqa: E402  (bench/ on the path)
 
 STUDY_DURATION = 30.0
 
@@ -162,8 +162,7 @@ def main() -> int:
     rng = np.random.default_rng(0)
 
     def write():
-        a.out.parent.mkdir(parents=True, exist_ok=True)
-        a.out.write_text(json.dumps(res, indent=1, default=float))
+        write_json(a.out, res, default=float)
 
     t_start = time.perf_counter()
     res["host_work"] = _host_work(settings, distinct[:40], hybrid_workers, a.reps)

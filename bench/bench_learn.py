@@ -10,7 +10,6 @@ maximiser (10k random, 10+10 refined starts, 10k perturbations).  Writes JSON (-
 from __future__ import annotations
 
 import argparse
-import json
 import platform
 import time
 from pathlib import Path
@@ -20,6 +19,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from mjxevo.learn import BOConfig, MaximiserConfig, bo
+from harness import write_json  # noqa: E402  (bench/ on the path)
 
 
 def make_state(batch, config, d_max, n_obs, seed=0):
@@ -79,8 +79,7 @@ def main():
     out = dict(device=jax.devices()[0].device_kind, backend=jax.default_backend(),
                jax=jax.__version__, host=platform.node(), d_max=d_max, n_max=config.budget,
                n_obs=n_obs, maximiser=maximiser.__dict__, quick=args.quick, rows=rows)
-    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-    Path(args.out).write_text(json.dumps(out, indent=2))
+    write_json(Path(args.out), out)
     print(f"wrote {args.out}")
 
 

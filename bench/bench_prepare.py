@@ -31,6 +31,7 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+from harness import write_json  # noqa: E402  (bench/ on the path)
 
 
 def cpu() -> float:
@@ -115,9 +116,8 @@ def main() -> int:
             r = measure(name.strip(), env.strip(), a)
             rows.append(r)
             print(json.dumps(r), file=sys.stderr, flush=True)
-            a.out.parent.mkdir(parents=True, exist_ok=True)
-            a.out.write_text(json.dumps({"machine": platform.node(), "processor": platform.processor(), "python": platform.python_version(),
-                                         "date": time.strftime("%Y-%m-%d %H:%M"), "argv": sys.argv[1:], "rows": rows}, indent=1))
+            write_json(a.out, {"machine": platform.node(), "processor": platform.processor(), "python": platform.python_version(),
+                               "date": time.strftime("%Y-%m-%d %H:%M"), "argv": sys.argv[1:], "rows": rows})
     print("\n| backend | terrain | template nodes / geoms | prepare, written: ms per body (chunks of 10 / 100) | compiled (before) ms per body | "
           "growth with live rows: fit s + rewrite s |")
     print("|---|---|---|---|---|---|")

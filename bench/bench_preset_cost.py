@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import sys
 import time
 from pathlib import Path
@@ -34,6 +33,7 @@ sys.path.insert(0, str(ROOT / "bench"))
 from bench_evolved_fidelity import preset  # noqa: E402
 from mjxevo import config as C  # noqa: E402
 from mjxevo.body import random_body  # noqa: E402
+from harness import write_json  # noqa: E402  (bench/ on the path)
 
 
 def _simulators():
@@ -113,8 +113,8 @@ def main() -> int:
                            "physics": {k: getattr(physics, k) for k in ("timestep", "integrator", "iterations", "ls_iterations", "cone", "max_geom_pairs", "max_contacts")}}
                     result["rows"].append(row)
                     print(f"{backend:7} {label:16} {env:5} {batch:5d} {compile_s:9.1f} {row['ms_per_sim_s']:9.1f} {row['ms_per_step']:8.3f} {row['s_per_30s_eval']:11.2f} {row['cpu_ms_per_step']:8.3f}", flush=True)
-                    a.out.write_text(json.dumps(result, indent=1))
-    a.out.write_text(json.dumps(result, indent=1))
+                    write_json(a.out, result)
+    write_json(a.out, result)
     print(f"wrote {a.out}")
     return 0
 

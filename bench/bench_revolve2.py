@@ -39,6 +39,7 @@ sys.path.insert(0, str(ROOT))
 from mjxevo.body import random_body  # noqa: E402
 from mjxevo.config import DEFAULT_PHYSICS, BodyConfig, ControlConfig, FitnessConfig, TerrainConfig, physics_preset  # noqa: E402
 from mjxevo.sim import MujocoBackend, SimSettings  # noqa: E402
+from harness import write_json  # noqa: E402  (bench/ on the path)
 
 INSTALL_HINT = (
     "python3 -m venv /tmp/rv2 && /tmp/rv2/bin/pip install revolve2-modular-robot-simulation==1.2.4 "
@@ -162,8 +163,7 @@ def main() -> int:
         loadavg_before=load_before,  # other work on the machine skews every row; see rows[*].loadavg_after
         rows=rows,
     )
-    a.out.parent.mkdir(parents=True, exist_ok=True)
-    a.out.write_text(json.dumps(out, indent=1))
+    write_json(a.out, out)
     print(f"\nwrote {a.out} (total {out['total_wall_s']:.0f} s)")
     return 0
 

@@ -39,6 +39,7 @@ from mjxevo.body.layout import layout, rest_overlaps  # noqa: E402
 from mjxevo.body.mjcf import body_to_mjcf  # noqa: E402
 from mjxevo.control import hinge_genes  # noqa: E402
 from mjxevo.evolve import crossover_with_bounds  # noqa: E402
+from harness import write_json  # noqa: E402  (bench/ on the path)
 
 BODY_ON = C.BodyConfig()
 BODY_OFF = dataclasses.replace(BODY_ON, self_collision=False)
@@ -223,7 +224,7 @@ def main() -> int:
     sections = {"overlaps": lambda: overlaps(a.n, a.seed), "cull": lambda: cull(a), "cost-c": lambda: cost_c(a), "mjx": lambda: mjx_cost(a)}
     for name in only:
         result[name] = sections[name]()
-        a.out.write_text(json.dumps(result, indent=1))
+        write_json(a.out, result)
     print(f"wrote {a.out}")
     return 0
 

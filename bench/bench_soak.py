@@ -10,7 +10,6 @@ the process's resident set size every ``--every`` generations.  Prints a table a
 from __future__ import annotations
 
 import argparse
-import json
 import sqlite3
 import sys
 import tempfile
@@ -19,6 +18,7 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from harness import write_json  # noqa: E402  (bench/ on the path)
 
 
 def rss_mib() -> float:
@@ -73,8 +73,7 @@ def main() -> int:
     for s in samples:
         print(f"{s['generation']:10d} {s['rss_mib']:8.1f}")
     print(f"mean wall per generation: first quarter {first:.3f} s, last quarter {last:.3f} s")
-    a.out.parent.mkdir(parents=True, exist_ok=True)
-    a.out.write_text(json.dumps(result, indent=1))
+    write_json(a.out, result)
     return 0
 
 

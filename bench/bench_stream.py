@@ -86,6 +86,7 @@ sys.path.insert(0, str(ROOT))
 from mjxevo import run as R  # noqa: E402
 from mjxevo import study as S  # noqa: E402
 from mjxevo.stream import make_stream_backends  # noqa: E402
+from harness import write_json  # noqa: E402  (bench/ on the path)
 
 STUDY_DURATION = 30.0  # s per evaluation in the study; measured sims are scaled to it
 SHORT_DURATION = 0.05  # one control tick: what a step costs besides simulating
@@ -849,9 +850,8 @@ def main() -> int:
         res = bench_backend(name.strip(), a, lambda msg: print(msg, file=sys.stderr, flush=True))
         print_tables(res)
         results.append(res)
-        a.out.parent.mkdir(parents=True, exist_ok=True)
-        a.out.write_text(json.dumps({"machine": platform.node(), "cpu_count": os.cpu_count(), "python": platform.python_version(),
-                                     "argv": sys.argv[1:], "date": time.strftime("%Y-%m-%d %H:%M"), "results": results}, indent=1, default=str))
+        write_json(a.out, {"machine": platform.node(), "cpu_count": os.cpu_count(), "python": platform.python_version(),
+                           "argv": sys.argv[1:], "date": time.strftime("%Y-%m-%d %H:%M"), "results": results}, default=str)
     return 0
 
 

@@ -15,7 +15,6 @@ Prints a table and writes JSON.
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 from pathlib import Path
@@ -23,6 +22,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from harness import write_json  # noqa: E402  (bench/ on the path)
 
 TOL = 1e-3  # m, as C_TOL in tests/sim/test_warp_backend.py
 
@@ -87,8 +87,7 @@ def main() -> int:
     print(f"dead actuators fail the tolerance on {separated} of {len(strict_rows)} converged rows (the tolerance means something)")
     result["device"] = str(sim.device.name)
     result["passed"] = bool(ok)
-    a.out.parent.mkdir(parents=True, exist_ok=True)
-    a.out.write_text(json.dumps(result, indent=1))
+    write_json(a.out, result)
     print(("PASS" if ok else "FAIL") + f": converged Warp within {TOL} m of MuJoCo C on every body; wrote {a.out}")
     return 0 if ok else 1
 

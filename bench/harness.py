@@ -32,9 +32,10 @@ def first_and_best(fn, repeats: int) -> tuple[float, float]:
     return first, best
 
 
-def write_json(path: Path, result: dict) -> None:
+def write_json(path: Path, result: dict, default=None) -> None:
+    """``result`` as indented JSON at ``path`` (its folder made); ``default``: as json.dumps's."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(result, indent=1))
+    path.write_text(json.dumps(result, indent=1, default=default))
 
 
 class Table:
