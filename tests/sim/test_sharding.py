@@ -36,6 +36,9 @@ def test_four_devices_equal_one():
     assert proc.returncode == 0, proc.stderr[-3000:]
     out = json.loads(proc.stdout.strip().splitlines()[-1])
     assert out["1"]["shards"] == 1 and out["4"]["shards"] == 4
+    # The two programs differ in their per-device batch (8 vs 2 rows), so float32 rounding may
+    # differ: measured 3e-8 m (SSE4.2) and 6e-8 m (AVX2) after 0.5 s, about an ulp of a
+    # position of 1 m; 1e-6 m leaves 15x.  Bodies dealt to the wrong rows: >= 9e-6 m apart.
     assert out["1"]["fitness"] == pytest.approx(out["4"]["fitness"], abs=1e-6)
     assert len(set(out["1"]["fitness"])) > 1
 
