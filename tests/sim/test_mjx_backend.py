@@ -168,8 +168,8 @@ def test_contact_cap_drops_only_empty_contact_slots(padded):
 
 
 def test_new_bodies_in_the_template_do_not_recompile(padded):
-    """Catches batch shapes or static fields that follow the bodies (a recompile per batch),
-    a template regrown for bodies it already hosts, and rows read from another body.
+    """Catches a static argument or shape that follows the batch's bodies (a recompile per
+    batch) and a template regrown for bodies it already hosts.
 
     The rollout here is the fixture's (record="joints"), already compiled: the production
     one (record=False) is the same function of the same batch with fewer outputs, and a
