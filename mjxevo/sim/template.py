@@ -178,10 +178,24 @@ def _assignment(ok: list[list[bool]]) -> dict[int, int] | None:
 
 
 class _Shapes:
-    """Interned shapes of body subtrees: (geom count, children's shapes in order) -> an id."""
+    """Interned shapes of body subtrees: (geom count, children's shapes in order) -> an id,
+    with each shape's geom count, children and size (what the embedder matches on)."""
 
     def __init__(self) -> None:
         self.ids: dict[tuple, int] = {}
+        self.geoms: list[int] = []
+        self.children: list[tuple[int, ...]] = []
+        self.size: list[int] = []
+
+    def intern(self, geoms: int, children: tuple[int, ...]) -> int:
+        key = (geoms, children)
+        sid = self.ids.get(key)
+        if sid is None:
+            sid = self.ids[key] = len(self.geoms)
+            self.geoms.append(geoms)
+            self.children.append(children)
+            self.size.append(1 + sum(self.size[c] for c in children))
+        return sid
 
     def mark(self, root: _Node) -> _Node:
         """Give every node of a body tree its shape id (children before parents)."""
@@ -191,8 +205,7 @@ class _Shapes:
             order.append(n)
             stack.extend(n.children)
         for n in reversed(order):
-            key = (n.geoms, tuple(c.shape for c in n.children))
-            n.shape = self.ids.setdefault(key, len(self.ids))
+            n.shape = self.intern(n.geoms, tuple(c.shape for c in n.children))
         return root
 
 
@@ -261,30 +274,18 @@ class _Embedder:
         self.size = [1] * template.n_nodes
         for i in range(template.n_nodes - 1, 0, -1):  # preorder: children after their parent
             self.size[template.parents[i]] += self.size[i]
-        self.shapes: dict[tuple, int] = {}  # (geoms, child shape ids) -> shape id
-        self.shape_geoms: list[int] = []
-        self.shape_children: list[tuple[int, ...]] = []
-        self.shape_size: list[int] = []
+        self.shapes = _Shapes()
         self.memo: dict[tuple[int, int], tuple[int, ...] | None] = {}  # (node, shape) -> node of each child
-
-    def _shape(self, geoms: int, children: tuple[int, ...]) -> int:
-        key = (geoms, children)
-        sid = self.shapes.get(key)
-        if sid is None:
-            sid = self.shapes[key] = len(self.shape_geoms)
-            self.shape_geoms.append(geoms)
-            self.shape_children.append(children)
-            self.shape_size.append(1 + sum(self.shape_size[c] for c in children))
-        return sid
 
     def match(self, t: int, s: int) -> tuple[int, ...] | None:
         """The template child hosting each child of shape ``s`` under node ``t``, or None."""
         key = (t, s)
         if key in self.memo:
             return self.memo[key]
-        kids, t_kids = self.shape_children[s], self.children[t]
+        shapes = self.shapes
+        kids, t_kids = shapes.children[s], self.children[t]
         out = None
-        if self.shape_geoms[s] <= self.geoms[t] and len(kids) <= len(t_kids) and self.shape_size[s] <= self.size[t]:
+        if shapes.geoms[s] <= self.geoms[t] and len(kids) <= len(t_kids) and shapes.size[s] <= self.size[t]:
             owner = _assignment([[self.match(tc, bc) is not None for tc in t_kids] for bc in kids])
             if owner is not None:
                 hosts = [0] * len(kids)
@@ -304,7 +305,7 @@ class _Embedder:
                 children[p].append(i)
         shape = [0] * n
         for i in range(n - 1, -1, -1):  # clusters are numbered parents first
-            shape[i] = self._shape(tree.geoms[i], tuple(shape[c] for c in children[i]))
+            shape[i] = self.shapes.intern(tree.geoms[i], tuple(shape[c] for c in children[i]))
         if self.match(0, shape[0]) is None:
             return None
         mapping = [-1] * n
