@@ -98,9 +98,14 @@ CANDIDATES: dict[str, C.PhysicsConfig] = {
     # The same at 10 ms (half the GPU steps) and at 2.5 ms.
     "f10-euler": _p("f10-euler", C.PHYSICS_PRESETS["euler"], timestep=0.01),
     "f2.5-euler": _p("f2.5-euler", C.PHYSICS_PRESETS["euler"], timestep=0.0025),
-    # Issue 21's first candidate should `euler` miss on ridge-reach hills: `euler` with 10
-    # no-slip iterations after each solve (less creep of feet on slopes).  Not measured yet.
+    # Issue 21's candidates should `euler` miss on ridge-reach hills: `euler` with 10 no-slip
+    # iterations after each solve (less creep of feet on slopes); softer and stiffer contacts
+    # (solref time constant 0.04 s and 0.01 s = 2 steps, against MuJoCo's 0.02 s); a smaller
+    # step (f2.5-euler above: a bound on what a smaller step on slopes only could give).
+    # (Box edges: MuJoCo collides box with box in its own box-box routine, with no option.)
     "euler-noslip": _p("euler-noslip", C.PHYSICS_PRESETS["euler"], noslip_iterations=10),
+    "euler-soft": _p("euler-soft", C.PHYSICS_PRESETS["euler"], contact_timeconst=0.04),
+    "euler-stiff": _p("euler-stiff", C.PHYSICS_PRESETS["euler"], contact_timeconst=0.01),
     # 1 ms implicit-fast (the reference's step, other integrator): is it the integrator?
     "f1-imp": _p("f1-imp", _REF, integrator="implicitfast"),
 }

@@ -28,6 +28,10 @@ for step in "$@"; do
       fi
       [ -f .wcache/warp-cache.tgz ] && [ ! -d /tmp/warp-cache ] && tar xzf .wcache/warp-cache.tgz -C /tmp
       python3 -c "import warp, mujoco, mujoco.mjx; print('warp', warp.__version__, 'mujoco', mujoco.__version__)" 2>&1 | tail -1 | tee -a "$OUT/log.txt" ;;
+    install-c)  # MuJoCo C only (no warp-lang): .whl/*.whl -> /tmp/site, for the steps that use no GPU (ridge)
+      log install-c
+      [ -d /tmp/site/mujoco ] || python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --target /tmp/site .whl/*.whl 2>&1 | tail -3
+      python3 -c "import mujoco; print('mujoco', mujoco.__version__)" 2>&1 | tail -1 | tee -a "$OUT/log.txt" ;;
     warpcheck) log warpcheck; timeout ${CHECK_BOX:-200} python3 bench/check_warp.py --kernel-cache /tmp/warp-cache --out "$OUT/check_warp.json" 2>&1 | tee -a "$OUT/log.txt" ;;
     backends) log "backends $BACKENDS_ARGS"; timeout ${BACKENDS_BOX:-480} python3 bench/bench_backends.py --kernel-cache /tmp/warp-cache --out "$OUT/backends.json" $BACKENDS_ARGS 2>&1 | tee -a "$OUT/log.txt" ;;
     stream) log "stream ${STREAM_BACKENDS:-warp,mujoco}"; timeout ${STREAM_BOX:-420} python3 bench/bench_stream.py --backends ${STREAM_BACKENDS:-warp,mujoco} --workers 16 --out "$OUT/stream.json" 2>&1 | tee -a "$OUT/log.txt" ;;
@@ -80,16 +84,19 @@ for step in "$@"; do
       # after its group (and its log next to it); join the files of every call with
       #   python bench/bench_evolved_fidelity.py --merge ridge-*.json --out bench/ridge-fidelity.json
       seeds_of() { echo $1 | tr ',' '\n' | while IFS=- read a b; do seq $a ${b:-$a}; done; }
+      # RIDGE_SPLIT=1: every preset one process per seed too (RIDGE_WORKERS each; reference RIDGE_REF_WORKERS).
       jobs_=(); for p in $(echo ${RIDGE_PRESETS:-euler,fast} | tr ',' ' '); do
         if [ $p = reference ]; then for s in $(seeds_of ${RIDGE_REF_SEEDS:-1-2}); do jobs_+=("reference:$s:-s$s"); done
+        elif [ -n "${RIDGE_SPLIT:-}" ]; then for s in $(seeds_of ${RIDGE_SEEDS:-1-5}); do jobs_+=("$p:$s:-s$s"); done
         else jobs_+=("$p:${RIDGE_SEEDS:-1-5}:"); fi
       done
       box=${RIDGE_BOX:-540}; n=${#jobs_[@]}; w=${RIDGE_WORKERS:-$(( $(nproc) / n > 4 ? $(nproc) / n : 4 ))}; h=${RIDGE_HEIGHT:+-h$RIDGE_HEIGHT}
-      log "ridge: ${jobs_[*]} (preset:seeds), first crest ${RIDGE_FIRST:-0.45} m${RIDGE_HEIGHT:+, $RIDGE_HEIGHT m high}, $n processes x $w workers, box $box s"
+      log "ridge: ${jobs_[*]} (preset:seeds), first crest ${RIDGE_FIRST:-0.45} m${RIDGE_HEIGHT:+, $RIDGE_HEIGHT m high}, $n processes x $w workers (reference ${RIDGE_REF_WORKERS:-$w}), box $box s"
       for job in "${jobs_[@]}"; do
         IFS=: read p seeds tag <<< "$job"
+        jw=$w; [ $p = reference ] && jw=${RIDGE_REF_WORKERS:-$w}
         timeout $box python3 bench/bench_evolved_fidelity.py --envs hills --first-ridge ${RIDGE_FIRST:-0.45} ${RIDGE_HEIGHT:+--hill-height $RIDGE_HEIGHT} \
-          --presets $p --seeds $seeds --group-seeds --workers $w --cost-bodies ${RIDGE_COST_BODIES:-8} --time-budget $((box - 60)) \
+          --presets $p --seeds $seeds --group-seeds --workers $jw --cost-bodies ${RIDGE_COST_BODIES:-8} --time-budget $((box - 60)) \
           --work /tmp/ridge ${RIDGE_ARGS:-} --out "$OUT/ridge-$p$tag$h.json" > "$OUT/ridge-$p$tag$h.log" 2>&1 &
       done
       wait; for f in "$OUT"/ridge-*.log; do echo "-- $f"; grep -v "^|" "$f" | tail -n 8; done | tee -a "$OUT/log.txt" ;;

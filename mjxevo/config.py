@@ -138,6 +138,9 @@ class PhysicsConfig:
     cone: str = "pyramidal"
     impratio: float = 1.0  # frictional-to-normal impedance ratio (MuJoCo default 1)
     noslip_iterations: int = 0  # MuJoCo's post-solve no-slip iterations (MJX's JAX impl ignores them)
+    # Contact softness: every geom's solref time constant (s; damping ratio 1), so every
+    # contact gets it.  0: MuJoCo's default (0.02 s).  MuJoCo lifts it to at least 2 time steps.
+    contact_timeconst: float = 0.0
     # MJX only: keep the `max_contacts` deepest contact candidates per step (MJX's
     # `max_contact_points`).  MJX computes a fixed set of contact slots (4 per robot
     # box and terrain), and every slot becomes constraint rows whether it touches or not;

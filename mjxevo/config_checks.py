@@ -113,6 +113,7 @@ RULES: dict[str, dict[str, Check]] = {
         "cone": Check(allowed=("pyramidal", "elliptic")),
         "impratio": Check(0, 1000, lo_open=True),  # MuJoCo: ratio of frictional to normal impedance, > 0
         "noslip_iterations": Check(0, 10_000),
+        "contact_timeconst": Check(0, 10),  # s; 0: MuJoCo's default solref
         "max_contacts": Check(0, 100_000),
         "max_geom_pairs": Check(0, 100_000),
     },

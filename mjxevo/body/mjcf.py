@@ -75,6 +75,7 @@ def _option_xml(physics: PhysicsConfig) -> str:
         f'iterations="{physics.iterations}" ls_iterations="{physics.ls_iterations}" '
         f'tolerance="{physics.tolerance}" cone="{physics.cone}" impratio="{physics.impratio}" '
         f'noslip_iterations="{physics.noslip_iterations}"/>'
+        + (f'<default><geom solref="{physics.contact_timeconst} 1"/></default>' if physics.contact_timeconst > 0 else "")
     )
 
 

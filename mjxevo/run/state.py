@@ -117,8 +117,11 @@ def config_differences(stored, asked, path: str = "") -> list[str]:
     if isinstance(stored, dict) and isinstance(asked, dict):
         out = []
         for k in sorted(set(stored) | set(asked)):
-            if k not in RESUMABLE_CHANGES:
-                out += config_differences(stored.get(k), asked.get(k), f"{path}.{k}" if path else k)
+            if k in RESUMABLE_CHANGES:
+                continue
+            if k not in stored and asked.get(k) in (0, None, False):
+                continue  # a setting added since the run was stored, at its default (off / 0)
+            out += config_differences(stored.get(k), asked.get(k), f"{path}.{k}" if path else k)
         return out
     if isinstance(stored, (list, tuple)) and isinstance(asked, (list, tuple)):
         stored, asked = list(stored), list(asked)

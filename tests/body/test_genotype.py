@@ -166,3 +166,18 @@ def test_placement_tables_equal_the_matrix_products():
             expected = parent.rotation_matrix @ FACE_ROTATION[face] @ rx(p.module.rotation)
             assert (p.rotation_matrix == expected).all()
             assert p.cell == tuple(int(c) for c in np.asarray(parent.cell) + parent.rotation_matrix @ FACE_DIRECTIONS[face])
+
+
+def test_contact_timeconst_softens_every_contact():
+    """PhysicsConfig.contact_timeconst: every geom (robot and terrain) carries solref (tc, 1), so
+    every contact does; 0 keeps MuJoCo's default (0.02 s, 1).  Catches a setting applied to the
+    robot only (a ridge contact would mix the terrain's default in) or not at all."""
+    import dataclasses
+
+    body = random_body(np.random.default_rng(2), 8, 2)
+    euler = PHYSICS_PRESETS["euler"]
+    for tc, expected in ((0.0, 0.02), (0.04, 0.04)):
+        xml = body_to_mjcf(body, BodyConfig(), TerrainConfig("hills"), dataclasses.replace(euler, contact_timeconst=tc))
+        m = mujoco.MjModel.from_xml_string(xml)
+        assert np.allclose(m.geom_solref, [expected, 1.0]), (tc, np.unique(m.geom_solref, axis=0))
+        assert (m.geom_bodyid == 0).sum() > 1  # the ridges are terrain geoms too

@@ -365,3 +365,12 @@ def test_every_physics_preset_in_help_and_readme(capsys):
     for name in C.PHYSICS_PRESETS:
         assert f"`{name}`" in row, name
         assert f"{name} (" in help_text, name
+
+
+def test_a_setting_added_since_a_run_was_stored_reads_as_its_default():
+    """A run stored before a setting existed resumes when the setting is at its default (off),
+    and not when it is asked on (physics.contact_timeconst, added with issue 21's candidates)."""
+    stored = {"physics": {"name": "euler", "timestep": 0.005}}
+    assert R.config_differences(stored, {"physics": {"name": "euler", "timestep": 0.005, "contact_timeconst": 0.0}}) == []
+    assert R.config_differences(stored, {"physics": {"name": "euler", "timestep": 0.005, "contact_timeconst": 0.04}}) == [
+        "physics.contact_timeconst: stored None, asked 0.04"]
