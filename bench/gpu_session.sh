@@ -90,6 +90,9 @@ for step in "$@"; do
         elif [ -n "${RIDGE_SPLIT:-}" ]; then for s in $(seeds_of ${RIDGE_SEEDS:-1-5}); do jobs_+=("$p:$s:-s$s"); done
         else jobs_+=("$p:${RIDGE_SEEDS:-1-5}:"); fi
       done
+      # RIDGE_OUT: where the JSON goes (default $OUT); a folder that outlives the call (on a warm machine) lets the
+      # next call skip what is done (its runs' evolutions are reused from /tmp/ridge either way); copied to $OUT.
+      ro=${RIDGE_OUT:-$OUT}; mkdir -p "$ro"
       box=${RIDGE_BOX:-540}; n=${#jobs_[@]}; w=${RIDGE_WORKERS:-$(( $(nproc) / n > 4 ? $(nproc) / n : 4 ))}; h=${RIDGE_HEIGHT:+-h$RIDGE_HEIGHT}
       log "ridge: ${jobs_[*]} (preset:seeds), first crest ${RIDGE_FIRST:-0.45} m${RIDGE_HEIGHT:+, $RIDGE_HEIGHT m high}, $n processes x $w workers (reference ${RIDGE_REF_WORKERS:-$w}), box $box s"
       for job in "${jobs_[@]}"; do
@@ -97,9 +100,10 @@ for step in "$@"; do
         jw=$w; [ $p = reference ] && jw=${RIDGE_REF_WORKERS:-$w}
         timeout $box python3 bench/bench_evolved_fidelity.py --envs hills --first-ridge ${RIDGE_FIRST:-0.45} ${RIDGE_HEIGHT:+--hill-height $RIDGE_HEIGHT} \
           --presets $p --seeds $seeds --group-seeds --workers $jw --cost-bodies ${RIDGE_COST_BODIES:-8} --time-budget $((box - 60)) \
-          --work /tmp/ridge ${RIDGE_ARGS:-} --out "$OUT/ridge-$p$tag$h.json" > "$OUT/ridge-$p$tag$h.log" 2>&1 &
+          --work /tmp/ridge ${RIDGE_ARGS:-} --out "$ro/ridge-$p$tag$h.json" >> "$ro/ridge-$p$tag$h.log" 2>&1 &
       done
-      wait; for f in "$OUT"/ridge-*.log; do echo "-- $f"; grep -v "^|" "$f" | tail -n 8; done | tee -a "$OUT/log.txt" ;;
+      wait; [ "$ro" != "$OUT" ] && cp "$ro"/ridge-* "$OUT"/ 2>/dev/null
+      for f in "$OUT"/ridge-*.log; do echo "-- $f"; grep -v "^|" "$f" | tail -n 4; done | tee -a "$OUT/log.txt" ;;
     fidelity) log fidelity; timeout 200 python3 bench/bench_fidelity.py --pairs 200 --workers 16 --presets fast --no-reference --mjx --out "$OUT/fidelity-mjx.json" 2>&1 | grep -v -i warp | tee -a "$OUT/log.txt" ;;
   esac
 done
