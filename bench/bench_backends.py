@@ -143,7 +143,9 @@ def _mjx_warp_rows(s, impl, model, env, batch):
     from mjxevo.sim.warp_backend import WarpSimulator, contact_capacity
 
     np = s["np"]
-    host = WarpSimulator(s["body"], s["terrain"](env), s["physics"], s["control"], s["fit"], batch_size=batch, **_template_kwargs(model))
+    # The host derives what mj_setConst derives (the rows go to MJX as they are, without a load's set_const).
+    host = WarpSimulator(s["body"], s["terrain"](env), s["physics"], s["control"], s["fit"], batch_size=batch, derive_on_device=False,
+                         **_template_kwargs(model))
     bodies, learned, context = _batch_bodies(s, model, batch)
     host.fit(context)
     stacked = host.stack(bodies)

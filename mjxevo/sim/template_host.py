@@ -55,6 +55,7 @@ class RowField:
     dtype: np.dtype
     shape: tuple
     copy_of: str | None = None
+    read_rows: Callable | None = None  # of `writer.BodyValues` (n bodies at once) -> [n, *shape]
 
 
 class TemplateHost:
@@ -207,12 +208,14 @@ class TemplateHost:
         return (m, *self.controller_rows(body, mapping, body.neighbour_matrix(self.control.neighbour_distance)))
 
     def body_rows(self, bodies: list[Body], terrain: TerrainConfig | None, fields: list[RowField], compiled: bool = False,
-                  keys: list[tuple] | None = None):
+                  keys: list[tuple] | None = None, derive: bool = True):
         """The ``fields`` of the bodies (repeats allowed) written into the template, as one
         array [bodies, ...] each (``compiled``: through the compiler instead, the oracle), and
         their controller rows (set_slot, active, neighbours).  A repeated body is written
         once; a field no body changes (`writer.VARIABLE_FIELDS`) is read once and broadcast
-        (read-only).  ``keys``: the bodies' morphology keys, if the caller has them."""
+        (read-only).  ``keys``: the bodies' morphology keys, if the caller has them.
+        ``derive=False``: what `mj_setConst` derives (and the statistics) is left to the
+        caller's device; those fields' rows are zeros."""
         terrain = self.terrain if terrain is None else terrain
         unique, order = distinct(bodies)
         n = len(unique)
@@ -227,7 +230,14 @@ class TemplateHost:
             parked = self.parked_ridges(terrain)
             target = self.writer.model(terrain, parked)
             variable = [f for f in fields if f.field in W.VARIABLE_FIELDS]
-            columns = {f.key: np.empty((n,) + f.shape, f.dtype) for f in variable}
+            left = () if derive else W.DERIVED_FIELDS + W.STATISTICS
+            columns = {f.key: (np.zeros if f.field in left else np.empty)((n,) + f.shape, f.dtype) for f in variable}
+            variable = [f for f in variable if f.field not in left]
+            if not derive:  # nothing to derive: every row from the written values, all bodies at once
+                rows = W.BodyValues(n, self.writer.values([(a, mp) for a, mp, _ in placed], terrain, parked), target.model)
+                for f in variable:
+                    columns[f.key] = f.read_rows(rows)
+                variable = []
 
             def reader(selected):
                 # A field copied as it is goes straight from the model's memory into its row.
@@ -244,7 +254,8 @@ class TemplateHost:
 
             late = [f for f in variable if f.field in W.STATISTICS]
             early = [f for f in variable if f.field not in W.STATISTICS]
-            self.writer.write_many([(a, mp) for a, mp, _ in placed], terrain, parked, reader(early), reader(late) if late else None)
+            if variable:
+                self.writer.write_many([(a, mp) for a, mp, _ in placed], terrain, parked, reader(early), reader(late) if late else None, derive)
             columns = {k: expand(v) for k, v in columns.items()}
             for f in fields:
                 if f.field not in W.VARIABLE_FIELDS:

@@ -33,6 +33,7 @@ from mjxevo.body.genotype import Body
 from mjxevo.sim.template import Template
 from mjxevo.sim.template_host import RowField, TemplateHost, distinct, padded_rows
 from mjxevo.sim.writer import PARKED_MARGIN
+from mjxevo.sim.writer import DERIVED_FIELDS
 from mjxevo.sim.writer import parked as _parked
 from mjxevo.sim.warp_program import BUFFER_OVERFLOWS, Launched, Program, compile_count, contact_capacity, host_copy, module_loads  # noqa: F401  (re-exported)
 
@@ -68,6 +69,14 @@ def per_body_fields(m: mujoco.MjModel) -> tuple[str, ...]:
         if value is not None and np.size(value) and np.issubdtype(np.asarray(value).dtype, np.floating):
             names.append(name)
     return tuple(names)
+
+
+def _rows_value(rows, name: str, shape: tuple[int, ...]) -> np.ndarray:
+    """`body_value` of n bodies at once, off `writer.BodyValues`: [n, *shape]."""
+    value = getattr(rows, name)
+    if name == "geom_margin":
+        value = np.where(_parked(rows), np.float32(PARKED_MARGIN), value)
+    return np.asarray(value, np.float32).reshape((rows.n,) + shape)
 
 
 def body_value(m: mujoco.MjModel, name: str, shape: tuple[int, ...]) -> np.ndarray:
@@ -126,8 +135,15 @@ class WarpSimulator(TemplateHost):
     (``nxn``, ``sap_tile``, ``sap_segmented``) overrides MuJoCo Warp's choice (for measuring).
     """
 
-    def __init__(self, *args, device: str | None = None, ticks_per_graph: int = 1, capture: bool = True, broadphase: str | None = None, **kwargs):
+    def __init__(self, *args, device: str | None = None, ticks_per_graph: int = 1, capture: bool = True, broadphase: str | None = None,
+                 derive_on_device: bool = True, **kwargs):
         super().__init__(*args, **kwargs)  # the template parameters: see TemplateHost
+        # What mj_setConst derives from a body's values (subtree masses, invweight0,
+        # actuator_acc0, geom bounds) is computed by MuJoCo Warp's own `set_const` on the device,
+        # for every world at once, when a batch is loaded (warp_program.Program.load): the host
+        # writes the values only (0.2-0.4 ms a body less of `prepare`, issue 19).  False: the
+        # host derives them with mj_setConst per body, as the MJX backend does.
+        self.derive_on_device = derive_on_device
         wp.init()
         self.device = wp.get_device(device) if device is not None else wp.get_preferred_device()
         self.ticks_per_graph = ticks_per_graph
@@ -149,7 +165,7 @@ class WarpSimulator(TemplateHost):
         fields = per_body_fields(ref)
         shapes = {f: tuple(getattr(shared, f).numpy().shape[1:]) for f in fields}
         row_fields = [RowField(f, f, functools.partial(body_value, name=f, shape=shapes[f]), np.dtype(np.float32), shapes[f],
-                               None if f == "geom_margin" else f) for f in fields]
+                               None if f == "geom_margin" else f, functools.partial(_rows_value, name=f, shape=shapes[f])) for f in fields]
         return _Layout(ref, fields, shapes, shared, row_fields)
 
     def host_batch(self, bodies: list[Body], terrain=None, verify: bool = False, compiled: bool = False, keys: list[tuple] | None = None) -> WarpBatch:
@@ -162,12 +178,15 @@ class WarpSimulator(TemplateHost):
         if self.template not in self._layouts:
             self._layouts[self.template] = self._make_layout(self.written_model(bodies[0], terrain)[0])
         layout = self._layouts[self.template]
-        columns, (set_slot, active, nb) = self.body_rows(bodies, terrain, layout.row_fields, compiled, keys)
-        if verify:
+        derive = compiled or not self.derive_on_device
+        columns, (set_slot, active, nb) = self.body_rows(bodies, terrain, layout.row_fields, compiled, keys, derive=derive)
+        if verify:  # (with derive_on_device the derived rows are checked on the device: tests/sim/test_warp_backend.py)
             for i, b in enumerate(distinct(bodies)[0]):
                 m = self.compiled_model(b, terrain)[0]
                 _verify(layout, m, i)
                 for f in layout.fields:
+                    if not derive and f in DERIVED_FIELDS:
+                        continue
                     if not np.allclose(columns[f][i], body_value(m, f, layout.shapes[f]), rtol=1e-5, atol=1e-6):
                         raise RuntimeError(f"body {i}: written field {f} differs from the compiler's")
         return WarpBatch(

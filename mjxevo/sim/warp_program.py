@@ -213,6 +213,7 @@ class Program:
             if record:
                 self.trajectory = wp.zeros((nworld, control.control_steps, 3), dtype=wp.float32)
                 self.contacts = wp.zeros((nworld, control.control_steps), dtype=wp.int32)
+        self.derive_on_device = sim.derive_on_device
         self._control_args = (float(control.control_dt), float(control.frequency_scale), float(sim.body_cfg.geometry.joint_range))
         self._fall_z = float(sim.fitness.fall_z)
         self.loaded: tuple | None = None
@@ -274,6 +275,13 @@ class Program:
         with wp.ScopedDevice(self.device):
             for name in self.layout.fields:
                 getattr(self.model, name).assign(np.concatenate([b.rows[name] for b in batches]))
+            if self.derive_on_device:
+                # What mj_setConst would derive from the values just loaded, for every world
+                # (subtree masses, body / dof invweight0, actuator_acc0, geom bounds): MuJoCo
+                # Warp's own set_const, in float32 (equal to mj_setConst's within 1e-6 relative:
+                # tests/sim/test_warp_backend.py).  Every world always, so that a body's model
+                # never depends on what else its batch holds.
+                mjw.set_const(self.model, self.data)
             if self.n_hinges:
                 self.set_slot.assign(np.concatenate([b.set_slot for b in batches]))
                 self.active.assign(np.concatenate([b.hinge_active for b in batches]))

@@ -46,7 +46,7 @@ PARKED_MARGIN = -1e3
 def parked(m: mujoco.MjModel) -> np.ndarray:
     """[ngeom] bool: the template's parked geoms (the transparent ones, as build_xml and the
     writer colour them)."""
-    return m.geom_rgba[:, 3] == 0
+    return m.geom_rgba[..., 3] == 0
 
 
 # The model fields a body's values go into (mj_setConst derives the rest from them).
@@ -113,8 +113,10 @@ class _Model:
         self.body, self.geom = _as_slice(self.body), _as_slice(self.geom)
         root = name(J, "root")
         self.root_qpos = int(m.jnt_qposadr[root])
-        # The arrays a body writes, as views into the model (looked up once, not per body).
+        # The arrays a body writes, as views into the model (looked up once, not per body), and
+        # their values with every node parked (what `TemplateWriter.values` starts from).
         self.views = {f: getattr(m, f) for f in WRITTEN_FIELDS}
+        self.base = {f: np.array(v) for f, v in self.views.items()}
 
         # What `statistics` needs: the structure, and views of what it reads and sets.
         geom_body = np.array(m.geom_bodyid)
@@ -203,6 +205,25 @@ class _Model:
         return self.views[field]
 
 
+class BodyValues:
+    """The fields of n bodies read as an MjModel's are, each with a leading body axis: the
+    written ones from `TemplateWriter.values`, the rest (the same for every body) the
+    template model's, broadcast.  What `RowField.read_rows` reads."""
+
+    def __init__(self, n: int, values: dict[str, np.ndarray], model: mujoco.MjModel):
+        self.n, self._values, self._model = n, values, model
+
+    def __getattr__(self, name: str) -> np.ndarray:
+        if name.startswith("_"):
+            raise AttributeError(name)
+        if name in self._values:
+            return self._values[name]
+        if name in DERIVED_FIELDS or name in STATISTICS:
+            raise AttributeError(f"{name}: derived from the written fields, not held here")
+        shared = np.asarray(getattr(self._model, name))
+        return np.broadcast_to(shared, (self.n,) + shared.shape)
+
+
 class TemplateWriter:
     """Writes bodies into one template's compiled models (one per terrain), in place.
 
@@ -249,12 +270,64 @@ class TemplateWriter:
         return self.write_many([(arrays, mapping)], terrain, parked_ridges, lambda i, m: m, lambda i, m: None)[0]
 
     def write_many(self, bodies: list[tuple[BodyArrays, list[int]]], terrain: TerrainConfig,
-                   parked_ridges: TerrainConfig | None, read, late=None) -> list:
+                   parked_ridges: TerrainConfig | None, read, late=None, derive: bool = True) -> list:
         """``read(i, model)`` of each body ``i`` written into the model, in order; then, with
         ``late``, ``late(i, model)`` of each body with its `STATISTICS` set (computed for all
         bodies at once; the model holds nothing else of the body then).  The arithmetic runs
         over all the bodies at once; only the writes into the model, `mj_setConst` and
-        ``read`` run body by body (``read`` must copy what it keeps)."""
+        ``read`` run body by body (``read`` must copy what it keeps).
+
+        ``derive=False`` skips `mj_setConst` (and ``late``): the model's `DERIVED_FIELDS` then
+        hold stale values, for a reader that derives them itself (MuJoCo Warp's `set_const`
+        on the device: mjxevo.sim.warp_program; it had better use `values`)."""
+        target, plan, rbound, body_mass = self._planned(bodies, terrain, parked_ridges)
+        n, b = len(bodies), target.body
+        views, m, data = target.views, target.model, target.data
+        v = target.data_views
+        kinematics = {f: np.empty((n,) + v[f].shape) for f in ("xpos", "xipos", "xanchor", "site_xpos")}
+        robot = np.empty((n,) + v["geom_xpos"][target.robot_geoms].shape)
+        mass_diagonal = np.empty((n, m.nv))
+        out = []
+        for i in range(n):
+            for name, where, values in plan:
+                views[name][where] = values[i]
+            if derive:
+                mujoco.mj_setConst(m, data)
+                for f, rows in kinematics.items():
+                    rows[i] = v[f]
+                robot[i], mass_diagonal[i] = v["geom_xpos"][target.robot_geoms], v["M"][target.mass_diagonal]
+                unify_static(m)  # mj_setConst recomputes the sameframe flags
+            out.append(read(i, m))
+        if late is not None and derive:  # the statistics of all bodies at once, then what reads them
+            masses = np.zeros((n, m.nbody))
+            masses[:, b] = body_mass  # the world body weighs nothing
+            stats = target.statistics(*kinematics.values(), robot, rbound, mass_diagonal, masses)
+            for i in range(n):
+                target.set_statistics(stats, i)
+                late(i, m)
+        return out
+
+    def values(self, bodies: list[tuple[BodyArrays, list[int]]], terrain: TerrainConfig,
+               parked_ridges: TerrainConfig | None) -> dict[str, np.ndarray]:
+        """The `WRITTEN_FIELDS` of the bodies, each [n, *its shape in the model]: what
+        `write_many` writes into the model, for all bodies at once and without the model
+        (nothing derived: for a reader that derives the rest itself)."""
+        target, plan, _, _ = self._planned(bodies, terrain, parked_ridges)
+        n = len(bodies)
+        out: dict[str, np.ndarray] = {}
+        for name, where, rows in plan:
+            if name not in out:
+                base = target.base[name]
+                out[name] = np.tile(base, (n,) + (1,) * base.ndim)
+            out[name][(slice(None),) + (where if isinstance(where, tuple) else (where,))] = rows
+        for name in WRITTEN_FIELDS:  # a write left out (tests) keeps the parked template's values
+            if name not in out:
+                out[name] = np.broadcast_to(target.base[name], (n,) + target.base[name].shape)
+        return out
+
+    def _planned(self, bodies: list[tuple[BodyArrays, list[int]]], terrain: TerrainConfig, parked_ridges: TerrainConfig | None):
+        """(the terrain's model, the writes [(field, where, [n, ...] values)], robot geoms'
+        bounding radii [n, G], node masses [n, T]) of the bodies: all the arithmetic, at once."""
         target = self.model(terrain, parked_ridges)
         t, n = self.template, len(bodies)
         G, T = t.n_geoms, t.n_nodes
@@ -309,29 +382,7 @@ class TemplateWriter:
             ("actuator_gainprm", (v, 0), self.kv * on), ("actuator_biasprm", (v, 2), -self.kv * on),
             ("qpos0", slice(q, q + 7), root), ("qpos_spring", slice(q, q + 7), root),
         ])
-        views, m, data = target.views, target.model, target.data
-        v = target.data_views
-        kinematics = {f: np.empty((n,) + v[f].shape) for f in ("xpos", "xipos", "xanchor", "site_xpos")}
-        robot = np.empty((n,) + v["geom_xpos"][target.robot_geoms].shape)
-        mass_diagonal = np.empty((n, m.nv))
-        out = []
-        for i in range(n):
-            for name, where, values in plan:
-                views[name][where] = values[i]
-            mujoco.mj_setConst(m, data)
-            for f, rows in kinematics.items():
-                rows[i] = v[f]
-            robot[i], mass_diagonal[i] = v["geom_xpos"][target.robot_geoms], v["M"][target.mass_diagonal]
-            unify_static(m)  # mj_setConst recomputes the sameframe flags
-            out.append(read(i, m))
-        if late is not None:  # the statistics of all bodies at once, then what reads them
-            masses = np.zeros((n, m.nbody))
-            masses[:, b] = body_mass  # the world body weighs nothing
-            stats = target.statistics(*kinematics.values(), robot, rbound, mass_diagonal, masses)
-            for i in range(n):
-                target.set_statistics(stats, i)
-                late(i, m)
-        return out
+        return target, plan, rbound, body_mass
 
     @staticmethod
     def _plan(plan: list) -> list:
@@ -394,4 +445,4 @@ class TemplateWriter:
         return ipos, iquat, principal, total_mass
 
 
-__all__ = ["PARKED_MARGIN", "STATISTICS", "parked", "VARIABLE_FIELDS", "BodyArrays", "TemplateWriter", "body_arrays", "neighbours", "parked_nodes", "unify_static"]
+__all__ = ["BodyValues", "PARKED_MARGIN", "STATISTICS", "parked", "VARIABLE_FIELDS", "BodyArrays", "TemplateWriter", "body_arrays", "neighbours", "parked_nodes", "unify_static"]

@@ -212,3 +212,38 @@ def test_backend_warp_end_to_end(tmp_path):
     with sqlite3.connect(tmp_path / "c1-s0" / "run.sqlite") as conn:
         compiles = [c for (c,) in conn.execute("SELECT compiles FROM timing ORDER BY generation")]
     assert compiles == [1, 0, 0]  # one template (grown for generation 0 and its look-ahead), no re-capture
+
+
+def test_what_mj_setconst_derives_is_derived_on_the_device(warp_run, monkeypatch):
+    """The host leaves what mj_setConst derives (subtree masses, invweight0, actuator_acc0,
+    geom bounds) to MuJoCo Warp's set_const at load: every per-world field of the loaded
+    program equals the compiler's model of each body (float32 tolerance), and the host rows
+    never held them.  Catches a load that skips set_const (the derived rows stay zero), a
+    set_const that reads another world's values, and a host that still runs mj_setConst."""
+    from mjxevo.sim import warp_program, writer
+
+    sim, bodies = warp_run["sim"], warp_run["bodies"]
+    assert sim.derive_on_device
+    calls = []
+    monkeypatch.setattr(writer.mujoco, "mj_setConst", lambda m, d: calls.append(1))
+    batch = sim.device_batch([sim.host_batch(bodies)], N)
+    assert calls == []  # the host derived nothing
+    derived = [f for f in batch.rows if f in writer.DERIVED_FIELDS]
+    assert {"body_subtreemass", "body_invweight0", "dof_invweight0", "actuator_acc0", "geom_aabb", "geom_rbound"} <= set(derived)
+    assert all(not np.asarray(batch.rows[f]).any() for f in derived)
+    monkeypatch.undo()
+    program = sim.program(batch.template, N)
+    program.loaded = None
+    program.load([batch])
+    compiled = sim.host_batch(bodies, compiled=True)  # the oracle: MJCF through MuJoCo's compiler
+    for f in sim._layouts[sim.template].fields:
+        on_device = getattr(program.model, f).numpy().reshape(N, -1)[: len(bodies)]
+        np.testing.assert_allclose(on_device, np.asarray(compiled.rows[f]).reshape(len(bodies), -1), rtol=1e-5, atol=2e-6, err_msg=f)
+    # Without set_const the derived fields are what the host sent: zeros, which the oracle rejects.
+    monkeypatch.setattr(warp_program.mjw, "set_const", lambda m, d: None)
+    program.loaded = None
+    program.load([batch])
+    stale = [f for f in derived if not np.allclose(getattr(program.model, f).numpy().reshape(N, -1)[: len(bodies)],
+                                                   np.asarray(compiled.rows[f]).reshape(len(bodies), -1), rtol=1e-5, atol=2e-6)]
+    assert "body_invweight0" in stale and "body_subtreemass" in stale
+    program.loaded = None  # the next rollout reloads (with set_const)
