@@ -39,11 +39,17 @@ def cpu() -> float:
 
 
 def make_backend(name: str, terrain, batch: int):
+    """``warp-device``: the warp backend as on a GPU, where MuJoCo Warp's set_const derives
+    what mj_setConst would on the device (the host's share of prepare; on this CPU the
+    warp backend derives on the host, which is faster here)."""
     from mjxevo.config import BodyConfig, ControlConfig, FitnessConfig, physics_preset
     from mjxevo.sim import SimSettings, make_backend as make
 
     settings = SimSettings(BodyConfig(), terrain, physics_preset("euler"), ControlConfig(), FitnessConfig())
-    return make(name, settings, batch, workers=1)
+    backend = make("warp" if name == "warp-device" else name, settings, batch, workers=1)
+    if name == "warp-device":
+        backend.sim.derive_on_device = True
+    return backend
 
 
 def new_bodies(n: int, seed: int, modules: tuple[int, int]):
@@ -71,12 +77,17 @@ def measure(name: str, env: str, a) -> dict:
     out = {"backend": name, "env": env, "template_nodes": sim.template.n_nodes, "template_geoms": sim.template.n_geoms,
            "first_prepare_s": first}
     for chunk in (10, 100):
-        # New bodies that fit (checked on copies: what prepare computes stays uncomputed).
-        fresh = [b for b in new_bodies(4 * a.bodies, 3 + chunk, tuple(a.modules)) if sim.fits(b.copy())][: a.bodies]
-        t0 = cpu()
-        for s in range(0, len(fresh), chunk):
-            backend.prepare(fresh[s : s + chunk], (), terrain)
-        out[f"written_ms_per_body_chunk{chunk}"] = (cpu() - t0) / len(fresh) * 1e3
+        # New bodies that fit (checked on copies: what prepare computes stays uncomputed);
+        # --repeats sets of them, the median reported (this machine's speed moves between runs).
+        per_body = []
+        for r in range(a.repeats):
+            fresh = [b for b in new_bodies(4 * a.bodies, 3 + chunk + 1000 * r, tuple(a.modules)) if sim.fits(b.copy())][: a.bodies]
+            t0 = cpu()
+            for s in range(0, len(fresh), chunk):
+                backend.prepare(fresh[s : s + chunk], (), terrain)
+            per_body.append((cpu() - t0) / len(fresh) * 1e3)
+        out[f"written_ms_per_body_chunk{chunk}"] = float(np.median(per_body))
+        out[f"written_ms_per_body_chunk{chunk}_all"] = per_body
     oracle = fresh[: max(10, a.bodies // 5)]
     t0 = cpu()
     sim.host_batch(oracle, terrain, compiled=True)
@@ -102,9 +113,10 @@ def measure(name: str, env: str, a) -> dict:
 
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--backends", default="warp,mjx")
+    p.add_argument("--backends", default="warp-device,warp,mjx", help="warp, warp-device (as on a GPU: set_const on the device), mjx")
     p.add_argument("--envs", default="hills,flat")
     p.add_argument("--bodies", type=int, default=200, help="new bodies timed per chunk size (default 200)")
+    p.add_argument("--repeats", type=int, default=3, help="sets of new bodies per chunk size; the median is reported (default 3)")
     p.add_argument("--population", type=int, default=500, help="bodies the template is grown for first (default 500)")
     p.add_argument("--live", type=int, default=900, help="live rows at the growth (default 900)")
     p.add_argument("--modules", type=int, nargs=2, default=(5, 25), help="module count range of new bodies (default 5 25)")

@@ -136,16 +136,18 @@ class WarpSimulator(TemplateHost):
     """
 
     def __init__(self, *args, device: str | None = None, ticks_per_graph: int = 1, capture: bool = True, broadphase: str | None = None,
-                 derive_on_device: bool = True, **kwargs):
+                 derive_on_device: bool | None = None, **kwargs):
         super().__init__(*args, **kwargs)  # the template parameters: see TemplateHost
-        # What mj_setConst derives from a body's values (subtree masses, invweight0,
-        # actuator_acc0, geom bounds) is computed by MuJoCo Warp's own `set_const` on the device,
-        # for every world at once, when a batch is loaded (warp_program.Program.load): the host
-        # writes the values only (0.2-0.4 ms a body less of `prepare`, issue 19).  False: the
-        # host derives them with mj_setConst per body, as the MJX backend does.
-        self.derive_on_device = derive_on_device
         wp.init()
         self.device = wp.get_device(device) if device is not None else wp.get_preferred_device()
+        # What mj_setConst derives from a body's values (subtree masses, invweight0,
+        # actuator_acc0, geom bounds): on a GPU, MuJoCo Warp's own `set_const` computes it on
+        # the device for every world at once when a batch is loaded (warp_program.Program.load)
+        # and the host writes the values only (0.3-0.9 ms a body less of `prepare` on the
+        # host, issue 19).  On Warp's CPU device that kernel is slower than the host's
+        # mj_setConst (4.4 s for 900 worlds against ~0.3 s: bench/RESULTS.md), so there the
+        # host derives them, as the MJX backend does.  None: by the device.
+        self.derive_on_device = self.device.is_cuda if derive_on_device is None else derive_on_device
         self.ticks_per_graph = ticks_per_graph
         self.capture = capture
         if broadphase is not None and broadphase.upper() not in mjw.BroadphaseType.__members__:

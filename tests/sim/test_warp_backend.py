@@ -47,6 +47,11 @@ C_TOL = {"flat": 1e-3, "hills": 1e-3}
 AIRBORNE_TOL = 2e-6
 
 
+import mujoco as _mujoco  # noqa: E402
+
+_REAL_SET_CONST = _mujoco.mj_setConst
+
+
 def _dead(batch):
     """The same batch with every actuator's gain and bias zeroed (limp joints)."""
     return batch.with_rows(actuator_gainprm=0 * batch.rows["actuator_gainprm"], actuator_biasprm=0 * batch.rows["actuator_biasprm"])
@@ -215,15 +220,17 @@ def test_backend_warp_end_to_end(tmp_path):
 
 
 def test_what_mj_setconst_derives_is_derived_on_the_device(warp_run, monkeypatch):
-    """The host leaves what mj_setConst derives (subtree masses, invweight0, actuator_acc0,
-    geom bounds) to MuJoCo Warp's set_const at load: every per-world field of the loaded
-    program equals the compiler's model of each body (float32 tolerance), and the host rows
-    never held them.  Catches a load that skips set_const (the derived rows stay zero), a
-    set_const that reads another world's values, and a host that still runs mj_setConst."""
+    """With ``derive_on_device`` (a GPU's default) the host leaves what mj_setConst derives
+    (subtree masses, invweight0, actuator_acc0, geom bounds) to MuJoCo Warp's set_const at
+    load: every per-world field of the loaded program equals the compiler's model of each
+    body (float32 tolerance), and the host rows never held them.  Catches a load that skips
+    set_const (the derived rows stay zero), a set_const that reads another world's values, and
+    a host that still runs mj_setConst.  (On Warp's CPU device the host derives them: faster.)"""
     from mjxevo.sim import warp_program, writer
 
     sim, bodies = warp_run["sim"], warp_run["bodies"]
-    assert sim.derive_on_device
+    assert sim.derive_on_device is False  # Warp's CPU device: the host's mj_setConst
+    monkeypatch.setattr(sim, "derive_on_device", True)
     calls = []
     monkeypatch.setattr(writer.mujoco, "mj_setConst", lambda m, d: calls.append(1))
     batch = sim.device_batch([sim.host_batch(bodies)], N)
@@ -231,9 +238,8 @@ def test_what_mj_setconst_derives_is_derived_on_the_device(warp_run, monkeypatch
     derived = [f for f in batch.rows if f in writer.DERIVED_FIELDS]
     assert {"body_subtreemass", "body_invweight0", "dof_invweight0", "actuator_acc0", "geom_aabb", "geom_rbound"} <= set(derived)
     assert all(not np.asarray(batch.rows[f]).any() for f in derived)
-    monkeypatch.undo()
-    program = sim.program(batch.template, N)
-    program.loaded = None
+    monkeypatch.setattr(writer.mujoco, "mj_setConst", _REAL_SET_CONST)
+    program = warp_program.Program(sim._layouts[sim.template], sim.template.n_hinges, N, sim, record=False)
     program.load([batch])
     compiled = sim.host_batch(bodies, compiled=True)  # the oracle: MJCF through MuJoCo's compiler
     for f in sim._layouts[sim.template].fields:
@@ -246,4 +252,3 @@ def test_what_mj_setconst_derives_is_derived_on_the_device(warp_run, monkeypatch
     stale = [f for f in derived if not np.allclose(getattr(program.model, f).numpy().reshape(N, -1)[: len(bodies)],
                                                    np.asarray(compiled.rows[f]).reshape(len(bodies), -1), rtol=1e-5, atol=2e-6)]
     assert "body_invweight0" in stale and "body_subtreemass" in stale
-    program.loaded = None  # the next rollout reloads (with set_const)
