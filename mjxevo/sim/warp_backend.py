@@ -96,8 +96,14 @@ class _Layout:
     reference: mujoco.MjModel  # the first body's model: structure and shared fields
     fields: tuple[str, ...]
     shapes: dict  # field -> shape of one world's row (vector components included)
-    shared: object  # mjw.Model of the reference on the CPU (for `verify`)
     row_fields: list  # how `TemplateHost.body_rows` reads each field
+    shared: list = dataclasses.field(default_factory=list)  # [mjw.Model of the reference on the CPU], built for `verify` only
+
+
+# A per-body field's element shape in MuJoCo Warp's layout (its row's shape after the model
+# dimension, e.g. geom_aabb: (2, 3) against MuJoCo's 6), learnt from the first template's
+# MuJoCo Warp model: a later template (a growth) needs no conversion of its own (~0.1-0.2 s).
+_ELEMENT_SHAPES: dict[str, tuple[int, ...]] = {}
 
 
 @dataclass(frozen=True, eq=False)
@@ -162,13 +168,19 @@ class WarpSimulator(TemplateHost):
     # ---- host side ----------------------------------------------------------------------
     def _make_layout(self, ref: mujoco.MjModel) -> _Layout:
         ref = copy.copy(ref)  # the writer's model changes with every body written into it
-        with wp.ScopedDevice("cpu"):
-            shared = mjw.put_model(ref)
         fields = per_body_fields(ref)
-        shapes = {f: tuple(getattr(shared, f).numpy().shape[1:]) for f in fields}
+        shared = []
+        if not all(f in _ELEMENT_SHAPES for f in fields):
+            with wp.ScopedDevice("cpu"):
+                shared.append(mjw.put_model(ref))
+            for f in fields:  # [1, rows, *element] in MuJoCo Warp
+                _ELEMENT_SHAPES[f] = tuple(getattr(shared[0], f).numpy().shape[2:])
+        shapes = {f: (np.shape(getattr(ref, f))[0],) + _ELEMENT_SHAPES[f] for f in fields}
+        if shared and any(tuple(getattr(shared[0], f).numpy().shape[1:]) != shapes[f] for f in fields):
+            raise RuntimeError("MuJoCo Warp lays out a per-body field with rows other than MuJoCo's")
         row_fields = [RowField(f, f, functools.partial(body_value, name=f, shape=shapes[f]), np.dtype(np.float32), shapes[f],
                                None if f == "geom_margin" else f, functools.partial(_rows_value, name=f, shape=shapes[f])) for f in fields]
-        return _Layout(ref, fields, shapes, shared, row_fields)
+        return _Layout(ref, fields, shapes, row_fields, shared)
 
     def host_batch(self, bodies: list[Body], terrain=None, verify: bool = False, compiled: bool = False, keys: list[tuple] | None = None) -> WarpBatch:
         """The bodies (repeats allowed; all must fit the template) on ``terrain``, as host rows
@@ -264,11 +276,13 @@ class WarpSimulator(TemplateHost):
 def _verify(layout: _Layout, m: mujoco.MjModel, index: int) -> None:
     with wp.ScopedDevice("cpu"):
         own = mjw.put_model(m)
+        if not layout.shared:
+            layout.shared.append(mjw.put_model(layout.reference))
     for f in dataclasses.fields(mjw_types.Model):
         name = f.name
         if name.startswith(("cam_", "light_", "mat_")) or name in _VISUAL + _UNUSED_DIFFERENCES:
             continue
-        mine, ref = getattr(own, name), getattr(layout.shared, name)
+        mine, ref = getattr(own, name), getattr(layout.shared[0], name)
         if name in layout.fields:
             expected = mine.numpy().reshape(layout.shapes[name])
             if name == "geom_margin":
