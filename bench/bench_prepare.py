@@ -101,8 +101,7 @@ def measure(name: str, env: str, a) -> dict:
     t0 = cpu()
     backend.prepare([big], live, terrain)
     t1 = cpu()
-    for h in handles:
-        backend._current(h)
+    backend._refresh(handles)  # as the next step's submit does
     t2 = cpu()
     assert sim.template_growths == growths + 1
     out.update(live_rows=len(live), growth_fit_s=t1 - t0, growth_rewrite_s=t2 - t1, growth_s=t2 - t0,

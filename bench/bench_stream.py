@@ -427,7 +427,7 @@ def measure_host(full, measured, backend, reps: int, generations: int, log) -> d
                 rows += len(h.host)
             out["device_batch_s"][str(size)] = _best(lambda parts=parts, size=size: sim.device_batch(parts, size), reps + 3)[1]
     # A template growth later in the study: one body that does not fit, then the rewrite of
-    # the live rows (`_current` of every handle in flight, at the next evaluate_many).
+    # the live rows (`_refresh` of every handle in flight, at the next evaluate_many).
     out["growth"] = None
     if sim is not None and hasattr(backend, "_current") and pool:
         big = _non_fitting_body(sim, measured[0], np.random.default_rng(7))
@@ -441,8 +441,7 @@ def measure_host(full, measured, backend, reps: int, generations: int, log) -> d
             t0 = time.perf_counter()
             backend.prepare([big], [m.body for s in states for m in s.population], measured[0].terrain)
             t1 = time.perf_counter()
-            for h in rewrite:
-                backend._current(h)
+            backend._refresh(rewrite)  # as the next submit does
             t2 = time.perf_counter()
             rows = sum(len(h.host) for h in rewrite)
             out["growth"] = {"grew": growths() - g2, "growth_s": t1 - t0, "rewrite_s": t2 - t1, "rewrite_rows": rows,

@@ -134,6 +134,12 @@ class MjxSimulator(TemplateHost):
         leaves = [None if spec is None else columns[spec.key] for spec in self._leaf_specs]
         return HostBatch(leaves, set_slot, active, nb, growth=self.template_growths)
 
+    @staticmethod
+    def host_rows(batch: HostBatch, start: int, stop: int) -> HostBatch:
+        """Bodies ``start:stop`` of host rows (a batch of its own)."""
+        return HostBatch([None if leaf is None else leaf[start:stop] for leaf in batch.leaves], batch.set_slot[start:stop],
+                         batch.hinge_active[start:stop], batch.neighbours[start:stop], growth=batch.growth)
+
     def device_batch(self, parts: list[HostBatch], size: int) -> Batch:
         """One device Batch of ``size`` rows: the parts' rows in order, padded with the first row."""
         n = self._check_parts(parts, size)

@@ -72,6 +72,26 @@ class TemplateBackend(Backend):
             handle.host = self.sim.host_batch([handle.bodies[i] for i in handle.on_mjx], handle.terrain)
             handle.device = None
 
+    def _refresh(self, handles: list[_TemplateHandle]) -> None:
+        """`_current` of many handles, in one write per terrain: after a growth every live
+        handle is rewritten, and one call over all their bodies saves the writer's per-call
+        cost 90 times over (a step's handles hold ~10 bodies each).  The rows are the same as
+        handle by handle (each body's are its own)."""
+        stale: dict[TerrainConfig, list[_TemplateHandle]] = {}
+        seen: set[int] = set()  # a handle may be asked for more than once (its BO candidates)
+        for h in handles:
+            if h.host is not None and h.host.growth != self.sim.template_growths and id(h) not in seen:
+                seen.add(id(h))
+                stale.setdefault(h.terrain, []).append(h)
+        for terrain, group in stale.items():
+            bodies = [h.bodies[i] for h in group for i in h.on_mjx]
+            host = self.sim.host_batch(bodies, terrain)
+            start = 0
+            for h in group:
+                h.host = self.sim.host_rows(host, start, start + len(h.on_mjx))
+                h.device = None
+                start += len(h.on_mjx)
+
     def evaluate(self, handle: _TemplateHandle, learned: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         self._current(handle)
         fitness = np.zeros(len(handle))
@@ -97,6 +117,7 @@ class TemplateBackend(Backend):
         the smallest bucket that holds the last one), started on the device; fallback bodies
         in one background map over the CPU pool while the device runs."""
         groups, rows = [[]], 0  # requests packed whole into rollouts of <= buckets[-1] rows
+        self._refresh([handle for handle, _ in requests])
         for k, (handle, _) in enumerate(requests):
             self._current(handle)
             n = 0 if handle.host is None else len(handle.host)

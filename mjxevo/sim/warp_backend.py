@@ -209,6 +209,13 @@ class WarpSimulator(TemplateHost):
             n_bodies=len(bodies), token=next(_TOKENS), growth=self.template_growths,
         )
 
+    @staticmethod
+    def host_rows(batch: WarpBatch, start: int, stop: int) -> WarpBatch:
+        """Bodies ``start:stop`` of host rows (a batch of its own)."""
+        return dataclasses.replace(batch, rows={f: v[start:stop] for f, v in batch.rows.items()}, set_slot=batch.set_slot[start:stop],
+                                   hinge_active=batch.hinge_active[start:stop], neighbours=batch.neighbours[start:stop],
+                                   n_bodies=stop - start, token=next(_TOKENS))
+
     def device_batch(self, parts: list[WarpBatch], size: int) -> WarpBatch:
         """One batch of ``size`` worlds: the parts' rows in order, padded with the first row
         (the program for ``size`` worlds loads it on its first rollout)."""
