@@ -258,8 +258,10 @@ class TemplateHost:
                 self.writer.write_many([(a, mp) for a, mp, _ in placed], terrain, parked, reader(early), reader(late) if late else None, derive)
             columns = {k: expand(v) for k, v in columns.items()}
             for f in fields:
-                if f.field not in W.VARIABLE_FIELDS:
-                    columns[f.key] = np.broadcast_to(f.read(target.model), (len(bodies),) + f.shape)
+                if f.field not in W.VARIABLE_FIELDS:  # read once per template model (no body changes it)
+                    if f.key not in target.template_wide:
+                        target.template_wide[f.key] = f.read(target.model)
+                    columns[f.key] = np.broadcast_to(target.template_wide[f.key], (len(bodies),) + f.shape)
             distance, geometry = self.control.neighbour_distance, self.body_cfg.geometry
             controllers = [self.controller_rows(b, mp, W.neighbours(b, geometry, distance, key)) for b, (_, mp, key) in zip(unique, placed)]
         return columns, [expand(np.stack([c[j] for c in controllers])) for j in range(3)]

@@ -117,6 +117,7 @@ class _Model:
         # their values with every node parked (what `TemplateWriter.values` starts from).
         self.views = {f: getattr(m, f) for f in WRITTEN_FIELDS}
         self.base = {f: np.array(v) for f, v in self.views.items()}
+        self.template_wide: dict[str, np.ndarray] = {}  # a backend's reads of fields no body changes, kept
 
         # What `statistics` needs: the structure, and views of what it reads and sets.
         geom_body = np.array(m.geom_bodyid)
