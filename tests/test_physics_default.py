@@ -6,14 +6,16 @@ import json
 import tomllib
 from pathlib import Path
 
-from mjxevo.config import DEFAULT_PHYSICS, PHYSICS_PRESETS
+from mjxevo.config import DEFAULT_PHYSICS, PHYSICS_PRESETS, PhysicsConfig
 
 ROOT = Path(__file__).resolve().parents[1]
 MIN_RUNS = 5  # a preset judged on fewer runs per terrain is a screen, not a measurement
 
 
 def _settings(physics: dict) -> dict:
-    return {k: v for k, v in physics.items() if k != "name"}
+    """A preset's settings; one a measurement predates (e.g. contact_timeconst) at its default."""
+    defaults = {f.name: f.default for f in dataclasses.fields(PhysicsConfig) if f.default is not dataclasses.MISSING}
+    return {k: v for k, v in {**defaults, **physics}.items() if k != "name"}
 
 
 def test_default_preset_is_the_measured_closest():
