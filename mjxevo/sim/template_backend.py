@@ -68,9 +68,7 @@ class TemplateBackend(Backend):
 
     def _current(self, handle: _TemplateHandle) -> None:
         """Rewrite the handle's rows if the template grew since they were written."""
-        if handle.host is not None and handle.host.growth != self.sim.template_growths:
-            handle.host = self.sim.host_batch([handle.bodies[i] for i in handle.on_mjx], handle.terrain)
-            handle.device = None
+        self._refresh([handle])
 
     def _refresh(self, handles: list[_TemplateHandle]) -> None:
         """`_current` of many handles, in one write per terrain: after a growth every live
@@ -119,7 +117,6 @@ class TemplateBackend(Backend):
         groups, rows = [[]], 0  # requests packed whole into rollouts of <= buckets[-1] rows
         self._refresh([handle for handle, _ in requests])
         for k, (handle, _) in enumerate(requests):
-            self._current(handle)
             n = 0 if handle.host is None else len(handle.host)
             if n > self.buckets[-1]:
                 raise ValueError(f"a handle of {n} bodies exceeds the largest batch {self.buckets[-1]}")

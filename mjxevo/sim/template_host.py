@@ -230,32 +230,29 @@ class TemplateHost:
             parked = self.parked_ridges(terrain)
             target = self.writer.model(terrain, parked)
             variable = [f for f in fields if f.field in W.VARIABLE_FIELDS]
-            left = () if derive else W.DERIVED_FIELDS + W.STATISTICS
-            columns = {f.key: (np.zeros if f.field in left else np.empty)((n,) + f.shape, f.dtype) for f in variable}
-            variable = [f for f in variable if f.field not in left]
-            if not derive:  # nothing to derive: every row from the written values, all bodies at once
+            if not derive:  # nothing to derive here: every row from the written values, all bodies at once
+                left = W.DERIVED_FIELDS + W.STATISTICS  # the caller's device derives these: zeros
                 rows = W.BodyValues(n, self.writer.values([(a, mp) for a, mp, _ in placed], terrain, parked), target.model)
-                for f in variable:
-                    columns[f.key] = f.read_rows(rows)
-                variable = []
+                columns = {f.key: np.zeros((n,) + f.shape, f.dtype) if f.field in left else f.read_rows(rows) for f in variable}
+            else:
+                columns = {f.key: np.empty((n,) + f.shape, f.dtype) for f in variable}
 
-            def reader(selected):
-                # A field copied as it is goes straight from the model's memory into its row.
-                copies = [(columns[f.key].reshape(n, -1), target.view(f.copy_of).reshape(-1)) for f in selected if f.copy_of]
-                transformed = [f for f in selected if not f.copy_of]
+                def reader(selected):
+                    # A field copied as it is goes straight from the model's memory into its row.
+                    copies = [(columns[f.key].reshape(n, -1), target.view(f.copy_of).reshape(-1)) for f in selected if f.copy_of]
+                    transformed = [f for f in selected if not f.copy_of]
 
-                def read(k, m):
-                    for rows, view in copies:
-                        rows[k] = view
-                    for f in transformed:
-                        columns[f.key][k] = f.read(m)
+                    def read(k, m):
+                        for rows, view in copies:
+                            rows[k] = view
+                        for f in transformed:
+                            columns[f.key][k] = f.read(m)
 
-                return read
+                    return read
 
-            late = [f for f in variable if f.field in W.STATISTICS]
-            early = [f for f in variable if f.field not in W.STATISTICS]
-            if variable:
-                self.writer.write_many([(a, mp) for a, mp, _ in placed], terrain, parked, reader(early), reader(late) if late else None, derive)
+                late = [f for f in variable if f.field in W.STATISTICS]
+                early = [f for f in variable if f.field not in W.STATISTICS]
+                self.writer.write_many([(a, mp) for a, mp, _ in placed], terrain, parked, reader(early), reader(late) if late else None)
             columns = {k: expand(v) for k, v in columns.items()}
             for f in fields:
                 if f.field not in W.VARIABLE_FIELDS:  # read once per template model (no body changes it)

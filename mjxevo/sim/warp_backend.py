@@ -73,10 +73,7 @@ def per_body_fields(m: mujoco.MjModel) -> tuple[str, ...]:
 
 def _rows_value(rows, name: str, shape: tuple[int, ...]) -> np.ndarray:
     """`body_value` of n bodies at once, off `writer.BodyValues`: [n, *shape]."""
-    value = getattr(rows, name)
-    if name == "geom_margin":
-        value = np.where(_parked(rows), np.float32(PARKED_MARGIN), value)
-    return np.asarray(value, np.float32).reshape((rows.n,) + shape)
+    return body_value(rows, name, (rows.n,) + shape)
 
 
 def body_value(m: mujoco.MjModel, name: str, shape: tuple[int, ...]) -> np.ndarray:

@@ -271,16 +271,13 @@ class TemplateWriter:
         return self.write_many([(arrays, mapping)], terrain, parked_ridges, lambda i, m: m, lambda i, m: None)[0]
 
     def write_many(self, bodies: list[tuple[BodyArrays, list[int]]], terrain: TerrainConfig,
-                   parked_ridges: TerrainConfig | None, read, late=None, derive: bool = True) -> list:
+                   parked_ridges: TerrainConfig | None, read, late=None) -> list:
         """``read(i, model)`` of each body ``i`` written into the model, in order; then, with
         ``late``, ``late(i, model)`` of each body with its `STATISTICS` set (computed for all
         bodies at once; the model holds nothing else of the body then).  The arithmetic runs
         over all the bodies at once; only the writes into the model, `mj_setConst` and
-        ``read`` run body by body (``read`` must copy what it keeps).
-
-        ``derive=False`` skips `mj_setConst` (and ``late``): the model's `DERIVED_FIELDS` then
-        hold stale values, for a reader that derives them itself (MuJoCo Warp's `set_const`
-        on the device: mjxevo.sim.warp_program; it had better use `values`)."""
+        ``read`` run body by body (``read`` must copy what it keeps).  (A reader that derives
+        what mj_setConst would itself takes `values` instead: no model is written.)"""
         target, plan, rbound, body_mass = self._planned(bodies, terrain, parked_ridges)
         n, b = len(bodies), target.body
         views, m, data = target.views, target.model, target.data
@@ -292,14 +289,13 @@ class TemplateWriter:
         for i in range(n):
             for name, where, values in plan:
                 views[name][where] = values[i]
-            if derive:
-                mujoco.mj_setConst(m, data)
-                for f, rows in kinematics.items():
-                    rows[i] = v[f]
-                robot[i], mass_diagonal[i] = v["geom_xpos"][target.robot_geoms], v["M"][target.mass_diagonal]
-                unify_static(m)  # mj_setConst recomputes the sameframe flags
+            mujoco.mj_setConst(m, data)
+            for f, rows in kinematics.items():
+                rows[i] = v[f]
+            robot[i], mass_diagonal[i] = v["geom_xpos"][target.robot_geoms], v["M"][target.mass_diagonal]
+            unify_static(m)  # mj_setConst recomputes the sameframe flags
             out.append(read(i, m))
-        if late is not None and derive:  # the statistics of all bodies at once, then what reads them
+        if late is not None:  # the statistics of all bodies at once, then what reads them
             masses = np.zeros((n, m.nbody))
             masses[:, b] = body_mass  # the world body weighs nothing
             stats = target.statistics(*kinematics.values(), robot, rbound, mass_diagonal, masses)
