@@ -4,7 +4,7 @@ The check of tests/sim/test_warp_backend.py, for a GPU (run it before bench_back
 N random bodies in one padded template, converged physics (50 solver iterations), a 1-s
 rollout on flat ground and on hills with the first ridge under the robots; each body's
 core trajectory against MuJoCo C on its own unpadded model, and the same bodies with dead
-actuators (which must fail the same tolerance).  Also the default preset's fitness against
+actuators (which must fail the same tolerance); the same with no-slip iterations on.  Also the default preset's fitness against
 C (information: an unconverged solver parts a little more).  Exit status 1 on a failure.
 
     python bench/check_warp.py [--device cuda:0] [--bodies 8] [--kernel-cache DIR]
@@ -15,6 +15,7 @@ Prints a table and writes JSON.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import sys
 import time
 from pathlib import Path
@@ -48,6 +49,9 @@ def main() -> int:
     # Euler: under implicitfast MuJoCo C and MuJoCo Warp treat the velocity servo's implicit
     # damping differently while the joint torque limit clamps (tests/sim/test_warp_backend.py).
     converged = PhysicsConfig("converged", timestep=0.005, integrator="Euler", iterations=50, ls_iterations=50, tolerance=1e-10)
+    # The same with MuJoCo's no-slip iterations (issue 21's euler-noslip): Warp must run them too.
+    noslip = dataclasses.replace(converged, name="conv-noslip", noslip_iterations=10)
+    strict_physics = (converged, noslip)
     control, fit, body_cfg = ControlConfig(duration=1.0), FitnessConfig(), BodyConfig()
     rng = np.random.default_rng(7)
     bodies = [random_body(rng, int(rng.integers(5, 16)), 4) for _ in range(a.bodies)]
@@ -57,7 +61,7 @@ def main() -> int:
     print(f"{'env':5} {'physics':9} {'body':>4} {'warp-C m':>10} {'dead-C m':>10} {'fit warp':>9} {'fit C':>9}  verdict")
     for env in ("flat", "hills"):
         terrain = TerrainConfig(env, first_ridge=0.3) if env == "hills" else TerrainConfig(env)
-        for physics in (converged, PHYSICS_PRESETS["fast"]):
+        for physics in (converged, noslip, PHYSICS_PRESETS["fast"]):
             t0 = time.perf_counter()
             sim = WarpSimulator(body_cfg, terrain, physics, control, fit, batch_size=a.bodies, device=a.device)
             batch = sim.stack(bodies, verify=physics is converged)
@@ -72,7 +76,7 @@ def main() -> int:
                 c = rollout(CpuJob(body_to_mjcf(b, body_cfg, terrain, physics), hinge_genes(b, learned[i]), b.neighbour_matrix()), control, fit,
                             body_cfg.geometry.joint_range, record=True)
                 err, err_dead = float(np.abs(c.trajectory[1:] - traj[i]).max()), float(np.abs(c.trajectory[1:] - dead[i]).max())
-                strict = physics is converged
+                strict = physics in strict_physics
                 good = (not bad[i]) and overflow == 0 and (not strict or err < TOL)
                 verdict = ("ok" if good else "FAIL") if strict else "info"
                 ok &= good or not strict

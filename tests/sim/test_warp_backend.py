@@ -252,3 +252,26 @@ def test_what_mj_setconst_derives_is_derived_on_the_device(warp_run, monkeypatch
     stale = [f for f in derived if not np.allclose(getattr(program.model, f).numpy().reshape(N, -1)[: len(bodies)],
                                                    np.asarray(compiled.rows[f]).reshape(len(bodies), -1), rtol=1e-5, atol=2e-6)]
     assert "body_invweight0" in stale and "body_subtreemass" in stale
+
+
+def test_warp_honours_noslip_iterations(warp_run):
+    """MuJoCo Warp runs MuJoCo's no-slip iterations (`PhysicsConfig.noslip_iterations`, the
+    `euler-noslip` candidate of issue 21): with them on, each body's Warp trajectory equals
+    MuJoCo C's with them on (measured <= 1.1e-4 m over 1 s), while the fixture's Warp run
+    without them misses C's by more than the tolerance on most moving bodies (measured 1e-3 to
+    3.6e-2 m).  Catches a Warp (or a template writer) that drops the option: a silent change
+    of physics between the GPU and the CPU."""
+    r = warp_run
+    env = r["env"]
+    noslip = dataclasses.replace(CONVERGED, name="converged-noslip", noslip_iterations=10)
+    sim = WarpSimulator(BODY, _terrain(env), noslip, CONTROL, FIT, batch_size=N, device="cpu")
+    _, bad, traj, _ = sim.rollout(sim.stack(r["bodies"]), r["learned"], record=True)
+    assert not bad.any()
+    ignored = 0
+    for i, b in enumerate(r["bodies"]):
+        xml, model = c_model(env, b, noslip, False)
+        c = rollout(CpuJob(xml, hinge_genes(b, r["learned"][i]), b.neighbour_matrix()), CONTROL, FIT, BODY.geometry.joint_range,
+                    record=True, model=model).trajectory[1:]
+        assert np.abs(c - traj[i]).max() < C_TOL[env]
+        ignored += np.abs(c - r["traj"][i]).max() > C_TOL[env]  # Warp without no-slip against C with it
+    assert ignored >= N // 2, "premise: no-slip must change most trajectories by more than the tolerance"
