@@ -18,21 +18,35 @@ def _settings(physics: dict) -> dict:
     return {k: v for k, v in {**defaults, **physics}.items() if k != "name"}
 
 
+# The evolved-gait fidelity measurements the default is chosen from: issue 14's flat and paper's
+# hills, issue 21's hills with the first crest 0.3 m ahead and 0.1225-m ridges (ridges the gaits use).
+MEASUREMENTS = {"bench/evolved-fidelity.json": {"flat", "hills"}, "bench/ridge-reach-cpu.json": {"hills@0.3:0.1225"}}
+
+
+def _summed_shortfalls() -> dict[tuple, dict[str, float]]:
+    """{a preset's settings: {terrain: its summed shortfall from the goal}}, over the presets
+    measured on MIN_RUNS runs or more (presets of several files matched by their settings, so
+    that `f5-euler` of issue 14 and `euler` are one)."""
+    out: dict[tuple, dict[str, float]] = {}
+    for path, envs in MEASUREMENTS.items():
+        result = json.loads((ROOT / path).read_text())
+        for r in result["summary"]:
+            if r["preset"] != "reference" and r["runs"] >= MIN_RUNS and r["env"] in envs:
+                key = tuple(sorted(_settings(result["presets"][r["preset"]]).items()))
+                out.setdefault(key, {})[r["env"]] = sum(r["shortfall"].values())
+    return out
+
+
 def test_default_preset_is_the_measured_closest():
     """Catches: a default changed (say back to `fast`) or a preset's values edited without the
-    bench/evolved-fidelity.json measurement that justifies it."""
-    result = json.loads((ROOT / "bench/evolved-fidelity.json").read_text())
-    rows = [r for r in result["summary"] if r["preset"] != "reference" and r["runs"] >= MIN_RUNS]
-    envs = {"flat", "hills"}
-    total = {}
-    for name in {r["preset"] for r in rows}:
-        mine = [r for r in rows if r["preset"] == name]
-        if {r["env"] for r in mine} == envs:
-            total[name] = sum(sum(r["shortfall"].values()) for r in mine)
-    assert len(total) >= 3, total  # several presets measured on both terrains
+    measurements that justify it, and a default chosen on some terrains only (issue 21: the
+    closest by the shortfall summed over flat, the paper's hills and ridge-reach hills)."""
+    envs = set().union(*MEASUREMENTS.values())
+    total = {key: sum(per.values()) for key, per in _summed_shortfalls().items() if set(per) == envs}
+    assert len(total) >= 2, total  # several presets measured on every terrain
     closest = min(total, key=total.get)
     default = _settings(dataclasses.asdict(PHYSICS_PRESETS[DEFAULT_PHYSICS]))
-    assert _settings(result["presets"][closest]) == default, (closest, total)
+    assert dict(closest) == default, (dict(closest), sorted(total.values()))
     # the literal choice, so that a silently retuned preset shows up here as well
     assert (default["timestep"], default["integrator"], default["solver"]) == (0.005, "Euler", "Newton")
 
