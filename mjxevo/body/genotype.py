@@ -251,7 +251,16 @@ class Body:
         hit = self.derived.get(what)
         if hit is not None and hit[0] == key:
             return hit[1]
-        value = compute(self)
+        return self.keep(what, key, compute(self))
+
+    def kept(self, what, key: tuple):
+        """The value kept under ``what`` for the morphology ``key``, or None (for callers that
+        compute the missing values of many bodies at once)."""
+        hit = self.derived.get(what)
+        return hit[1] if hit is not None and hit[0] == key else None
+
+    def keep(self, what, key: tuple, value):
+        """Keep ``value`` under ``what`` for the morphology ``key``; returns it."""
         self.derived[what] = (key, value)
         return value
 

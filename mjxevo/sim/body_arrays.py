@@ -67,50 +67,89 @@ def origin_inertia(pos: np.ndarray, rot: np.ndarray, diag: np.ndarray, mass: np.
         (pos * pos).sum(1)[:, None, None] * np.eye(3) - pos[:, :, None] * pos[:, None, :])
 
 
-def _arrays(body: Body, geometry: ModuleGeometry, key: tuple | None = None) -> BodyArrays:
-    lay = cached_layout(body, geometry, key)
-    clusters = lay.clusters
-    cluster, rank, half, pos, rot, quat, mass = [], [], [], [], [], [], []
-    for ci, c in enumerate(clusters):
-        for k, g in enumerate(c.geoms):
-            cluster.append(ci)
-            rank.append(k)
-            half.append(g.half_size)
-            pos.append(g.pos)
-            rot.append(g.rot)
-            quat.append(_quat(g.rot))
-            mass.append(g.mass)
-    touch = np.zeros((len(clusters), 3))
-    for ci, c in enumerate(clusters):
-        if c.hinge_index >= 0:
-            touch[ci] = lay.touch_pos[c.hinge_index]
-    cluster, half, pos, mass = np.array(cluster, np.intp), np.array(half), np.array(pos), np.array(mass)
+_EYE = np.eye(3)
+_NO_TOUCH = np.zeros(3)
+
+
+def _arrays_many(layouts: list) -> list[BodyArrays]:
+    """The `BodyArrays` of several layouts, computed together: one pass of Python over their
+    geoms, then numpy once over all of them (per body, numpy's per-call cost was most of it),
+    each body's arrays a slice of the whole."""
+    half, pos, rot, mass, cluster, rank, quat = [], [], [], [], [], [], []
+    cluster_pos, cluster_quat, touch, n_geoms, n_clusters = [], [], [], [], []
+    base = 0  # clusters of the layouts before
+    for lay in layouts:
+        first_geom = len(mass)
+        for ci, c in enumerate(lay.clusters):
+            for k, g in enumerate(c.geoms):
+                half.append(g.half_size)
+                pos.append(g.pos)
+                rot.append(g.rot)
+                mass.append(g.mass)
+                cluster.append(base + ci)
+                rank.append(k)
+                quat.append(_quat(g.rot))
+            cluster_pos.append(c.pos)
+            cluster_quat.append(_quat(c.rot))
+            touch.append(lay.touch_pos[c.hinge_index] if c.hinge_index >= 0 else _NO_TOUCH)
+        n_geoms.append(len(mass) - first_geom)
+        n_clusters.append(len(lay.clusters))
+        base += len(lay.clusters)
+    half, pos, rot, mass = np.array(half), np.array(pos), np.array(rot), np.array(mass)
+    cluster = np.array(cluster, np.intp)
     diag = box_inertia(half, mass)
-    first = np.searchsorted(cluster, np.arange(len(clusters)))
-    return BodyArrays(
-        tree=tmpl.cluster_tree(lay),
-        cluster_pos=np.array([c.pos for c in clusters], float),
-        cluster_quat=np.array([_quat(c.rot) for c in clusters]),
-        touch_pos=touch,
-        geom_cluster=cluster,
-        geom_rank=np.array(rank, np.intp),
-        geom_half=half,
-        geom_pos=pos,
-        geom_quat=np.array(quat),
-        geom_diag=diag,
-        cluster_mass=np.add.reduceat(mass, first),
-        cluster_moment=np.add.reduceat(mass[:, None] * pos, first),
-        cluster_inertia=np.add.reduceat(origin_inertia(pos, np.array(rot), diag, mass), first),
-        cluster_first_geom=first,
-        bbox_min=np.asarray(lay.bbox_min, float),
-        bbox_max=np.asarray(lay.bbox_max, float),
-    )
+    first = np.searchsorted(cluster, np.arange(base))  # every cluster holds a geom (its module's box)
+    cluster_mass = np.add.reduceat(mass, first)
+    cluster_moment = np.add.reduceat(mass[:, None] * pos, first)
+    cluster_inertia = np.add.reduceat(origin_inertia(pos, rot, diag, mass), first)
+    rank, quat = np.array(rank, np.intp), np.array(quat)
+    cluster_pos, cluster_quat, touch = np.array(cluster_pos, float), np.array(cluster_quat), np.array(touch)
+    out, g0, c0 = [], 0, 0
+    for lay, n, c in zip(layouts, n_geoms, n_clusters):
+        gs, cs = slice(g0, g0 + n), slice(c0, c0 + c)
+        out.append(BodyArrays(
+            tree=tmpl.cluster_tree(lay),
+            cluster_pos=cluster_pos[cs],
+            cluster_quat=cluster_quat[cs],
+            touch_pos=touch[cs],
+            geom_cluster=cluster[gs] - c0,
+            geom_rank=rank[gs],
+            geom_half=half[gs],
+            geom_pos=pos[gs],
+            geom_quat=quat[gs],
+            geom_diag=diag[gs],
+            cluster_mass=cluster_mass[cs],
+            cluster_moment=cluster_moment[cs],
+            cluster_inertia=cluster_inertia[cs],
+            cluster_first_geom=first[cs] - g0,
+            bbox_min=np.asarray(lay.bbox_min, float),
+            bbox_max=np.asarray(lay.bbox_max, float),
+        ))
+        g0, c0 = g0 + n, c0 + c
+    return out
+
+
+_WHAT = "template arrays"
 
 
 def body_arrays(body: Body, geometry: ModuleGeometry, key: tuple | None = None) -> BodyArrays:
     """The body's `BodyArrays`, computed once per morphology and kept with the body."""
     key = body.morphology_key() if key is None else key
-    return body.derive(("template arrays", geometry), lambda b: _arrays(b, geometry, key), key)
+    return body.derive((_WHAT, geometry), lambda b: _arrays_many([cached_layout(b, geometry, key)])[0], key)
+
+
+def body_arrays_many(bodies: list[Body], geometry: ModuleGeometry, keys: list[tuple] | None = None) -> list[BodyArrays]:
+    """`body_arrays` of each body; those not kept yet are computed together (`_arrays_many`)
+    and kept with their bodies."""
+    keys = [b.morphology_key() for b in bodies] if keys is None else keys
+    what = (_WHAT, geometry)
+    out = [b.kept(what, k) for b, k in zip(bodies, keys)]
+    missing = [i for i, a in enumerate(out) if a is None]
+    if missing:
+        fresh = _arrays_many([cached_layout(bodies[i], geometry, keys[i]) for i in missing])
+        for i, arrays in zip(missing, fresh):
+            out[i] = bodies[i].keep(what, keys[i], arrays)
+    return out
 
 
 def neighbours(body: Body, geometry: ModuleGeometry, max_distance: int, key: tuple | None = None) -> np.ndarray:
@@ -126,4 +165,4 @@ def neighbours(body: Body, geometry: ModuleGeometry, max_distance: int, key: tup
     return body.derive(("neighbours", geometry, max_distance), compute, key)
 
 
-__all__ = ["BodyArrays", "body_arrays", "box_inertia", "neighbours", "origin_inertia"]
+__all__ = ["BodyArrays", "body_arrays", "body_arrays_many", "box_inertia", "neighbours", "origin_inertia"]

@@ -135,7 +135,7 @@ class TemplateHost:
         bodies that still do not fit (only once ``max_templates`` is spent).  ``keys``: the
         bodies' `Body.morphology_key`, if the caller has them.
         """
-        own = [self.arrays(b, k).tree for b, k in zip(bodies, keys or [None] * len(bodies))]
+        own = [a.tree for a in W.body_arrays_many(bodies, self.body_cfg.geometry, keys)]
         missing = [i for i, tree in enumerate(own) if self.mapping(tree) is None]
         if not missing or self.template_growths >= self.max_templates:
             return missing

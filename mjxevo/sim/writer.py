@@ -32,7 +32,7 @@ from mjxevo.body.mjcf import PARKED_HALF_SIZE, PARKED_MASS, NodeSpec, build_xml,
 from mjxevo.body.terrain import max_heights_between
 from mjxevo.config import BodyConfig, PhysicsConfig, TerrainConfig
 from mjxevo.sim import template as tmpl
-from mjxevo.sim.body_arrays import BodyArrays, body_arrays, box_inertia, neighbours, origin_inertia  # noqa: F401  (re-exported)
+from mjxevo.sim.body_arrays import BodyArrays, body_arrays, body_arrays_many, box_inertia, neighbours, origin_inertia  # noqa: F401  (re-exported)
 
 IDENTITY_QUAT = np.array([1.0, 0.0, 0.0, 0.0])
 # build_xml's colours: the written model carries them too (a parked geom is the transparent one).

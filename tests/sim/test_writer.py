@@ -126,12 +126,12 @@ def test_a_grown_template_rewrites_rows_from_the_kept_layouts():
     def recomputed(*args):
         raise AssertionError("a body's template arrays were computed again")
 
-    real = arrays_module._arrays
-    arrays_module._arrays = recomputed
+    real = arrays_module._arrays_many
+    arrays_module._arrays_many = recomputed
     try:
         assert _differences(sim, small + large, FLAT, sim._row_fields) == {}
     finally:
-        arrays_module._arrays = real
+        arrays_module._arrays_many = real
 
 
 def test_kept_layouts_follow_an_edited_body():
