@@ -91,6 +91,10 @@ class HostBatch:
 class MjxSimulator(TemplateHost):
     def __init__(self, *args, unroll: int = 1, devices: int | None = None, **kwargs):
         super().__init__(*args, **kwargs)  # the template parameters: see TemplateHost
+        if self.physics.noslip_iterations:
+            # MJX's JAX implementation has no no-slip pass: it would run other physics than asked.
+            raise ValueError(f"--backend mjx: MJX's JAX implementation ignores noslip_iterations ({self.physics.noslip_iterations} asked "
+                             f"by physics {self.physics.name!r}); use --backend warp or mujoco, which run them")
         self.unroll = unroll  # physics substeps unrolled per loop iteration (fewer device loop trips)
         self.devices = sharding.local_devices(devices)
         self.sharding = sharding.batch_sharding(self.devices)

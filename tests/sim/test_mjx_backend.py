@@ -289,3 +289,13 @@ def test_parked_geoms_never_fill_the_contact_cap():
     assert len(dist) == CONVERGED.max_contacts
     assert (dist[parked] > 0).all()
     assert mjx_terrain == c_terrain == {0} and (dist[~parked] < 0).sum() >= 4
+
+
+def test_mjx_refuses_physics_it_would_not_run():
+    """MJX's JAX implementation has no no-slip pass: asked for no-slip iterations (issue 21's
+    `euler-noslip`) the backend refuses, naming the setting and the backends that run them,
+    instead of silently simulating other physics.  Catches the silent drop."""
+    noslip = dataclasses.replace(CONVERGED, name="converged-noslip", noslip_iterations=10)
+    with pytest.raises(ValueError, match="noslip_iterations.*warp or mujoco"):
+        MjxSimulator(BODY, TerrainConfig("flat"), noslip, CONTROL, FIT, batch_size=2)
+    MjxSimulator(BODY, TerrainConfig("flat"), CONVERGED, CONTROL, FIT, batch_size=2)  # without them it builds
