@@ -33,10 +33,10 @@ import time
 from pathlib import Path
 from types import SimpleNamespace
 
-import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from harness import write_json  # noqa: E402  (bench/ on the path)
+import bench_backends  # noqa: E402  (bench/ on the path: its bodies, batches and templates)
+from harness import write_json  # noqa: E402
 
 CONFIGS = ("raw", "padded-same", "padded-mixed", "tight-mixed")
 
@@ -74,17 +74,14 @@ def measure(kind: str, env: str, worlds: int, steps: int, s: dict, device: str |
     from mjxevo.sim.warp_program import mjw
     from mujoco.mjx.third_party.mujoco_warp._src import warp_util
 
-    mjw_step = mjw.step
-
-    template = {} if kind.startswith("padded") else dict(geom_headroom=0, geom_headroom_factor=1.0, lookahead_adds=0)
+    template = bench_backends._template_kwargs("padded" if kind.startswith("padded") else "raw")
     sim = WarpSimulator(s["body"], s["terrain"](env), s["physics"], s["control"], s["fit"], batch_size=worlds, device=device,
                         broadphase=broadphase, **template)
-    if kind in ("raw", "padded-same"):
-        bodies, learned = [s["fixed"]] * worlds, np.repeat(s["learned"][:1], worlds, 0)
-        context = [s["fixed"]] if kind == "raw" else s["bodies"]
-    else:
-        idx = np.arange(worlds) % len(s["bodies"])
-        bodies, learned, context = [s["bodies"][i] for i in idx], s["learned"][idx], s["bodies"]
+    # bench_backends' raw batch (the median body) or padded batch (the bodies cycled); padded-same:
+    # the raw batch in the template grown for all the bodies.
+    bodies, learned, context = bench_backends._batch_bodies(s, "raw" if kind in ("raw", "padded-same") else "padded", worlds)
+    if kind == "padded-same":
+        context = s["bodies"]
     sim.fit(context)
     batch = sim.stack(bodies)
     t0 = time.perf_counter()
@@ -99,12 +96,12 @@ def measure(kind: str, env: str, worlds: int, steps: int, s: dict, device: str |
     with wp.ScopedDevice(program.device):
         # The worlds as the rollout left them (walking, in contact): time `steps` more steps.
         for _ in range(3):
-            mjw_step(m, d)
+            mjw.step(m, d)
         wp.synchronize_device()
         t0 = time.perf_counter()
         with warp_util.EventTracer() as tracer:
             for _ in range(steps):
-                mjw_step(m, d)
+                mjw.step(m, d)
             wp.synchronize_device()
             stages = _flatten(tracer.trace())
         eager_s = time.perf_counter() - t0
@@ -139,8 +136,6 @@ def main() -> int:
 
     if a.kernel_cache:
         wp.config.kernel_cache_dir = a.kernel_cache
-    import bench_backends
-
     s = bench_backends._setup(SimpleNamespace(min_modules=a.min_modules, max_modules=a.max_modules, distinct=a.distinct, physics=a.physics,
                                               duration=a.duration, batches=str(a.worlds)))
     device = wp.get_device(a.device)

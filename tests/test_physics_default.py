@@ -43,7 +43,7 @@ def test_default_preset_is_the_measured_closest():
     closest by the shortfall summed over flat, the paper's hills and ridge-reach hills)."""
     envs = set().union(*MEASUREMENTS.values())
     total = {key: sum(per.values()) for key, per in _summed_shortfalls().items() if set(per) == envs}
-    assert len(total) >= 2, total  # several presets measured on every terrain
+    assert len(total) >= 3, total  # several presets measured on every terrain
     closest = min(total, key=total.get)
     default = _settings(dataclasses.asdict(PHYSICS_PRESETS[DEFAULT_PHYSICS]))
     assert dict(closest) == default, (dict(closest), sorted(total.values()))

@@ -67,7 +67,6 @@ def origin_inertia(pos: np.ndarray, rot: np.ndarray, diag: np.ndarray, mass: np.
         (pos * pos).sum(1)[:, None, None] * np.eye(3) - pos[:, :, None] * pos[:, None, :])
 
 
-_EYE = np.eye(3)
 _NO_TOUCH = np.zeros(3)
 
 
@@ -134,8 +133,7 @@ _WHAT = "template arrays"
 
 def body_arrays(body: Body, geometry: ModuleGeometry, key: tuple | None = None) -> BodyArrays:
     """The body's `BodyArrays`, computed once per morphology and kept with the body."""
-    key = body.morphology_key() if key is None else key
-    return body.derive((_WHAT, geometry), lambda b: _arrays_many([cached_layout(b, geometry, key)])[0], key)
+    return body_arrays_many([body], geometry, None if key is None else [key])[0]
 
 
 def body_arrays_many(bodies: list[Body], geometry: ModuleGeometry, keys: list[tuple] | None = None) -> list[BodyArrays]:
