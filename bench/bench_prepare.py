@@ -39,15 +39,16 @@ def cpu() -> float:
 
 
 def make_backend(name: str, terrain, batch: int):
-    """``warp-device``: the warp backend as on a GPU, where MuJoCo Warp's set_const derives
-    what mj_setConst would on the device (the host's share of prepare; on this CPU the
-    warp backend derives on the host, which is faster here)."""
+    """``warp-device`` / ``mjx-device``: the backend as on a GPU, where what mj_setConst
+    would derive is derived on the device (MuJoCo Warp's set_const; mjxevo.sim.derive for
+    MJX) and the host writes the values only (the host's share of prepare; on this CPU both
+    backends derive on the host, which is faster here)."""
     from mjxevo.config import BodyConfig, ControlConfig, FitnessConfig, physics_preset
     from mjxevo.sim import SimSettings, make_backend as make
 
     settings = SimSettings(BodyConfig(), terrain, physics_preset("euler"), ControlConfig(), FitnessConfig())
-    backend = make("warp" if name == "warp-device" else name, settings, batch, workers=1)
-    if name == "warp-device":
+    backend = make(name.removesuffix("-device"), settings, batch, workers=1)
+    if name.endswith("-device"):
         backend.sim.derive_on_device = True
     return backend
 
@@ -112,7 +113,8 @@ def measure(name: str, env: str, a) -> dict:
 
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--backends", default="warp-device,warp,mjx", help="warp, warp-device (as on a GPU: set_const on the device), mjx")
+    p.add_argument("--backends", default="warp-device,warp,mjx-device,mjx",
+                   help="warp, mjx, and warp-device, mjx-device (as on a GPU: what mj_setConst derives, derived on the device)")
     p.add_argument("--envs", default="hills,flat")
     p.add_argument("--bodies", type=int, default=200, help="new bodies timed per chunk size (default 200)")
     p.add_argument("--repeats", type=int, default=3, help="sets of new bodies per chunk size; the median is reported (default 3)")

@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # One device call: every GPU measurement of this project, each step time-boxed, results in $OUT.
-#   bash bench/gpu_session.sh sim|learn|runs|study|prepare|ridge|hybrid|stages ...   (steps to run, in order)
+#   bash bench/gpu_session.sh sim|learn|runs|study|prepare|ridge|hybrid|stages|mjxderive ...   (steps to run, in order)
 set -u
 OUT=${OUT:-/tmp/out}; mkdir -p "$OUT"
 export PYTHONUNBUFFERED=1 PYTHONPATH=/tmp/site:$PWD${PYTHONPATH:+:$PYTHONPATH} XLA_PYTHON_CLIENT_PREALLOCATE=false WARP_CACHE_PATH=/tmp/warp-cache
@@ -32,6 +32,8 @@ for step in "$@"; do
       log install-c
       [ -d /tmp/site/mujoco ] || python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --target /tmp/site .whl/*.whl 2>&1 | tail -3
       python3 -c "import mujoco; print('mujoco', mujoco.__version__)" 2>&1 | tail -1 | tee -a "$OUT/log.txt" ;;
+    mjxderive)  # issue 19: MJX's derivation on the device equals the compiler's (float32), and what it costs per batch
+      log mjxderive; timeout ${MJXDERIVE_BOX:-150} python3 bench/check_mjx_derive.py --out "$OUT/mjx_derive.json" 2>&1 | tee -a "$OUT/log.txt" ;;
     warpcheck) log warpcheck; timeout ${CHECK_BOX:-200} python3 bench/check_warp.py --kernel-cache /tmp/warp-cache --out "$OUT/check_warp.json" 2>&1 | tee -a "$OUT/log.txt" ;;
     stages)  # issue 19 item 4: where a padded step goes (per-stage CUDA events, raw / padded-same / padded-mixed / tight-mixed, 900 worlds)
       log "stages ${STAGES_ARGS:-}"; timeout ${STAGES_BOX:-240} python3 bench/bench_warp_stages.py --kernel-cache /tmp/warp-cache --out "$OUT/warp_stages.json" ${STAGES_ARGS:-} 2>&1 | tee -a "$OUT/log.txt" ;;

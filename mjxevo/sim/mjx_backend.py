@@ -25,8 +25,10 @@ from mjxevo.config import TerrainConfig
 from mjxevo.control import control_step, decode_genes
 from mjxevo.linalg import plain_cholesky_in_jax_scipy
 from mjxevo.sim import sharding
+from mjxevo.sim.collision_pairs import numpy_collision_pairs
+from mjxevo.sim.derive import Derivation
 from mjxevo.sim.template_host import RowField, TemplateHost, distinct, padded_rows
-from mjxevo.sim.writer import PARKED_MARGIN, parked as _parked
+from mjxevo.sim.writer import DERIVED_FIELDS, PARKED_MARGIN, STATISTICS, parked as _parked
 
 # Parked geoms (the transparent ones) are switched off in MJX by their per-body values:
 PARKED_CULL_RADIUS = 1e6  # a negative bounding radius ranks its pairs last in max_geom_pairs
@@ -79,6 +81,7 @@ class HostBatch:
     concatenates (with other HostBatches) into one device Batch."""
 
     leaves: list  # per MJX model leaf: [n, ...] per-body values, or None (template-wide)
+    bounds: np.ndarray  # [n, 7] each body's terrain's `Derivation.terrain_bounds` (for deriving on the device)
     set_slot: np.ndarray  # [n, H]
     hinge_active: np.ndarray  # [n, H]
     neighbours: np.ndarray  # [n, H, H]
@@ -89,7 +92,14 @@ class HostBatch:
 
 
 class MjxSimulator(TemplateHost):
-    def __init__(self, *args, unroll: int = 1, devices: int | None = None, **kwargs):
+    """The template backend on MJX-JAX (see the module docstring).
+
+    ``derive_on_device``: what mj_setConst derives from a body's values (subtree masses,
+    invweight0, actuator_acc0, geom bounds, the statistics) is computed for every world of a
+    batch on the device (`mjxevo.sim.derive`) when the batch is built, and the host writes the
+    values only; False: the host's mj_setConst, body by body.  None: on a GPU, the device."""
+
+    def __init__(self, *args, unroll: int = 1, devices: int | None = None, derive_on_device: bool | None = None, **kwargs):
         super().__init__(*args, **kwargs)  # the template parameters: see TemplateHost
         if self.physics.noslip_iterations:
             # MJX's JAX implementation has no no-slip pass: it would run other physics than asked.
@@ -103,6 +113,8 @@ class MjxSimulator(TemplateHost):
         self._reference = None
         self._reference_leaves = None
         self._data0 = None
+        self._derivation = None
+        self.derive_on_device = jax.default_backend() != "cpu" if derive_on_device is None else derive_on_device
         g = self.body_cfg.geometry
         # Half-diagonals: the core, and the largest box any other geom slot can hold.
         half_diagonal = lambda size: float(np.linalg.norm(np.asarray(size) / 2))  # noqa: E731
@@ -112,6 +124,7 @@ class MjxSimulator(TemplateHost):
     def _template_changed(self) -> None:
         self._data0 = None
         self._reference = None
+        self._derivation = None
 
     def host_batch(self, bodies: list[Body], terrain: TerrainConfig | None = None, verify: bool = False,
                    compiled: bool = False, keys: list[tuple] | None = None) -> HostBatch:
@@ -122,12 +135,28 @@ class MjxSimulator(TemplateHost):
         that MjModel (put_model runs once per template, for the structure).  ``verify``
         also compiles every body and checks that its rows equal the written ones and that
         put_model of it has the template's MJX structure."""
+        terrain = self.terrain if terrain is None else terrain
         if self._reference is None:
             self._make_reference(self.written_model(bodies[0], terrain)[0])
-        columns, (set_slot, active, nb) = self.body_rows(bodies, terrain, self._row_fields, compiled, keys)
+        target = self.writer.model(terrain, self.parked_ridges(terrain))
+        if self._derivation is None:
+            self._derivation = Derivation(target, -PARKED_CULL_RADIUS)
+        derive = compiled or not self.derive_on_device
+        columns, (set_slot, active, nb) = self.body_rows(bodies, terrain, self._row_fields, compiled, keys, derive=derive)
+        if not derive:
+            # The device derives the rows a body changes; the rest of these leaves (the
+            # terrain's geoms, the lights) are the terrain model's, the same for every body.
+            for f in self._row_fields:
+                if f.field in DERIVED_FIELDS or f.field in STATISTICS:
+                    cached = "derive:" + f.key
+                    if cached not in target.template_wide:
+                        target.template_wide[cached] = f.read(target.model)
+                    columns[f.key] = np.broadcast_to(target.template_wide[cached], (len(bodies),) + f.shape)
         if verify:
             oracle, *_ = self.body_rows(bodies, terrain, self._row_fields, compiled=True)
             for f in self._row_fields:
+                if not derive and (f.field in DERIVED_FIELDS or f.field in STATISTICS):
+                    continue  # derived on the device (checked there: tests/sim/test_mjx_backend.py)
                 for i, (a, b) in enumerate(zip(columns[f.key], oracle[f.key])):
                     if not np.allclose(a, b, rtol=1e-5, atol=1e-6):
                         raise RuntimeError(f"body {i}: written leaf {f.key} differs from the compiler's")
@@ -136,12 +165,13 @@ class MjxSimulator(TemplateHost):
                 if jax.tree.structure(self._put(self.compiled_model(b, terrain)[0])) != treedef:
                     raise RuntimeError(f"body {i} has a different MJX structure than the template's reference")
         leaves = [None if spec is None else columns[spec.key] for spec in self._leaf_specs]
-        return HostBatch(leaves, set_slot, active, nb, growth=self.template_growths)
+        bounds = np.broadcast_to(Derivation.terrain_bounds(target), (len(bodies), 7))
+        return HostBatch(leaves, bounds, set_slot, active, nb, growth=self.template_growths)
 
     @staticmethod
     def host_rows(batch: HostBatch, start: int, stop: int) -> HostBatch:
         """Bodies ``start:stop`` of host rows (a batch of its own)."""
-        return HostBatch([None if leaf is None else leaf[start:stop] for leaf in batch.leaves], batch.set_slot[start:stop],
+        return HostBatch([None if leaf is None else leaf[start:stop] for leaf in batch.leaves], batch.bounds[start:stop], batch.set_slot[start:stop],
                          batch.hinge_active[start:stop], batch.neighbours[start:stop], growth=batch.growth)
 
     def device_batch(self, parts: list[HostBatch], size: int) -> Batch:
@@ -153,15 +183,19 @@ class MjxSimulator(TemplateHost):
             for k, ref in enumerate(self._reference_host)
         ]
         model = jax.tree.unflatten(treedef, stacked)
-        arrays = sharding.put_batched(
-            (model, padded_rows([p.set_slot for p in parts], size), padded_rows([p.hinge_active for p in parts], size),
-             padded_rows([p.neighbours for p in parts], size)),
+        model, bounds, *arrays = sharding.put_batched(
+            (model, padded_rows([p.bounds for p in parts], size), padded_rows([p.set_slot for p in parts], size),
+             padded_rows([p.hinge_active for p in parts], size), padded_rows([p.neighbours for p in parts], size)),
             self.sharding,
         )
-        return Batch(*arrays, n_bodies=n)
+        if self.derive_on_device:
+            # Every world, always: a body's model never depends on what else its batch holds.
+            model = self._derivation.batch(model, bounds)
+        return Batch(model, *arrays, n_bodies=n)
 
     def _put(self, m: mujoco.MjModel) -> mjx.Model:
-        mx = mjx.put_model(m)
+        with numpy_collision_pairs(put_model=True):  # MJX's own pair loops: seconds a template (mjxevo.sim.collision_pairs)
+            mx = mjx.put_model(m)
         rb = np.asarray(mx._impl.geom_rbound_hfield).copy()
         # Robot geoms follow the terrain's: the core box is the first (the root cluster's
         # first geom); any other slot can hold at most a brick, the largest other module box.
@@ -186,12 +220,14 @@ class MjxSimulator(TemplateHost):
         self._leaf_specs = [
             None if get(m) is None else RowField(
                 name, name.split(".")[0], functools.partial(_read_leaf, get=get, dtype=np.dtype(leaf.dtype), shape=tuple(leaf.shape)),
-                np.dtype(leaf.dtype), tuple(leaf.shape), name if name in _PLAIN_FIELDS else None)
+                np.dtype(leaf.dtype), tuple(leaf.shape), name if name in _PLAIN_FIELDS else None,
+                functools.partial(_read_rows, get=get, dtype=np.dtype(leaf.dtype), shape=tuple(leaf.shape)))
             for name, get, leaf in zip(names, getters, leaves)
         ]
         self._row_fields = [f for f in self._leaf_specs if f is not None]
         self._reference = ref
-        self._data0 = sharding.put_replicated(mjx.make_data(ref), self.sharding)
+        with numpy_collision_pairs():
+            self._data0 = sharding.put_replicated(mjx.make_data(ref), self.sharding)
         return ref
 
     # ---- device side ------------------------------------------------------------------
@@ -201,7 +237,7 @@ class MjxSimulator(TemplateHost):
         with ``record="joints"`` also the template's hinge angles [B, T, H]."""
         # On the CPU, MJX's Cholesky factorisations are traced as plain jnp loops instead of
         # batched LAPACK calls, which can deadlock XLA's 2-thread pool (mjxevo/linalg.py).
-        with plain_cholesky_in_jax_scipy(jax.default_backend() == "cpu"):
+        with plain_cholesky_in_jax_scipy(jax.default_backend() == "cpu"), numpy_collision_pairs():  # (both matter when it traces)
             return _rollout_batch(
                 batch.model, self._data0, batch.set_slot, batch.hinge_active, batch.neighbours, sharding.put_batched(np.asarray(learned, np.float32), self.sharding),
                 control=self.control, fitness=self.fitness, joint_range=self.body_cfg.geometry.joint_range,
@@ -253,6 +289,11 @@ class _Launched:
 def _read_leaf(m: mujoco.MjModel, get, dtype: np.dtype, shape: tuple) -> np.ndarray:
     """A per-body MJX leaf of a (written or compiled) model, copied."""
     return np.array(get(m), dtype=dtype).reshape(shape)
+
+
+def _read_rows(values, get, dtype: np.dtype, shape: tuple) -> np.ndarray:
+    """A per-body MJX leaf of n bodies' written values (`writer.BodyValues`): [n, *shape]."""
+    return np.asarray(get(values), dtype=dtype).reshape((values.n,) + shape)
 
 
 # Leaves read off the MjModel as they are (`_field_getter`'s last case): every top-level
