@@ -325,6 +325,62 @@ def add_random_module(body: Body, rng: np.random.Generator, brick_probability: f
     return True
 
 
+def add_random_modules(body: Body, rng: np.random.Generator, count: int, brick_probability: float = 0.5,
+                       max_modules: int | None = None) -> None:
+    """``count`` times `add_random_module` (cells only, no geometry) while the body has fewer
+    than ``max_modules`` modules, in place: the same draws and the same body, from one walk
+    of the body instead of one per add (a template growth looks ahead of ~1,000 bodies by two
+    adds each: mjxevo.sim.template_host).  The free slots after the first add follow from
+    those before it: the new module's cell is taken, its own faces open where its place in
+    `Body.placed`'s order puts them."""
+    placement = body._placement()
+    n = len(placement)
+    occupied = {p[2] for p in placement}
+    slots = []  # (order key, path, face, target cell), in free_slots() order
+    for i, (m, path, cell, rot, _, _) in enumerate(placement):
+        for face in CHILD_FACES[m.type]:
+            if face not in m.children:
+                step = FACE_STEP[rot, face]
+                target = (cell[0] + step[0], cell[1] + step[1], cell[2] + step[2])
+                if target not in occupied:
+                    slots.append(((i, 0), path, face, target))
+    for k in range(count):
+        if max_modules is not None and n >= max_modules:
+            return
+        if not slots:
+            return  # no add fits, now or after (the body does not change)
+        if k >= 2:  # past the one step this function follows: from scratch
+            add_random_module(body, rng, brick_probability)
+            n += 1
+            continue
+        (parent, _), path, face, target = slots[int(rng.integers(len(slots)))]
+        module = random_module(rng, body.n_controllers, brick_probability)
+        body.module_at(path).children[face] = module
+        n += 1
+        if k >= 1:  # the following adds (if any) from scratch
+            continue
+        # The slots after this add: the taken cell's go, the new module's faces come in at its
+        # place in depth-first order (after the subtrees of its parent's earlier faces).
+        _, _, cell, rot, _, _ = placement[parent]
+        size = [1] * len(placement)
+        for i in range(len(placement) - 1, 0, -1):
+            size[placement[i][4]] += size[i]
+        order = CHILD_FACES[placement[parent][0].type]
+        before = [j for j in range(parent + 1, len(placement)) if placement[j][4] == parent and order.index(placement[j][1][-1]) < order.index(face)]
+        place = max([parent + 1] + [j + size[j] for j in before])
+        occupied.add(target)
+        own_rot = CHILD_ROTATION[rot, face, module.rotation % 4]
+        own = []
+        for child_face in CHILD_FACES[module.type]:
+            step = FACE_STEP[own_rot, child_face]
+            cell2 = (target[0] + step[0], target[1] + step[1], target[2] + step[2])
+            if cell2 not in occupied:
+                own.append(((place, -1), path + (face,), child_face, cell2))
+        kept = [s for s in slots if s[3] != target]
+        at = next((j for j, s in enumerate(kept) if s[0] >= (place, -1)), len(kept))
+        slots = kept[:at] + own + kept[at:]
+
+
 def _fits_at_rest(body: Body, path: tuple[str, ...], face: str, module: Module, geometry) -> bool:
     """Whether ``module`` at (path, face) leaves the body free of interpenetration at rest."""
     parent = body.module_at(path)

@@ -127,8 +127,13 @@ def geom_groups(m):
         xtick, ytick = 2 * size[:, 0] / (ncol - 1), 2 * size[:, 1] / (nrow - 1)
         xbound[hfield] = np.minimum(np.ceil(2 * rbound[g2[hfield]] / xtick).astype(int) + 1, ncol)
         ybound[hfield] = np.minimum(np.ceil(2 * rbound[g2[hfield]] / ytick).astype(int) + 1, nrow)
-    keys = np.stack([geom_type[g1], geom_type[g2], dataid[g1], dataid[g2], dim, xbound, ybound], 1)
-    _, first, group = np.unique(keys, axis=0, return_index=True, return_inverse=True)
+    keys = np.stack([geom_type[g1], geom_type[g2], dataid[g1], dataid[g2], dim, xbound, ybound], 1).astype(np.int64)
+    keys -= keys.min(0)
+    spans = keys.max(0) + 1
+    if np.prod(spans.astype(float)) < 2.0**62:  # each key as one integer: a 1-d unique, ~10x faster
+        _, first, group = np.unique(np.ravel_multi_index(keys.T, spans), return_index=True, return_inverse=True)
+    else:
+        _, first, group = np.unique(keys, axis=0, return_index=True, return_inverse=True)
     group = group.ravel()
     groups = {}
     members = np.argsort(group, kind="stable")

@@ -21,8 +21,9 @@ class _TemplateHandle:
     """Bodies prepared for a template backend: template rows (rewritten when the template
     grows) and the rare bodies that did not fit, prepared for the MuJoCo C fallback."""
 
-    def __init__(self, bodies, terrain, on_mjx, host, on_cpu, cpu):
+    def __init__(self, bodies, terrain, on_mjx, host, on_cpu, cpu, keys=None):
         self.bodies, self.terrain = bodies, terrain
+        self.keys = keys  # the bodies' morphology keys at prepare (their rows are of these)
         self.on_mjx, self.host = on_mjx, host
         self.on_cpu, self.cpu = on_cpu, cpu
         self.device = None  # the lockstep path's Batch, built on first use
@@ -64,7 +65,7 @@ class TemplateBackend(Backend):
         on_cpu = sorted(missing)
         host = self.sim.host_batch([bodies[i] for i in on_mjx], terrain, keys=[keys[i] for i in on_mjx]) if on_mjx else None
         cpu = self.fallback.prepare([bodies[i] for i in on_cpu], terrain=terrain) if on_cpu else None
-        return _TemplateHandle(bodies, terrain, on_mjx, host, on_cpu, cpu)
+        return _TemplateHandle(bodies, terrain, on_mjx, host, on_cpu, cpu, keys)
 
     def _current(self, handle: _TemplateHandle) -> None:
         """Rewrite the handle's rows if the template grew since they were written."""
@@ -83,7 +84,8 @@ class TemplateBackend(Backend):
                 stale.setdefault(h.terrain, []).append(h)
         for terrain, group in stale.items():
             bodies = [h.bodies[i] for h in group for i in h.on_mjx]
-            host = self.sim.host_batch(bodies, terrain)
+            keys = [h.keys[i] for h in group for i in h.on_mjx] if all(h.keys is not None for h in group) else None
+            host = self.sim.host_batch(bodies, terrain, keys=keys)
             start = 0
             for h in group:
                 h.host = self.sim.host_rows(host, start, start + len(h.on_mjx))

@@ -17,7 +17,7 @@ from typing import Callable
 import mujoco
 import numpy as np
 
-from mjxevo.body.genotype import Body, add_random_module
+from mjxevo.body.genotype import Body, add_random_modules
 from mjxevo.body.layout import layout
 from mjxevo.body.mjcf import build_xml, spawn_height
 from mjxevo.body.terrain import has_ridges, is_flat, ridge_centres
@@ -143,9 +143,7 @@ class TemplateHost:
         trees = [own[i] for i in missing] + [tmpl.body_cluster_tree(b) for b in context]
         for b in context:
             grown = b.copy()
-            for _ in range(self.lookahead_adds):
-                if grown.n_modules < self.body_cfg.max_modules:
-                    add_random_module(grown, rng, self.body_cfg.brick_probability)
+            add_random_modules(grown, rng, self.lookahead_adds, self.body_cfg.brick_probability, self.body_cfg.max_modules)
             trees.append(tmpl.body_cluster_tree(grown))
         self._tight = tmpl.union(self._tight, trees)
         # Geom headroom from the tight union (not compounded over growths).
@@ -167,14 +165,25 @@ class TemplateHost:
 
     def controller_rows(self, body: Body, mapping: list[int], own_neighbours: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(set_slot[H], active[H], neighbours[H, H]) of the body's hinges in the template."""
-        n_h = self.template.n_hinges
-        slots = tmpl.hinge_slots(self.template, mapping)
-        set_slot = np.zeros(n_h, np.int32)
-        active = np.zeros(n_h, bool)
-        set_slot[slots] = body.hinge_set_slots()
-        active[slots] = True
-        nb = np.zeros((n_h, n_h), bool)
-        nb[np.ix_(slots, slots)] = own_neighbours
+        return tuple(rows[0] for rows in self.controller_rows_many([body], [mapping], [own_neighbours]))
+
+    def controller_rows_many(self, bodies: list[Body], mappings: list[list[int]], own_neighbours: list[np.ndarray]):
+        """`controller_rows` of n bodies at once: (set_slot [n, H], active [n, H], neighbours [n, H, H])."""
+        n, n_h = len(bodies), self.template.n_hinges
+        slots = [tmpl.hinge_slots(self.template, mp) for mp in mappings]
+        counts = np.array([len(s) for s in slots])
+        body = np.repeat(np.arange(n), counts)
+        hinge = np.concatenate(slots) if n else np.zeros(0, np.intp)
+        set_slot = np.zeros((n, n_h), np.int32)
+        active = np.zeros((n, n_h), bool)
+        set_slot[body, hinge] = np.concatenate([b.hinge_set_slots() for b in bodies]) if n else 0
+        active[body, hinge] = True
+        nb = np.zeros((n, n_h, n_h), bool)
+        pairs = [np.nonzero(own) for own in own_neighbours]  # each body's neighbouring hinges, in its own numbering
+        if pairs:
+            nb[np.repeat(np.arange(n), [len(i) for i, _ in pairs]),
+               np.concatenate([s[i] for s, (i, _) in zip(slots, pairs)]),
+               np.concatenate([s[j] for s, (_, j) in zip(slots, pairs)])] = True
         return set_slot, active, nb
 
     def _placed(self, body: Body, key: tuple | None = None) -> tuple[W.BodyArrays, list[int], tuple]:
@@ -232,7 +241,7 @@ class TemplateHost:
             variable = [f for f in fields if f.field in W.VARIABLE_FIELDS]
             if not derive:  # nothing to derive here: every row from the written values, all bodies at once
                 left = W.DERIVED_FIELDS + W.STATISTICS  # the caller's device derives these: zeros
-                rows = W.BodyValues(n, self.writer.values([(a, mp) for a, mp, _ in placed], terrain, parked), target.model)
+                rows = W.BodyValues(n, self.writer.values([(a, mp) for a, mp, _ in placed], terrain, parked, np.float32), target.model)
                 columns = {f.key: np.zeros((n,) + f.shape, f.dtype) if f.field in left else f.read_rows(rows) for f in variable}
             else:
                 columns = {f.key: np.empty((n,) + f.shape, f.dtype) for f in variable}
@@ -260,7 +269,8 @@ class TemplateHost:
                         target.template_wide[f.key] = f.read(target.model)
                     columns[f.key] = np.broadcast_to(target.template_wide[f.key], (len(bodies),) + f.shape)
             distance, geometry = self.control.neighbour_distance, self.body_cfg.geometry
-            controllers = [self.controller_rows(b, mp, W.neighbours(b, geometry, distance, key)) for b, (_, mp, key) in zip(unique, placed)]
+            controllers = self.controller_rows_many(unique, [mp for _, mp, _ in placed], [W.neighbours(b, geometry, distance, key) for b, (_, _, key) in zip(unique, placed)])
+            return columns, [expand(c) for c in controllers]
         return columns, [expand(np.stack([c[j] for c in controllers])) for j in range(3)]
 
     def stack(self, bodies: list[Body], context: list[Body] = (), verify: bool = False):

@@ -305,17 +305,20 @@ class TemplateWriter:
         return out
 
     def values(self, bodies: list[tuple[BodyArrays, list[int]]], terrain: TerrainConfig,
-               parked_ridges: TerrainConfig | None) -> dict[str, np.ndarray]:
+               parked_ridges: TerrainConfig | None, dtype=np.float64) -> dict[str, np.ndarray]:
         """The `WRITTEN_FIELDS` of the bodies, each [n, *its shape in the model]: what
         `write_many` writes into the model, for all bodies at once and without the model
-        (nothing derived: for a reader that derives the rest itself)."""
+        (nothing derived: for a reader that derives the rest itself).  ``dtype``: what the
+        reader keeps (float32 for both backends: the values are rounded once, as when read
+        off a float64 model, and 900 bodies' arrays are half the memory to fill)."""
         target, plan, _, _ = self._planned(bodies, terrain, parked_ridges)
         n = len(bodies)
         out: dict[str, np.ndarray] = {}
         for name, where, rows in plan:
             if name not in out:
                 base = target.base[name]
-                out[name] = np.tile(base, (n,) + (1,) * base.ndim)
+                out[name] = np.empty((n,) + base.shape, dtype)
+                out[name][...] = base
             out[name][(slice(None),) + (where if isinstance(where, tuple) else (where,))] = rows
         for name in WRITTEN_FIELDS:  # a write left out (tests) keeps the parked template's values
             if name not in out:

@@ -181,3 +181,25 @@ def test_contact_timeconst_softens_every_contact():
         m = mujoco.MjModel.from_xml_string(xml)
         assert np.allclose(m.geom_solref, [expected, 1.0]), (tc, np.unique(m.geom_solref, axis=0))
         assert (m.geom_bodyid == 0).sum() > 1  # the ridges are terrain geoms too
+
+
+def test_several_adds_at_once_are_add_random_module_repeated():
+    """`add_random_modules` (a template growth's look-ahead) makes the same bodies with the
+    same draws as `add_random_module` called once per add under the module cap, for 1-4
+    adds: catches slots out of `free_slots` order after the first add (the new module's faces
+    in the wrong place), a taken cell left free, and a cap counted wrong."""
+    from mjxevo.body.genotype import add_random_module, add_random_modules
+
+    rng = np.random.default_rng(0)
+    bodies = [random_body(rng, int(rng.integers(1, 30)), int(rng.integers(1, 5))) for _ in range(600)]
+    for count in (1, 2, 3, 4):
+        for cap in (None, 12, 30):
+            one, many = np.random.default_rng(count), np.random.default_rng(count)
+            for b in bodies:
+                expected, got = b.copy(), b.copy()
+                for _ in range(count):
+                    if cap is None or expected.n_modules < cap:
+                        add_random_module(expected, one, 0.5)
+                add_random_modules(got, many, count, 0.5, cap)
+                assert got.to_json() == expected.to_json()
+            assert one.integers(1 << 30) == many.integers(1 << 30)  # the same number of draws
