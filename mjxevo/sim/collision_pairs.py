@@ -30,11 +30,27 @@ PLANE, HFIELD = int(mujoco.mjtGeom.mjGEOM_PLANE), int(mujoco.mjtGeom.mjGEOM_HFIE
 FILTERPARENT = int(mujoco.mjtDisableBit.mjDSBL_FILTERPARENT)
 
 
+_CACHE: dict[bytes, tuple[np.ndarray, np.ndarray]] = {}  # structure -> pairs (put_model, make_data and traces of one template)
+
+
 def _pair_arrays(m) -> tuple[np.ndarray, np.ndarray] | None:
     """(geom1, geom2) of every automatic pair MJX collides, in MJX's order; None where this
-    module does not cover the model (explicit pairs)."""
+    module does not cover the model (explicit pairs).  Kept for the last few structures
+    (what the pairs depend on, as bytes)."""
     if m.npair:
         return None
+    key = b"|".join(np.ascontiguousarray(np.asarray(a)).tobytes() for a in (
+        m.geom_contype, m.geom_conaffinity, m.geom_type, m.body_weldid, m.body_parentid, m.body_geomadr, m.body_geomnum,
+        np.asarray(m.exclude_signature if m.nexclude else ()), np.int64(m.opt.disableflags & FILTERPARENT)))
+    if key not in _CACHE:
+        if len(_CACHE) >= 8:
+            _CACHE.pop(next(iter(_CACHE)))
+        _CACHE[key] = _enumerated(m)
+    return _CACHE[key]
+
+
+def _enumerated(m) -> tuple[np.ndarray, np.ndarray]:
+    """`_pair_arrays`, computed."""
     contype, conaffinity = np.asarray(m.geom_contype), np.asarray(m.geom_conaffinity)
     geom_type = np.asarray(m.geom_type).astype(np.int64)
     weld, parent = np.asarray(m.body_weldid), np.asarray(m.body_parentid)
