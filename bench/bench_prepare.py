@@ -11,7 +11,8 @@ layouts are kept from their validation), in chunks of 10 (a run's offspring) and
     `prepare` did before issue 19);
   * growth: --live bodies prepared in chunks of 10 (a study step's handles), then a body
     that does not fit: the growth (`fit`, union of the bodies and their look-ahead) and
-    the rewrite of every live row into the new template, as the next step does it.
+    the rewrite of every live row into the new template, as the next step does it; once on
+    each of --repeats fresh backends (other live bodies), the median reported.
 
     python bench/bench_prepare.py --out bench/prepare-cpu.json
 
@@ -94,8 +95,23 @@ def measure(name: str, env: str, a) -> dict:
     sim.host_batch(oracle, terrain, compiled=True)
     out["compiled_ms_per_body"] = (cpu() - t0) / len(oracle) * 1e3
     out["bodies"] = len(fresh)
-    # Growth with --live rows in flight (bodies prepared already: their arrays are kept).
-    live = [b for b in new_bodies(2 * a.live, 4, tuple(a.modules)) if sim.fits(b)][: a.live]
+    backend.close()
+    # Growth with --live rows in flight (bodies prepared already: their arrays are kept), on
+    # --repeats fresh backends (one growth each; the median reported, as for prepare).
+    growths = [growth(name, terrain, a, population, seed=4 + 100 * r) for r in range(a.repeats)]
+    middle = sorted(growths, key=lambda g: g["growth_s"])[len(growths) // 2]
+    out.update(middle, growth_s_all=[g["growth_s"] for g in growths])
+    return out
+
+
+def growth(name: str, terrain, a, population, seed: int) -> dict:
+    """One template growth with --live rows in flight: a body that does not fit, prepared with
+    the live bodies as context (`fit`: the union with their look-ahead), then the rewrite of
+    every live row into the new template, as the next step's submit does it."""
+    backend = make_backend(name, terrain, 100)
+    sim = backend.sim
+    backend.prepare(population[:10], population, terrain)
+    live = [b for b in new_bodies(2 * a.live, seed, tuple(a.modules)) if sim.fits(b)][: a.live]
     handles = [backend.prepare(live[s : s + 10], (), terrain) for s in range(0, len(live), 10)]
     big = next(b for b in new_bodies(200, 9, (28, 30)) if not sim.fits(b))
     growths = sim.template_growths
@@ -105,8 +121,7 @@ def measure(name: str, env: str, a) -> dict:
     backend._refresh(handles)  # as the next step's submit does
     t2 = cpu()
     assert sim.template_growths == growths + 1
-    out.update(live_rows=len(live), growth_fit_s=t1 - t0, growth_rewrite_s=t2 - t1, growth_s=t2 - t0,
-               grown_template_nodes=sim.template.n_nodes)
+    out = dict(live_rows=len(live), growth_fit_s=t1 - t0, growth_rewrite_s=t2 - t1, growth_s=t2 - t0, grown_template_nodes=sim.template.n_nodes)
     backend.close()
     return out
 
