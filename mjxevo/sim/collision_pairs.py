@@ -185,18 +185,19 @@ _DEPTH = [0]
 def numpy_collision_pairs(put_model: bool = False):
     """MJX enumerates and groups collision pairs with `geom_pairs` / `geom_groups` inside
     this block (make_data, tracing a step; ``put_model``: `validation_pairs`, for a
-    `put_model` call alone).  Re-entrant; the functions are equivalent, so another thread
-    meanwhile sees the same pairs either way."""
+    `put_model` call alone).  Re-entrant (a block puts back what it found); the functions are
+    equivalent, so another thread meanwhile sees the same pairs either way, and once no block
+    is open MJX's own are back."""
     with _LOCK:
         _DEPTH[0] += 1
+        found = collision_driver.geom_pairs, collision_driver._geom_groups
         collision_driver.geom_pairs, collision_driver._geom_groups = (validation_pairs if put_model else geom_pairs), geom_groups
     try:
         yield
     finally:
         with _LOCK:
             _DEPTH[0] -= 1
-            if not _DEPTH[0]:
-                collision_driver.geom_pairs, collision_driver._geom_groups = _MJX_GEOM_PAIRS, _MJX_GEOM_GROUPS
+            collision_driver.geom_pairs, collision_driver._geom_groups = found if _DEPTH[0] else (_MJX_GEOM_PAIRS, _MJX_GEOM_GROUPS)
 
 
 __all__ = ["geom_groups", "geom_pairs", "numpy_collision_pairs", "validation_pairs"]

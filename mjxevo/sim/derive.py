@@ -22,7 +22,7 @@ transmissions, box geoms for the robot), so the pass is short:
   ``J inv(M) J^T``, translation and rotation apart), ``actuator_acc0`` (``|inv(M) moment|``);
 - the statistics as MuJoCo's ``setStat`` computes them (as `writer._Model.statistics` does).
 
-`mj_setConst` stays the oracle: tests/sim/test_mjx_backend.py compares every leaf of a batch
+`mj_setConst` stays the oracle: tests/sim/test_derive.py compares every leaf of a batch
 derived here with the host's, for random bodies on both terrains.
 """
 

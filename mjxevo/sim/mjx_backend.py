@@ -156,7 +156,7 @@ class MjxSimulator(TemplateHost):
             oracle, *_ = self.body_rows(bodies, terrain, self._row_fields, compiled=True)
             for f in self._row_fields:
                 if not derive and (f.field in DERIVED_FIELDS or f.field in STATISTICS):
-                    continue  # derived on the device (checked there: tests/sim/test_mjx_backend.py)
+                    continue  # derived on the device (checked there: tests/sim/test_derive.py)
                 for i, (a, b) in enumerate(zip(columns[f.key], oracle[f.key])):
                     if not np.allclose(a, b, rtol=1e-5, atol=1e-6):
                         raise RuntimeError(f"body {i}: written leaf {f.key} differs from the compiler's")

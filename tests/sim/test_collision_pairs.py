@@ -149,3 +149,13 @@ def _assert_same_tree(a, b):
     assert jax.tree.structure(a) == jax.tree.structure(b)
     for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)):
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+
+
+def test_the_switch_nests_and_puts_mjxs_own_back():
+    """Catches a block that, nested in another (put_model inside a trace), leaves the other
+    block with put_model's subset, or leaves the numpy versions in after the outer block."""
+    with cp.numpy_collision_pairs():
+        with cp.numpy_collision_pairs(put_model=True):
+            assert collision_driver.geom_pairs is cp.validation_pairs
+        assert collision_driver.geom_pairs is cp.geom_pairs and collision_driver._geom_groups is cp.geom_groups
+    assert collision_driver.geom_pairs is cp._MJX_GEOM_PAIRS and collision_driver._geom_groups is cp._MJX_GEOM_GROUPS
