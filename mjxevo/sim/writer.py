@@ -311,7 +311,7 @@ class TemplateWriter:
         (nothing derived: for a reader that derives the rest itself).  ``dtype``: what the
         reader keeps (float32 for both backends: the values are rounded once, as when read
         off a float64 model, and 900 bodies' arrays are half the memory to fill)."""
-        target, plan, _, _ = self._planned(bodies, terrain, parked_ridges)
+        target, plan, _, _ = self._planned(bodies, terrain, parked_ridges, dtype)
         n = len(bodies)
         out: dict[str, np.ndarray] = {}
         for name, where, rows in plan:
@@ -325,9 +325,11 @@ class TemplateWriter:
                 out[name] = np.broadcast_to(target.base[name], (n,) + target.base[name].shape)
         return out
 
-    def _planned(self, bodies: list[tuple[BodyArrays, list[int]]], terrain: TerrainConfig, parked_ridges: TerrainConfig | None):
+    def _planned(self, bodies: list[tuple[BodyArrays, list[int]]], terrain: TerrainConfig, parked_ridges: TerrainConfig | None,
+                 dtype=np.float64):
         """(the terrain's model, the writes [(field, where, [n, ...] values)], robot geoms'
-        bounding radii [n, G], node masses [n, T]) of the bodies: all the arithmetic, at once."""
+        bounding radii [n, G], node masses [n, T]) of the bodies: all the arithmetic, at once.
+        ``dtype``: of the geom slots' values (`values`' own: [n * G] arrays, the largest)."""
         target = self.model(terrain, parked_ridges)
         t, n = self.template, len(bodies)
         G, T = t.n_geoms, t.n_nodes
@@ -342,10 +344,8 @@ class TemplateWriter:
         # (body, slot) of every geom of every body: its clusters' slots in their nodes.
         node_of_geom = flat_nodes[geom_cluster]
         slots = (node_of_geom // T) * G + self.first_slot[node_of_geom % T] + geom_rank
-        half = np.tile(self.parked_half, (n, 1))
-        pos = np.tile(self.parked_pos, (n, 1))
-        quat = np.tile(self.parked_quat, (n, 1))
-        rgba = np.tile(self.parked_rgba, (n, 1))
+        half, pos, quat, rgba = (np.tile(parked.astype(dtype, copy=False), (n, 1)) for parked in (
+            self.parked_half, self.parked_pos, self.parked_quat, self.parked_rgba))
         geom_half, geom_pos, geom_quat = cat("geom_half"), cat("geom_pos"), cat("geom_quat")
         half[slots], pos[slots], quat[slots], rgba[slots] = geom_half, geom_pos, geom_quat, self.live_rgba[slots % G]
         # Nodes: the clusters' frames; unused nodes sit at their parent's origin.
