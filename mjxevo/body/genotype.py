@@ -22,7 +22,7 @@ import numpy as np
 
 from mjxevo.body.grid import (BRICK, CHILD_FACES, CHILD_ROTATION, CORE, CORE_FACES, FACE_DIRECTIONS, FACE_ROTATION, FACE_STEP, HINGE,
                                IDENTITY_ROTATION, MODULE_TYPES, ROTATIONS, rx)
-from mjxevo.body.layout import cached_layout, rest_overlaps
+from mjxevo.body.layout import body_overlaps, cached_layout, fits_beside
 
 
 @dataclass
@@ -151,7 +151,7 @@ class Body:
         if len(set(cells)) != len(cells):
             return False
         if geometry is not None:
-            if rest_overlaps(cached_layout(self, geometry)):
+            if body_overlaps(self, geometry):
                 return False
         if self.core.type != CORE or any(m.type == CORE for m in list(self.modules())[1:]):
             return False
@@ -227,10 +227,12 @@ class Body:
         return Body.from_dict(json.loads(text))
 
     def copy(self) -> "Body":
-        """A deep copy of the genotype; the derived values stay behind (a copy is usually
-        edited next, and they are cheap to recompute once)."""
+        """A deep copy of the genotype.  The derived values come along (shared: nobody edits
+        them): each is checked against the morphology on use, so after an edit of the copy
+        they are recomputed, and a copy left as it was (a mutation that switches controllers,
+        or none) keeps its parent's layout."""
         return Body(self.core.copy(), self.n_controllers,
-                    None if self.controller_genes is None else self.controller_genes.copy())
+                    None if self.controller_genes is None else self.controller_genes.copy(), dict(self.derived))
 
     def morphology_key(self) -> tuple:
         """Hashable key of the morphology alone (types, rotations, faces; no controllers),
@@ -382,14 +384,13 @@ def add_random_modules(body: Body, rng: np.random.Generator, count: int, brick_p
 
 
 def _fits_at_rest(body: Body, path: tuple[str, ...], face: str, module: Module, geometry) -> bool:
-    """Whether ``module`` at (path, face) leaves the body free of interpenetration at rest."""
-    parent = body.module_at(path)
-    parent.children[face] = module
-    try:
-        # Cached: when this add is the one made, the body keeps the layout it now has.
-        return not rest_overlaps(cached_layout(body, geometry))
-    finally:
-        del parent.children[face]
+    """Whether ``module`` at (path, face) leaves the body free of interpenetration at rest:
+    the body itself free of it (kept with the body) and the new module's boxes clear of the
+    body's (`fits_beside`, from the body's kept layout: no layout per add tried)."""
+    key = body.morphology_key()
+    if body_overlaps(body, geometry, key):
+        return False
+    return fits_beside(cached_layout(body, geometry, key), geometry, path, face, module)
 
 
 def random_genes(rng: np.random.Generator, n_controllers: int, genes_per_set: int = 5) -> np.ndarray:

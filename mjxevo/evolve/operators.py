@@ -58,7 +58,7 @@ from mjxevo.body.genotype import (
     add_random_module,
     random_body,
 )
-from mjxevo.body.layout import layout, rest_overlaps
+from mjxevo.body.layout import body_overlaps
 from mjxevo.config import BodyConfig, EvolveConfig
 
 MUTATIONS = ("add", "remove", "switch", "none")
@@ -203,7 +203,7 @@ def _prune_overlaps(body: Body, face: str, geometry=None) -> int:
         if geometry is not None and moved:
             # The donor was valid and its subtree moved rigidly, so every interpenetration
             # pairs a transplanted module with one of the rest.
-            for a, b, _ in rest_overlaps(layout(body, geometry)):
+            for a, b, _ in body_overlaps(body, geometry):
                 clashing.update(i for i in (a, b) if i in moved)
         clash = placed[min(clashing)] if clashing else None
         if clash is None:

@@ -136,7 +136,8 @@ def test_a_grown_template_rewrites_rows_from_the_kept_layouts():
 
 def test_kept_layouts_follow_an_edited_body():
     """Body.derive: a body edited in place (the EA's operators do) gets its new layout, never
-    the one kept for its old morphology (which would write the old body into the template)."""
+    the one kept for its old morphology (which would write the old body into the template);
+    a copy shares its original's layout until it is edited, then gets its own."""
     body = _bodies(1, 3, (4, 5))[0]
     before = cached_layout(body, BODY.geometry)
     path, face = body.free_slots()[0]
@@ -145,7 +146,12 @@ def test_kept_layouts_follow_an_edited_body():
     assert after is not before and len(after.clusters) == len(before.clusters) + 1
     fresh = layout(body, BODY.geometry)
     np.testing.assert_allclose([c.pos for c in after.clusters], [c.pos for c in fresh.clusters])
-    assert body.copy().derived == {}  # a copy is edited next: it keeps nothing
+    twin = body.copy()
+    assert cached_layout(twin, BODY.geometry) is after
+    path, face = twin.free_slots()[0]
+    twin.module_at(path).children[face] = Module(HINGE, 0, 0)
+    assert len(cached_layout(twin, BODY.geometry).clusters) == len(after.clusters) + 1
+    assert cached_layout(body, BODY.geometry) is after  # the original keeps its own
 
 
 def test_written_model_simulates_like_the_compiled_one(mjx_sim):
