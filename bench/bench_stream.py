@@ -699,6 +699,13 @@ def bench_backend(name: str, a, log) -> dict:
         log(f"[{name}] rollouts and learner steps from {gpu['file']} ({gpu['backend']} on {gpu['device']}, {gpu['date']}); not measured here")
         backend = make_stream_backends(full, workers=a.workers, quiet=True)[0]
         rollouts = gpu["sim"]
+        template_sim = getattr(backend, "sim", None)
+        if template_sim is not None and hasattr(template_sim, "derive_on_device") and not a.derive_here:
+            # As the GPU host works: it writes the bodies' values and leaves what mj_setConst
+            # derives to the device (the CPU's default is to derive here, which is faster on a
+            # CPU).  The derivation itself then runs here inside the batch join, so it is counted
+            # as host work although a GPU does it.
+            template_sim.derive_on_device = True
     log(f"[{name}] learner steps")
     width = max(c.evolve.offspring for c in full) * max(
         sum(1 for x in full if (x.terrain.name, x.learn.budget) == (c.terrain.name, c.learn.budget)) for c in full)
@@ -739,7 +746,8 @@ def bench_backend(name: str, a, log) -> dict:
                                                       else f"measured here (JAX on {jax.devices()[0].device_kind})"),
         "plan, prepare, learner start, record, batch join, template growth, writer": (
             f"measured here: {platform.node()}, {os.cpu_count()} cores (1-min load {host['load_average'][0]:.1f} -> {host['load_average'][1]:.1f}), "
-            f"backend {name}" + (f" on Warp's {host_device} device" if name == "warp" and host_device else "")),
+            f"backend {name}" + (f" on Warp's {host_device} device" if name == "warp" and host_device else "")
+            + (", mj_setConst's fields derived on the device as on a GPU host" if getattr(getattr(backend, "sim", None), "derive_on_device", False) else "")),
     }
     return {"backend": name, "device": str(jax.devices()[0].device_kind) if name != "mujoco" else f"{os.cpu_count()} CPU cores",
             "jax_device": str(jax.devices()[0].device_kind), "workers": a.workers, "runs": len(full), "measured_runs": len(measured),
@@ -837,6 +845,8 @@ def main() -> int:
     p.add_argument("--workers", type=int, help="MuJoCo C worker processes (default all cores)")
     p.add_argument("--gpu-figures", type=Path, help="a bench_stream JSON measured on a GPU: project with its rollouts and learner steps "
                    "(not measured here), with the host work measured here")
+    p.add_argument("--derive-here", action="store_true", help="with --gpu-figures: derive what mj_setConst would on this host "
+                   "(the CPU's way) instead of on the device (the GPU host's way, the default)")
     p.add_argument("--gpu-backend", help="which backend's result of --gpu-figures to use (default: the backend measured)")
     p.add_argument("--overlap", default="off,on", help="the stream's schedule rule: on (slack runs plan beside the rollout), off, or both (default off,on)")
     p.add_argument("--out", type=Path, default=ROOT / "bench" / "stream.json")
