@@ -13,7 +13,7 @@ built from the same `BodyLayout`, so the two backends simulate identical geometr
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, NamedTuple
 
 import numpy as np
 
@@ -24,8 +24,9 @@ if TYPE_CHECKING:  # annotations only: genotype imports this module to check a b
     from mjxevo.body.genotype import Body
 
 
-@dataclass(frozen=True)
-class GeomSpec:
+class GeomSpec(NamedTuple):
+    """One box of a cluster (immutable; a named tuple: a layout makes one per box, often)."""
+
     half_size: np.ndarray  # (3,)
     pos: np.ndarray  # in the cluster frame
     rot: np.ndarray  # 3x3, cluster frame
@@ -135,6 +136,9 @@ class _Tables:
 
 _TABLES: dict[ModuleGeometry, _Tables] = {}
 _ROTATION_STACK = np.array([r.astype(float) for r in ROTATIONS])  # [24, 3, 3]
+_ZERO, _EYE = np.zeros(3), np.eye(3)
+for _shared in (_ROTATION_STACK, _ZERO, _EYE):
+    _shared.setflags(write=False)
 
 
 def _tables(geometry: ModuleGeometry) -> _Tables:
@@ -183,9 +187,8 @@ def layout(body: Body, geometry: ModuleGeometry) -> BodyLayout:
     frames = ModuleFrames([None] * n, [0] * n, [p[0].type for p in placement], [p[3] for p in placement],  # type: ignore[list-item]
                           [IDENTITY_ROTATION], {})
     point, cluster_of, cluster_rot = frames.point, frames.cluster, frames.cluster_rot
-    zero = np.zeros(3)
-    zero.setflags(write=False)  # shared by the core's centre, box and cluster frame
-    root = Cluster(-1, zero, np.eye(3), zero, np.eye(3), -1)
+    zero = _ZERO  # shared by the core's centre, box and cluster frame
+    root = Cluster(-1, zero, _EYE, zero, _EYE, -1)
     clusters = [root]
     hinge_cells, touch_pos = [], []
     # The boxes, per cluster in the order it lists them: position in the core frame, rotation, role, module.
@@ -262,6 +265,18 @@ def colliding_clusters(lay: BodyLayout, i: int, j: int) -> bool:
     return i != j and ci.parent != j and cj.parent != i
 
 
+_UPPER: dict[int, np.ndarray] = {}
+
+
+def _upper(n: int) -> np.ndarray:
+    """[n, n] True above the diagonal (each box pair once)."""
+    hit = _UPPER.get(n)
+    if hit is None:
+        hit = _UPPER[n] = np.triu(np.ones((n, n), bool), k=1)
+        hit.setflags(write=False)
+    return hit
+
+
 def rest_overlaps(lay: BodyLayout, tolerance: float = OVERLAP_TOLERANCE) -> list[tuple[int, int, float]]:
     """Module pairs (a < b, indices into Body.placed()) whose boxes interpenetrate at rest
     across colliding clusters, with the depth (m) of the deepest such box pair.
@@ -273,9 +288,10 @@ def rest_overlaps(lay: BodyLayout, tolerance: float = OVERLAP_TOLERANCE) -> list
     centre, half = lay.box_centre, lay.box_half
     if not len(centre):
         return []
-    overlap = (half[:, None, :] + half[None, :, :]) - np.abs(centre[:, None, :] - centre[None, :, :])
-    depth = overlap.min(axis=-1)
-    g, h = np.nonzero(np.triu(depth > tolerance, k=1))
+    # Per axis as [G, G] planes (a reduction over a last axis of 3 is numpy's slow case).
+    c, h_ = centre.T, half.T
+    depth = np.minimum.reduce([(h_[a][:, None] + h_[a][None, :]) - np.abs(c[a][:, None] - c[a][None, :]) for a in range(3)])
+    g, h = np.nonzero((depth > tolerance) & _upper(len(centre)))
     if not len(g):
         return []
     worst: dict[tuple[int, int], float] = {}

@@ -113,7 +113,11 @@ def tournament(
     the best wins, ties go to the participant drawn first (``argmax`` returns the first).
     """
     key = _ranking_key(fitness)
-    pool = np.arange(len(key)) if candidates is None else np.asarray(candidates, dtype=int)
+    return _tournament(rng, key, np.arange(len(key)) if candidates is None else np.asarray(candidates, dtype=int), k)
+
+
+def _tournament(rng: np.random.Generator, key: np.ndarray, pool: np.ndarray, k: int) -> int:
+    """`tournament` over ``pool`` (indices) with the ranking ``key`` computed once by the caller."""
     if len(pool) == 0:
         raise ValueError("tournament over an empty candidate set")
     if k < 1:
@@ -137,6 +141,7 @@ def select_parent_pairs(
     if n < 2:
         raise ValueError(f"parent pairs need at least 2 individuals, got {n}")
     max_pairs = n * (n - 1) // 2
+    key, everyone = _ranking_key(fitness), np.arange(n)
     pairs: list[tuple[int, int]] = []
     used: set[frozenset[int]] = set()
     for _ in range(n_pairs):
@@ -144,11 +149,11 @@ def select_parent_pairs(
             used.clear()  # every distinct pair is taken: allow repeats (documented)
         pair = None
         for _ in range(max_attempts):
-            p1 = tournament(rng, fitness, k)
-            p2 = tournament(rng, fitness, k)
+            p1 = _tournament(rng, key, everyone, k)
+            p2 = _tournament(rng, key, everyone, k)
             tries = 0
             while p2 == p1 and tries < max_attempts:
-                p2 = tournament(rng, fitness, k)
+                p2 = _tournament(rng, key, everyone, k)
                 tries += 1
             if p2 != p1 and frozenset((p1, p2)) not in used:
                 pair = (p1, p2)
@@ -170,12 +175,13 @@ def select_survivors(rng: np.random.Generator, fitness: np.ndarray, n_survivors:
     n = len(fitness)
     if not 0 <= n_survivors <= n:
         raise ValueError(f"cannot select {n_survivors} survivors out of {n}")
-    remaining = list(range(n))
+    key = _ranking_key(fitness)
+    remaining = np.arange(n)
     chosen = []
     for _ in range(n_survivors):
-        winner = tournament(rng, fitness, k, remaining)
+        winner = _tournament(rng, key, remaining, k)
         chosen.append(winner)
-        remaining.remove(winner)
+        remaining = remaining[remaining != winner]
     return np.array(chosen, dtype=int)
 
 

@@ -294,6 +294,26 @@ def test_select_survivors_unique_and_biased():
         select_survivors(rng, fitness, 61)
 
 
+def test_survivors_draw_as_one_tournament_per_choice():
+    """select_survivors (which ranks once and reuses it) against chaining the public
+    `tournament` as the SPEC describes: the same winners from the same stream,
+    with ties and NaN in the fitness.  Catches a pool whose order changes after a removal
+    (another index drawn for the same number), a ranking that puts NaN first."""
+    def survivors(rng, fitness, n, k):
+        remaining, chosen = list(range(len(fitness))), []
+        for _ in range(n):
+            chosen.append(tournament(rng, fitness, k, remaining))
+            remaining.remove(chosen[-1])
+        return chosen
+
+    for seed in range(30):
+        fitness = np.random.default_rng(seed).integers(0, 6, 60).astype(float)  # many ties
+        fitness[::7] = np.nan
+        a, b = np.random.default_rng(seed), np.random.default_rng(seed)
+        assert select_survivors(a, fitness, 50, 4).tolist() == survivors(b, fitness, 50, 4)
+        assert a.random() == b.random()  # the same number of draws
+
+
 def test_select_parent_pairs_distinct():
     rng = np.random.default_rng(15)
     for _ in range(200):
