@@ -107,12 +107,33 @@ def _evaluator(backend, handle, n_bodies: int, on_evaluated):
     return evaluate
 
 
+class Proposal:
+    """The controller vectors a chunk's learner proposes, [bodies, D_MAX] float32, read off
+    the device only when `vectors` is first called.  The learner's tell and propose are
+    dispatched without waiting (JAX runs them asynchronously), so a driver can send every
+    chunk its results, do other host work while the device (or JAX's CPU threads) computes
+    the proposals, and wait only when it hands them to the simulator."""
+
+    __slots__ = ("_x", "_n", "_vectors")
+
+    def __init__(self, x, n_bodies: int):
+        self._x, self._n, self._vectors = x, n_bodies, None
+
+    def __len__(self) -> int:
+        return self._n
+
+    def vectors(self) -> np.ndarray:
+        if self._vectors is None:
+            self._vectors, self._x = np.asarray(self._x, np.float32)[: self._n], None
+        return self._vectors
+
+
 # A chunk's learning as a resumable computation: it yields the controller vectors it wants
-# evaluated ([n_bodies, D_MAX] float32, one per body) and is sent (fitness [n_bodies],
-# nonfinite [n_bodies]) back; its return value is the chunk's outcomes.  `drive` runs one
-# to the end against one backend handle (the lockstep path); mjxevo.stream keeps many in
-# flight and merges their requests into one rollout per step.
-ChunkLearning = Generator[np.ndarray, "tuple[np.ndarray, np.ndarray]", "list[BodyOutcome]"]
+# evaluated (a `Proposal` of [n_bodies, D_MAX] float32, one per body) and is sent (fitness
+# [n_bodies], nonfinite [n_bodies]) back; its return value is the chunk's outcomes.  `drive`
+# runs one to the end against one backend handle (the lockstep path); mjxevo.stream keeps
+# many in flight and merges their requests into one rollout per step.
+ChunkLearning = Generator[Proposal, "tuple[np.ndarray, np.ndarray]", "list[BodyOutcome]"]
 
 
 def drive(learning: ChunkLearning, evaluate) -> list[BodyOutcome]:
@@ -120,7 +141,7 @@ def drive(learning: ChunkLearning, evaluate) -> list[BodyOutcome]:
     try:
         x = next(learning)
         while True:
-            x = learning.send(evaluate(x))
+            x = learning.send(evaluate(x.vectors()))
     except StopIteration as done:
         return done.value
 
@@ -142,8 +163,8 @@ def chunk_learning(bodies: list[Body], keys: np.ndarray, cfg: LearnConfig, size:
     dim_mask = np.arange(D_MAX)[None, :] < dims[:, None]
     nonfinite = np.zeros(size, int)
 
-    def objective(x: np.ndarray):
-        f, bad = yield np.asarray(x, np.float32)[:n_real]
+    def objective(x):
+        f, bad = yield Proposal(x, n_real)
         nonfinite[:n_real] += bad
         full = np.zeros(size)
         full[:n_real] = f
@@ -164,7 +185,7 @@ def chunk_learning(bodies: list[Body], keys: np.ndarray, cfg: LearnConfig, size:
             state = dataclasses.replace(state, initial_design=design)
         for _ in range(config.budget):
             x = bo.propose_jit(state, config)
-            f = yield from objective(np.asarray(x))
+            f = yield from objective(x)  # read off the device when the simulator needs it
             state = bo.tell_jit(state, x, jnp.asarray(f, state.y.dtype))
         xs, ys = np.asarray(state.X, float), np.asarray(state.y, float)
         best_x, best_y = np.asarray(state.best_x, float), np.asarray(state.best_y, float)

@@ -54,7 +54,8 @@ class _Chunk:
     bodies: list
     handle: object
     learning: object  # lifetime.ChunkLearning
-    request: np.ndarray | None = None  # the vectors it waits to have evaluated
+    evaluations: int  # per body, all told: the step with which its learning ends
+    request: object | None = None  # the vectors it waits to have evaluated (a lifetime.Proposal)
     outcomes: list | None = None
     steps: int = 0  # evaluations done per body
 
@@ -172,7 +173,9 @@ class Stream:
     chunk is submitted (one rollout per backend); while the device runs, the runs with
     slack plan and prepare their next generation (`_slack`); then the results are read,
     each chunk's learner advances, and finished generations are committed (the writer
-    thread writes them).  Which run starts when is a function of the runs' states alone,
+    thread writes them).  A learner's tell and next propose are dispatched, not waited
+    for: they compute on the device while the host commits and plans, and the next step
+    waits for them only when it submits (`lifetime.Proposal`).  Which run starts when is a function of the runs' states alone,
     never of timing, so a run computes what it computes in any stream of the same runs.
     """
 
@@ -224,7 +227,10 @@ class Stream:
         for backend in self.backends:
             pending = [c for r in live if r.backend is backend for c in r.flight.chunks if c.request is not None]
             if pending:
-                submitted.append((pending, backend.submit([(c.handle, c.request) for c in pending])))
+                t_wait = time.perf_counter()
+                requests = [(c.handle, c.request.vectors()) for c in pending]  # waits for the learners' proposals
+                self.seconds["learn"] += time.perf_counter() - t_wait
+                submitted.append((pending, backend.submit(requests)))
         self._in_flight = [s for _, s in submitted]
         t1 = time.perf_counter()
         beside = [r for r in self.runs if r.flight is None and not r.state.done and r.deferred]
@@ -240,9 +246,14 @@ class Stream:
             t4 = time.perf_counter()
             self.seconds["evaluate"] += t4 - t3
             self.device_seconds += sub.device_seconds
-            for c, result in zip(pending, results):
-                rows += len(c.request)
-                self._advance(c, result)
+            # The chunks whose learning ends now first: reading their outcomes off the device
+            # waits for what was dispatched before them.  The others' tell and next propose
+            # are only dispatched: they compute while the host commits, plans and prepares,
+            # and the next step waits for them when it submits (`Proposal.vectors`).
+            done = [k for k, c in enumerate(pending) if c.steps + 1 >= c.evaluations]
+            for k in done + [k for k, c in enumerate(pending) if c.steps + 1 < c.evaluations]:
+                rows += len(pending[k].request)
+                self._advance(pending[k], results[k])
             self.seconds["learn"] += time.perf_counter() - t4
         self.seconds["evaluate"] += t1 - t0
         self._in_flight = []
@@ -299,7 +310,8 @@ class Stream:
             for part in chunk_slices(len(plan.bodies), size):
                 bodies = plan.bodies[part]
                 handle = r.backend.prepare(bodies, context[id(r.backend)], r.state.cfg.terrain)
-                chunks.append(_Chunk(bodies, handle, chunk_learning(bodies, plan.keys[part], r.state.cfg.learn, size)))
+                chunks.append(_Chunk(bodies, handle, chunk_learning(bodies, plan.keys[part], r.state.cfg.learn, size),
+                                     evaluations_per_body(r.state.cfg.learn)))
             r.flight = _Flight(plan, chunks, time.perf_counter(), self.evaluations, _compiles(r.backend))
         t2 = time.perf_counter()
         for r in starting:

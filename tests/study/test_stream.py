@@ -217,3 +217,44 @@ def test_a_mixed_stream_on_mujoco_warp_shares_one_template(tmp_path):
         with RunDatabase(tmp_path / "s" / name / "run.sqlite") as d:
             assert {r["backend"] for r in d._rows("SELECT backend FROM individuals")} == {"warp"}
     assert 1 <= compile_count() - before <= 4
+
+
+def test_learners_compute_while_the_host_commits_and_plans(tmp_path, monkeypatch):
+    """A step sends every chunk its results but reads the next proposals off the device only
+    when it submits them: the runs that finished meanwhile are committed and their next
+    generations planned (the host work of a step) while the learners compute.  Logs when
+    each proposal is made and first read, and when runs commit and plan.  Catches a stream
+    (or learner) that reads each proposal as it makes it, which puts the whole learner on
+    the host's critical path again."""
+    from mjxevo import lifetime, stream as stream_module
+
+    events: list[tuple[str, int]] = []
+    made = lifetime.Proposal.__init__
+    read = lifetime.Proposal.vectors
+    planned = stream_module.plan_generation
+    committed = stream_module.Stream._commit
+
+    def init(self, x, n):
+        made(self, x, n)
+        events.append(("made", id(self)))
+
+    def vectors(self):
+        if self._vectors is None:
+            events.append(("read", id(self)))
+        return read(self)
+
+    monkeypatch.setattr(lifetime.Proposal, "__init__", init)
+    monkeypatch.setattr(lifetime.Proposal, "vectors", vectors)
+    monkeypatch.setattr(stream_module, "plan_generation", lambda state: (events.append(("plan", 0)), planned(state))[1])
+    monkeypatch.setattr(stream_module.Stream, "_commit", lambda self, r: (events.append(("commit", 0)), committed(self, r))[1])
+    toml = tmp_path / "short.toml"
+    toml.write_text(MIXED.read_text().replace("generations = 8", "generations = 2"))
+    assert study.main([str(toml), "--out", str(tmp_path / "s"), "--quiet"]) == 0
+    kinds = [k for k, _ in events]
+    assert kinds.count("made") == kinds.count("read") > 0  # every proposal is read once
+    overlapped = 0
+    for i, (kind, pid) in enumerate(events):
+        if kind == "made":
+            j = events.index(("read", pid), i)
+            overlapped += any(k in ("plan", "commit") for k, _ in events[i + 1:j])
+    assert overlapped >= 10, overlapped
