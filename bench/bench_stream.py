@@ -263,7 +263,9 @@ def scaled(entry: dict, duration: float, short: dict | None) -> float:
 
 def measure_learn(sizes: list[int], reps: int) -> dict:
     """BO propose + tell per step for chunks of these sizes (the stream's 10, a lockstep
-    group's 150); random (B=1) and UCB (B=30, 15 samples seen)."""
+    group's 150); random (B=1) and UCB (B=30, 15 samples seen).  ``dispatch_*``: the host's
+    part of it, the tell and next propose dispatched without waiting (what `mjxevo.stream`
+    does after a rollout; the rest computes while the host commits and plans)."""
     import jax
     import jax.numpy as jnp
 
@@ -291,6 +293,20 @@ def measure_learn(sizes: list[int], reps: int) -> dict:
 
             first, best, _ = _best(one_step, reps + 2)
             out[f"{kind}_{size}"] = best
+            x = bo.propose_jit(state, config)
+            jax.block_until_ready(x)
+            dispatched = []
+
+            def dispatch():
+                # What the stream's host does per chunk after a rollout: the tell and the next
+                # propose, dispatched; the device (or JAX's CPU threads) computes them later.
+                t0 = time.perf_counter()
+                nxt = bo.propose_jit(bo.tell_jit(state, x, f), config)
+                dispatched.append(time.perf_counter() - t0)
+                return jax.block_until_ready(nxt)
+
+            _best(dispatch, reps + 2)
+            out[f"dispatch_{kind}_{size}"] = min(dispatched[1:])
     return out
 
 
@@ -539,15 +555,27 @@ def batch_model(device_batch_s: dict, buckets) -> "callable":
 PIECES = ("learner", "start", "record", "batch", "growth")
 
 
-def project_stream(configs, rollout, batch_host, learn: dict, host: dict, overlap: bool, window=None) -> dict:
+def _dispatch_seconds(learn: dict, dispatch: dict) -> dict:
+    """Per kind, the host's part of a learner step (its dispatch), at most the whole step."""
+    total = _bo_seconds(learn)
+    return {k: (lambda n, k=k: min(total[k](n), dispatch.get(f"dispatch_{'random' if k == 'design' else k}_{n}", total[k](n))))
+            for k in total}
+
+
+def project_stream(configs, rollout, batch_host, learn: dict, host: dict, overlap: bool, window=None, dispatch: dict | None = None) -> dict:
     """One stream (`mjxevo.stream`) replayed step by step: run types (runs of one type move
     together; the slack rule treats them alike) with the schedule rule of the module
     docstring (`Stream._slack`; when only deferred runs are left they start at once, as
     `Stream.step` does).  Per step: its rollout, the host work on the critical path (by
     piece), the host work beside the rollout (hidden up to ``window(rows)``, default the
-    whole rollout) and the writer's."""
+    whole rollout) and the writer's.  A step's learner steps are dispatched after its
+    rollout and compute while the host records and starts generations (`Stream.step`):
+    with ``dispatch`` (the host's part of each, `measure_learn`) only that part and what
+    the rest outlasts the host work by are on the critical path ("learner hidden": the
+    rest; paired with the same step's record and start, as they are in steady state)."""
     window = rollout if window is None else window
     bo_s = _bo_seconds(learn)
+    host_part = _dispatch_seconds(learn, dispatch) if dispatch is not None else bo_s
     kinds, count = _kinds(configs)
     per = host["per_budget"]
     live_rows = sum(c.evolve.offspring for c in configs)
@@ -585,11 +613,13 @@ def project_stream(configs, rollout, batch_host, learn: dict, host: dict, overla
         pieces["growth"] = first_growth if t == 0 else 0.0
         active = [k for k, st in state.items() if st["join"] <= t]
         rows = 0
+        learner_host = 0.0
         for k in active:
             st = state[k]
             chunks = chunks_of(k, st["gen"])
             rows += chunks * k[4]
             pieces["learner"] += chunks * bo_s[_bo_kind(k[1], st["step"])](k[4])
+            learner_host += chunks * host_part[_bo_kind(k[1], st["step"])](k[4])
         writer = 0.0
         committed = []
         for k in active:
@@ -616,12 +646,14 @@ def project_stream(configs, rollout, batch_host, learn: dict, host: dict, overla
                 st["join"] = t + 1
                 crit_start.add(k)
         pieces["batch"] = batch_host(rows)
-        records.append((rows, rollout(rows), pieces, overlapped, writer, window(rows)))
+        hidden = min(pieces["learner"] - learner_host, pieces["record"] + pieces["start"])
+        pieces["learner"] -= hidden
+        records.append((rows, rollout(rows), pieces, overlapped, writer, window(rows), hidden))
     steps = len(records)
     later_per_step = later / max(steps, 1)
     phases: dict[int, dict] = {}
     seconds = writer_total = 0.0
-    for rows, roll, pieces, overlapped, writer, beside in records:
+    for rows, roll, pieces, overlapped, writer, beside, hidden in records:
         pieces = dict(pieces, growth=pieces["growth"] + later_per_step)
         excess = max(0.0, overlapped - beside)
         critical = sum(pieces.values()) + excess
@@ -629,10 +661,10 @@ def project_stream(configs, rollout, batch_host, learn: dict, host: dict, overla
         seconds += step_s
         writer_total += writer
         p = phases.setdefault(rows, {"steps": 0, "rollout_s": 0.0, "host_critical_s": 0.0, "host_overlapped_s": 0.0, "overlap_excess_s": 0.0,
-                                     "writer_s": 0.0, "step_s": 0.0, **{f"critical_{k}_s": 0.0 for k in PIECES}})
+                                     "writer_s": 0.0, "step_s": 0.0, "learner_hidden_s": 0.0, **{f"critical_{k}_s": 0.0 for k in PIECES}})
         p["steps"] += 1
         for name, v in (("rollout_s", roll), ("host_critical_s", critical), ("host_overlapped_s", overlapped), ("overlap_excess_s", excess),
-                        ("writer_s", writer), ("step_s", step_s), *((f"critical_{k}_s", pieces[k]) for k in PIECES)):
+                        ("writer_s", writer), ("step_s", step_s), ("learner_hidden_s", hidden), *((f"critical_{k}_s", pieces[k]) for k in PIECES)):
             p[name] += v
     table = []
     for rows, p in phases.items():
@@ -642,9 +674,11 @@ def project_stream(configs, rollout, batch_host, learn: dict, host: dict, overla
         table.append(entry)
     table.sort(key=lambda e: -e["steps"])
     rollout_total = sum(r[1] for r in records)
+    hidden_total = sum(r[6] for r in records)
     critical_total = sum(e["host_critical_s"] * e["steps"] for e in table)
     return {"overlap": overlap, "stream_hours": seconds / 3600, "stream_steps": steps, "rollout_hours": rollout_total / 3600,
             "host_critical_hours": critical_total / 3600, "stream_writer_hours": writer_total / 3600,
+            "learner_hidden_hours": hidden_total / 3600, "learner_dispatch_from": None if dispatch is None else "measured",
             "device_busy": rollout_total / seconds if seconds else 0.0, "first_growth_s": first_growth,
             "later_growths_s": later, "deferred_generations": {f"{k[0]}-b{k[1]}": v * count[k] for k, v in deferrals.items()},
             "phases": table}
@@ -712,6 +746,10 @@ def bench_backend(name: str, a, log) -> dict:
     offspring = max(c.evolve.offspring for c in full)
     learn_here = measure_learn([offspring] if gpu else sorted({offspring, width}), a.reps)
     learn = gpu["learn_s_per_step"] if gpu else learn_here
+    # The host's part of a learner step: the GPU figures' own, if they measured it, else this
+    # host's (dispatching is host work; the rest of the GPU's step is taken as device time).
+    dispatch = {k: v for k, v in (gpu["learn_s_per_step"] if gpu and any(k.startswith("dispatch_") for k in gpu["learn_s_per_step"])
+                                  else learn_here).items() if k.startswith("dispatch_")}
     log(f"[{name}] host work of the stream")
     load0 = os.getloadavg()[0]
     host = measure_host(full, host_runs, backend, a.reps, max(2, a.host_generations), log)
@@ -736,7 +774,7 @@ def bench_backend(name: str, a, log) -> dict:
         configs = full if study == studies[0] else plan(study, None, a.duration, name)
         entry = {"runs": len(configs), **project_groups(configs, group_sim, learn, host["per_budget"])}
         for mode in a.overlap:
-            entry[f"overlap {mode}"] = project_stream(configs, rollout, batch_host, learn, host, mode == "on", window)
+            entry[f"overlap {mode}"] = project_stream(configs, rollout, batch_host, learn, host, mode == "on", window, dispatch)
         projections[study.stem] = entry
     backend.close()
     sources = {
@@ -780,13 +818,17 @@ def print_tables(res: dict) -> None:
               f"({ident['group_bodies_checked']} bodies); compiles during the stream's steps {res['sim']['stream_compiles']}, "
               f"fallback bodies {res['sim']['fallback_bodies']}")
     learn, here = res["learn_s_per_step"], res["learn_s_per_step_here"]
-    sizes = sorted({int(k.split("_")[1]) for k in learn})
+    sizes = sorted({int(k.split("_")[1]) for k in learn if not k.startswith("dispatch_")})
     src = f"{gpu['device']}" if gpu else "here"
     print(f"\n| learner step (propose + tell) | " + " | ".join(f"chunk {n} ({src})" for n in sizes)
           + (" | chunk 10 (here, not used) |" if gpu else " |") + "\n|---|" + "---|" * (len(sizes) + bool(gpu)))
     for kind in ("random", "ucb"):
         extra = f" | {here.get(f'{kind}_10', float('nan')) * 1e3:.1f} ms" if gpu else ""
         print(f"| {kind} | " + " | ".join(f"{learn[f'{kind}_{n}'] * 1e3:.1f} ms" for n in sizes) + extra + " |")
+    shares = {k: v for k, v in {**here, **learn}.items() if k.startswith("dispatch_")}
+    if shares:
+        print("\nhost's part of a learner step (tell + next propose dispatched, not waited for): "
+              + ", ".join(f"{k.removeprefix('dispatch_')} {v * 1e3:.2f} ms" for k, v in sorted(shares.items())))
     h = res["host"]
     print(f"\nhost work measured here ({h['measured_runs']} runs; medians), ms:\n")
     print("| budget | gen 0: plan (50 bodies) | gen 0: prepare 10 | gen 0: learner start | plan (EA) | prepare 10 bodies | learner start "
@@ -812,15 +854,15 @@ def print_tables(res: dict) -> None:
                   f"host on the critical path {q['host_critical_hours']:.1f} h, device busy {q['device_busy'] * 100:.0f} %; "
                   f"writer {q['stream_writer_hours']:.1f} h in the background)")
             print("\n| bodies per step | steps | rollout s | host on critical path s | host / rollout | of which learner / start / record / "
-                  "batch / growth s | overlapped host s (hidden) | step s | hours |\n|---|---|---|---|---|---|---|---|---|")
+                  "batch / growth s | learner beside the host s (hidden) | overlapped host s (hidden) | step s | hours |\n|---|---|---|---|---|---|---|---|---|---|")
             shown = q["phases"][:6] + [e for e in q["phases"][6:] if e["bodies"] == 3300]
             for e in shown:
                 parts = " / ".join(f"{e[f'critical_{k}_s']:.3f}" for k in PIECES)
                 print(f"| {e['bodies']} | {e['steps']:,} | {e['rollout_s']:.2f} | {e['host_critical_s']:.3f} | {e['ratio'] * 100:.1f} % | {parts} | "
-                      f"{e['host_overlapped_s']:.3f} | {e['step_s']:.2f} | {e['hours']:.1f} |")
+                      f"{e.get('learner_hidden_s', 0.0):.3f} | {e['host_overlapped_s']:.3f} | {e['step_s']:.2f} | {e['hours']:.1f} |")
             if len(q["phases"]) > len(shown):
                 rest = [e for e in q["phases"] if e not in shown]
-                print(f"| {len(rest)} other sizes | {sum(e['steps'] for e in rest):,} | | | | | | | {sum(e['hours'] for e in rest):.1f} |")
+                print(f"| {len(rest)} other sizes | {sum(e['steps'] for e in rest):,} | | | | | | | | {sum(e['hours'] for e in rest):.1f} |")
             if any(q["deferred_generations"].values()):
                 print(f"\ngenerations planned beside a rollout (slack): {q['deferred_generations']}")
         print(f"\ngroups in sequence: {sum(v['steps'] for v in p['groups'].values()):,} steps, {p['groups_hours']:.1f} h", flush=True)
