@@ -364,11 +364,11 @@ def measure_host(full, measured, backend, reps: int, generations: int, log) -> d
             learning = chunk_learning(bodies, plan.keys[part], cfg.learn, cfg.evolve.offspring)
             next(learning)
             t2 = time.perf_counter()
-            samples[b]["prepare" + key].append(t1 - t0)
-            samples[b]["learn_start" + key].append(t2 - t1)
+            samples[b].setdefault("prepare" + key, []).append(t1 - t0)
+            samples[b].setdefault("learn_start" + key, []).append(t2 - t1)
         return handles
 
-    def commit(state, plan, counted: bool) -> None:
+    def commit(state, plan, counted: bool, key: str = "") -> None:
         b = state.cfg.learn.budget
         outs = _outcomes(plan.bodies, b, rng)
         t0 = time.perf_counter()
@@ -381,7 +381,7 @@ def measure_host(full, measured, backend, reps: int, generations: int, log) -> d
         t3 = time.perf_counter()
         if counted:
             for k, v in zip(("record", "transaction", "checkpoint"), (t1 - t0, t2 - t1, t3 - t2)):
-                samples[b][k].append(v)
+                samples[b].setdefault(k + key, []).append(v)
 
     # Generation 0, as `Stream._start_generations` does it for every run at once.
     plans = []
@@ -464,6 +464,35 @@ def measure_host(full, measured, backend, reps: int, generations: int, log) -> d
                              "rewrite_s_per_row": (t2 - t1) / max(rows, 1), "live_rows": live,
                              "max_templates": int(getattr(sim, "max_templates", 0)), "growths_before": g2}
             log(f"  forced template growth: {t1 - t0:.2f} s, rewrite of {rows} live rows {t2 - t1:.2f} s")
+    # Late in a run: the EA's bodies grow, and planning, preparing and recording a generation
+    # of big bodies cost more (a 30-module body is laid out, checked and written in ~3x the
+    # time of an 8-module one).  Every measured run's members get random bodies of the most
+    # modules allowed, then one generation warms up (it grows the template for them) and one
+    # more is counted: ``per_budget_late``, the host work of generations of max-size bodies.
+    import dataclasses
+
+    from mjxevo.body.genotype import random_body
+
+    body_rng = np.random.default_rng(11)
+    for s in states:
+        c = s.cfg
+        s.population = [dataclasses.replace(m, body=random_body(body_rng, c.body.max_modules, c.control.n_controllers,
+                                                                c.body.brick_probability, geometry=c.body.geometry))
+                        for m in s.population]
+    for counted in (False, True):
+        key = "_late" if counted else "_late_warmup"
+        context = [m.body for s in states for m in s.population]
+        for s in states:
+            t0 = time.perf_counter()
+            p = R.plan_generation(s)
+            samples[s.cfg.learn.budget].setdefault("plan" + key, []).append(time.perf_counter() - t0)
+            start(s, p, key)
+            commit(s, p, counted, "_late")
+    out["per_budget_late"] = {str(b): {k.removesuffix("_late"): float(np.median(v)) for k, v in samples[b].items() if k.endswith("_late")}
+                              for b in budgets}
+    log("  generations of max-size bodies: " + ", ".join(
+        f"B={b} plan {v['plan'] * 1e3:.1f} / prepare {v['prepare'] * 1e3:.1f} / record {v['record'] * 1e3:.1f} ms"
+        for b, v in out["per_budget_late"].items()))
     out["template_growths"] = growths()
     for s in states:
         s.db.close()
@@ -775,6 +804,9 @@ def bench_backend(name: str, a, log) -> dict:
         entry = {"runs": len(configs), **project_groups(configs, group_sim, learn, host["per_budget"])}
         for mode in a.overlap:
             entry[f"overlap {mode}"] = project_stream(configs, rollout, batch_host, learn, host, mode == "on", window, dispatch)
+        if host.get("per_budget_late"):  # every generation as costly as one of max-size bodies: an upper bound
+            late = dict(host, per_budget={b: {**v, **host["per_budget_late"].get(b, {})} for b, v in host["per_budget"].items()})
+            entry["overlap on, max-size bodies"] = project_stream(configs, rollout, batch_host, learn, late, True, window, dispatch)
         projections[study.stem] = entry
     backend.close()
     sources = {
@@ -866,7 +898,7 @@ def print_tables(res: dict) -> None:
             if any(q["deferred_generations"].values()):
                 print(f"\ngenerations planned beside a rollout (slack): {q['deferred_generations']}")
         print(f"\ngroups in sequence: {sum(v['steps'] for v in p['groups'].values()):,} steps, {p['groups_hours']:.1f} h", flush=True)
-        for mode in ("overlap off", "overlap on"):
+        for mode in ("overlap off", "overlap on", "overlap on, max-size bodies"):
             if mode in p:
                 q = p[mode]
                 ratio = {e["bodies"]: e["ratio"] for e in q["phases"]}

@@ -199,37 +199,53 @@ def _remove(body: Body, path: tuple[str, ...]) -> None:
 
 def _prune_overlaps(body: Body, face: str, geometry=None) -> int:
     """Remove transplanted modules (subtree at ``face``) that overlap the rest (a cell, or
-    with ``geometry`` interpenetrating boxes at rest). Returns modules removed."""
+    with ``geometry`` interpenetrating boxes at rest). Returns modules removed.
+
+    Repeatedly, the first clashing transplanted module (depth-first order) goes with its
+    subtree.  A removal moves no other box and changes no other pair's collision filter, so
+    the body's overlaps after it are those before it less the removed modules' pairs: the
+    body is laid out and checked once, then pruned on that list."""
+    placed = body._placement()  # (module, path, cell, rotation, parent, depth)
+    others = {p[2] for p in placed if p[1][:1] != (face,)}
+    moved = [i for i, p in enumerate(placed) if p[1][:1] == (face,)]
+    if not moved:
+        return 0
+    transplanted = set(moved)
+    on_cell = {i for i in moved if placed[i][2] in others}
+    # The donor was valid and its subtree moved rigidly, so every interpenetration pairs a
+    # transplanted module with one of the rest.
+    pairs = [(a, b) for a, b, _ in body_overlaps(body, geometry)] if geometry is not None else []
+    gone: set[int] = set()
     removed = 0
     while True:
-        placed = body.placed()
-        others = {p.cell for p in placed if p.path[:1] != (face,)}
-        moved = [i for i, p in enumerate(placed) if p.path[:1] == (face,)]
-        clashing = {i for i in moved if placed[i].cell in others}
-        if geometry is not None and moved:
-            # The donor was valid and its subtree moved rigidly, so every interpenetration
-            # pairs a transplanted module with one of the rest.
-            for a, b, _ in body_overlaps(body, geometry):
-                clashing.update(i for i in (a, b) if i in moved)
-        clash = placed[min(clashing)] if clashing else None
-        if clash is None:
+        clashing = on_cell - gone
+        for a, b in pairs:
+            if a not in gone and b not in gone:
+                clashing.update(i for i in (a, b) if i in transplanted)
+        if not clashing:
             return removed
-        removed += sum(1 for p in placed if p.path[: len(clash.path)] == clash.path)
-        _remove(body, clash.path)
+        path = placed[min(clashing)][1]
+        subtree = [i for i in moved if i not in gone and placed[i][1][: len(path)] == path]
+        removed += len(subtree)
+        gone.update(subtree)
+        _remove(body, path)
 
 
 def _trim_to_bound(body: Body, face: str, max_modules: int | None) -> bool:
-    """Drop depth-first-last modules of the subtree at ``face`` until the body fits. True if trimmed."""
+    """Drop depth-first-last modules of the subtree at ``face`` until the body fits. True if
+    trimmed.  The last module of a depth-first (pre-order) listing is a leaf, and the listing
+    after its removal is the same less it: the modules go from the end of one listing."""
     if max_modules is None:
         return False
-    trimmed = False
-    while body.n_modules > max_modules:
-        paths = _subtree_paths(body, face)
-        if not paths:  # cannot happen for valid parents: the rest is a subset of one
-            raise ValueError(f"body of {body.n_modules} modules cannot fit max_modules {max_modules}")
-        _remove(body, paths[-1])  # DFS pre-order's last module is a leaf
-        trimmed = True
-    return trimmed
+    excess = body.n_modules - max_modules
+    if excess <= 0:
+        return False
+    paths = _subtree_paths(body, face)
+    if excess > len(paths):  # cannot happen for valid parents: the rest is a subset of one
+        raise ValueError(f"body of {body.n_modules} modules cannot fit max_modules {max_modules}")
+    for path in reversed(paths[-excess:]):
+        _remove(body, path)
+    return True
 
 
 def _transplant(receiver: Body, face: str, subtree: Module | None, rotation: int) -> Body:

@@ -240,11 +240,48 @@ def test_an_add_fits_exactly_when_the_grown_body_has_no_overlap():
     assert tried > 2_000 and 0.05 < refused / tried < 0.95, (tried, refused)
 
 
+def _reference_prune(body: Body, face: str, geometry=None) -> int:
+    """Pruning as it was: one clashing module at a time, the body laid out again after each."""
+    from mjxevo.evolve.operators import _remove
+
+    removed = 0
+    while True:
+        placed = body.placed()
+        others = {p.cell for p in placed if p.path[:1] != (face,)}
+        moved = [i for i, p in enumerate(placed) if p.path[:1] == (face,)]
+        clashing = {i for i in moved if placed[i].cell in others}
+        if geometry is not None and moved:
+            for a, b, _ in reference_rest_overlaps(reference_layout(body, geometry)):
+                clashing.update(i for i in (a, b) if i in moved)
+        if not clashing:
+            return removed
+        clash = placed[min(clashing)]
+        removed += sum(1 for p in placed if p.path[: len(clash.path)] == clash.path)
+        _remove(body, clash.path)
+
+
+def _reference_trim(body: Body, face: str, max_modules) -> bool:
+    """Trimming as it was: the subtree listed again before each removal."""
+    from mjxevo.evolve.operators import _remove
+
+    if max_modules is None:
+        return False
+    trimmed = False
+    while body.n_modules > max_modules:
+        paths = [p.path for p in body.placed() if p.path[:1] == (face,)]
+        _remove(body, paths[-1])
+        trimmed = True
+    return trimmed
+
+
 def test_the_ea_makes_the_same_bodies_as_with_whole_layouts(monkeypatch):
-    """Offspring of 25 generations (random bodies, crossover with pruning, adds) equal, body
-    for body, those made when every check lays the whole body out with the reference:
-    the faster checks change no decision, so a run's random stream and database stay as
-    they were.  Catches a check that differs in any decision the EA meets."""
+    """Offspring of 25 generations (random bodies, crossover with pruning and trimming to the
+    size bound, adds) equal, body for body, those made when every check lays the whole body
+    out with the reference and crossover prunes and trims one module at a time, laying the
+    body out again after each: the faster checks change no decision, so a run's random
+    stream and database stay as they were.  Catches a check or a pruning that differs in any
+    decision the EA meets (e.g. pruning every clashing module at once, or trimming from the
+    front of the listing)."""
     from mjxevo.body import genotype
     from mjxevo.evolve import initial_population, make_offspring, operators, select_survivors
 
@@ -263,7 +300,38 @@ def test_the_ea_makes_the_same_bodies_as_with_whole_layouts(monkeypatch):
 
     fast = grow(4)
     monkeypatch.setattr(genotype, "_fits_at_rest", _reference_fits)
-    monkeypatch.setattr(operators, "body_overlaps", lambda body, geometry: reference_rest_overlaps(reference_layout(body, geometry)))
+    monkeypatch.setattr(operators, "_prune_overlaps", _reference_prune)
+    monkeypatch.setattr(operators, "_trim_to_bound", _reference_trim)
     reference = grow(4)
     assert fast == reference
     assert max(Body.from_json(j).n_modules for j in fast) >= 25  # the big bodies of a late run too
+
+
+def test_pruning_and_trimming_equal_the_one_at_a_time_reference():
+    """Crossover's pruning (on one overlap list) and trimming (from one listing) against the
+    reference that lays the child out again after every removal and lists it again: the same
+    modules removed, the same child, for every face and rotation of 40 pairs of big parents
+    (many transplants clash several times) and bounds that trim many modules.  Catches the
+    last clashing module pruned first, a removal order that takes an inner module before its
+    leaves, pairs of removed modules still counted."""
+    from mjxevo.evolve.operators import _prune_overlaps, _transplant, _trim_to_bound
+
+    rng = np.random.default_rng(5)
+    several = trimmed_many = 0
+    for _ in range(40):
+        a, b = (random_body(rng, int(rng.integers(15, 31)), 4, 0.5, 5, GEOM) for _ in range(2))
+        for face in ("front", "right", "back", "left", "up", "down"):
+            for rotation in range(4):
+                child = _transplant(a, face, b.core.children.get(face), rotation)
+                twin = child.copy()
+                removed = _prune_overlaps(child, face, GEOM)
+                assert removed == _reference_prune(twin, face, GEOM)
+                assert child.to_json() == twin.to_json()
+                several += removed >= 3
+                bound = int(rng.integers(5, 31))
+                excess = child.n_modules - bound
+                if 0 < excess <= sum(1 for p in child.placed() if p.path[:1] == (face,)):
+                    assert _trim_to_bound(child, face, bound) == _reference_trim(twin, face, bound)
+                    assert child.to_json() == twin.to_json()
+                    trimmed_many += excess >= 3
+    assert several >= 20 and trimmed_many >= 20, (several, trimmed_many)
