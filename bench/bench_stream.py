@@ -358,12 +358,16 @@ def measure_host(full, measured, backend, reps: int, generations: int, log) -> d
         handles = []
         for part in chunk_slices(len(plan.bodies), cfg.evolve.offspring):
             bodies = plan.bodies[part]
+            g0 = growths()
             t0 = time.perf_counter()
             handles.append(backend.prepare(bodies, context, cfg.terrain))
             t1 = time.perf_counter()
             learning = chunk_learning(bodies, plan.keys[part], cfg.learn, cfg.evolve.offspring)
             next(learning)
             t2 = time.perf_counter()
+            if key.startswith("_late") and growths() > g0:
+                samples[b].setdefault("late_growths", []).append(t1 - t0)  # a growth: projected as one (`growth`)
+                continue
             samples[b].setdefault("prepare" + key, []).append(t1 - t0)
             samples[b].setdefault("learn_start" + key, []).append(t2 - t1)
         return handles
@@ -467,8 +471,9 @@ def measure_host(full, measured, backend, reps: int, generations: int, log) -> d
     # Late in a run: the EA's bodies grow, and planning, preparing and recording a generation
     # of big bodies cost more (a 30-module body is laid out, checked and written in ~3x the
     # time of an 8-module one).  Every measured run's members get random bodies of the most
-    # modules allowed, then one generation warms up (it grows the template for them) and one
-    # more is counted: ``per_budget_late``, the host work of generations of max-size bodies.
+    # modules allowed, then one generation warms up (it grows the template for them) and two
+    # more are counted: ``per_budget_late``, the host work of generations of max-size bodies
+    # (a prepare that grew the template is left out: growths are projected as such).
     import dataclasses
 
     from mjxevo.body.genotype import random_body
@@ -479,7 +484,7 @@ def measure_host(full, measured, backend, reps: int, generations: int, log) -> d
         s.population = [dataclasses.replace(m, body=random_body(body_rng, c.body.max_modules, c.control.n_controllers,
                                                                 c.body.brick_probability, geometry=c.body.geometry))
                         for m in s.population]
-    for counted in (False, True):
+    for counted in (False, True, True):
         key = "_late" if counted else "_late_warmup"
         context = [m.body for s in states for m in s.population]
         for s in states:
@@ -490,6 +495,7 @@ def measure_host(full, measured, backend, reps: int, generations: int, log) -> d
             commit(s, p, counted, "_late")
     out["per_budget_late"] = {str(b): {k.removesuffix("_late"): float(np.median(v)) for k, v in samples[b].items() if k.endswith("_late")}
                               for b in budgets}
+    out["late_growths"] = {str(b): len(samples[b].get("late_growths", [])) for b in budgets}
     log("  generations of max-size bodies: " + ", ".join(
         f"B={b} plan {v['plan'] * 1e3:.1f} / prepare {v['prepare'] * 1e3:.1f} / record {v['record'] * 1e3:.1f} ms"
         for b, v in out["per_budget_late"].items()))
