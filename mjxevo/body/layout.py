@@ -131,6 +131,7 @@ class _Tables:
         hit = self._world_half.get(key)
         if hit is None:
             hit = self._world_half[key] = np.abs(self.rot[cluster_rot] @ self.local_rot(cluster_rot, rot)) @ self.half[role]
+            hit.setflags(write=False)
         return hit
 
 
