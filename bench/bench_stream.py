@@ -328,7 +328,7 @@ def _non_fitting_body(sim, cfg, rng):
     return None
 
 
-def measure_host(full, measured, backend, reps: int, generations: int, log) -> dict:
+def measure_host(full, measured, backend, reps: int, generations: int, log, late_modules: int | None = None) -> dict:
     """The host work of the stream, measured with real runs (the ``measured`` ones) on the
     stream's backend (made for ``full``, the study).
 
@@ -481,7 +481,7 @@ def measure_host(full, measured, backend, reps: int, generations: int, log) -> d
     body_rng = np.random.default_rng(11)
     for s in states:
         c = s.cfg
-        s.population = [dataclasses.replace(m, body=random_body(body_rng, c.body.max_modules, c.control.n_controllers,
+        s.population = [dataclasses.replace(m, body=random_body(body_rng, late_modules or c.body.max_modules, c.control.n_controllers,
                                                                 c.body.brick_probability, geometry=c.body.geometry))
                         for m in s.population]
     for counted in (False, True, True):
@@ -496,7 +496,8 @@ def measure_host(full, measured, backend, reps: int, generations: int, log) -> d
     out["per_budget_late"] = {str(b): {k.removesuffix("_late"): float(np.median(v)) for k, v in samples[b].items() if k.endswith("_late")}
                               for b in budgets}
     out["late_growths"] = {str(b): len(samples[b].get("late_growths", [])) for b in budgets}
-    log("  generations of max-size bodies: " + ", ".join(
+    out["late_modules"] = late_modules or max(c.body.max_modules for c in measured)
+    log(f"  generations of {out['late_modules']}-module bodies: " + ", ".join(
         f"B={b} plan {v['plan'] * 1e3:.1f} / prepare {v['prepare'] * 1e3:.1f} / record {v['record'] * 1e3:.1f} ms"
         for b, v in out["per_budget_late"].items()))
     out["template_growths"] = growths()
@@ -787,7 +788,7 @@ def bench_backend(name: str, a, log) -> dict:
                                   else learn_here).items() if k.startswith("dispatch_")}
     log(f"[{name}] host work of the stream")
     load0 = os.getloadavg()[0]
-    host = measure_host(full, host_runs, backend, a.reps, max(2, a.host_generations), log)
+    host = measure_host(full, host_runs, backend, a.reps, max(2, a.host_generations), log, a.late_modules)
     host["load_average"] = [load0, os.getloadavg()[0]]  # 1-min load at its start and end (a shared machine)
     host_device = str(getattr(getattr(backend, "sim", None), "device", "") or "")
     buckets = getattr(backend, "buckets", None)
@@ -810,9 +811,9 @@ def bench_backend(name: str, a, log) -> dict:
         entry = {"runs": len(configs), **project_groups(configs, group_sim, learn, host["per_budget"])}
         for mode in a.overlap:
             entry[f"overlap {mode}"] = project_stream(configs, rollout, batch_host, learn, host, mode == "on", window, dispatch)
-        if host.get("per_budget_late"):  # every generation as costly as one of max-size bodies: an upper bound
+        if host.get("per_budget_late"):  # every generation as costly as one of late bodies (default max-size: an upper bound)
             late = dict(host, per_budget={b: {**v, **host["per_budget_late"].get(b, {})} for b, v in host["per_budget"].items()})
-            entry["overlap on, max-size bodies"] = project_stream(configs, rollout, batch_host, learn, late, True, window, dispatch)
+            entry["overlap on, late bodies"] = project_stream(configs, rollout, batch_host, learn, late, True, window, dispatch)
         projections[study.stem] = entry
     backend.close()
     sources = {
@@ -904,11 +905,12 @@ def print_tables(res: dict) -> None:
             if any(q["deferred_generations"].values()):
                 print(f"\ngenerations planned beside a rollout (slack): {q['deferred_generations']}")
         print(f"\ngroups in sequence: {sum(v['steps'] for v in p['groups'].values()):,} steps, {p['groups_hours']:.1f} h", flush=True)
-        for mode in ("overlap off", "overlap on", "overlap on, max-size bodies"):
+        for mode in ("overlap off", "overlap on", "overlap on, late bodies"):
             if mode in p:
                 q = p[mode]
                 ratio = {e["bodies"]: e["ratio"] for e in q["phases"]}
-                print(f"{study}, {mode}: {q['stream_hours']:.1f} h; host / rollout at 900 bodies "
+                label = f"overlap on, every generation of {res['host'].get('late_modules')}-module bodies" if mode.endswith("late bodies") else mode
+                print(f"{study}, {label}: {q['stream_hours']:.1f} h; host / rollout at 900 bodies "
                       f"{ratio.get(900, float('nan')) * 100:.1f} %, at 3300 {ratio.get(3300, float('nan')) * 100:.1f} %")
     print(f"\nbench took {res['bench_s']:.0f} s", flush=True)
 
@@ -927,6 +929,8 @@ def main() -> int:
                    "(not measured here), with the host work measured here")
     p.add_argument("--derive-here", action="store_true", help="with --gpu-figures: derive what mj_setConst would on this host "
                    "(the CPU's way) instead of on the device (the GPU host's way, the default)")
+    p.add_argument("--late-modules", type=int, help="module count of the bodies of the late-run host measurement "
+                   "(default: the most allowed, an upper bound)")
     p.add_argument("--gpu-backend", help="which backend's result of --gpu-figures to use (default: the backend measured)")
     p.add_argument("--overlap", default="off,on", help="the stream's schedule rule: on (slack runs plan beside the rollout), off, or both (default off,on)")
     p.add_argument("--out", type=Path, default=ROOT / "bench" / "stream.json")
