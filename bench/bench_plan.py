@@ -99,7 +99,7 @@ def main(argv=None) -> int:
     rows = []
     out = {"machine": platform.node(), "cpu_count": os.cpu_count(), "python": platform.python_version(), "argv": sys.argv[1:],
            "date": time.strftime("%Y-%m-%d %H:%M"), "package": str(Path(mjxevo.__file__).resolve().parent), "rows": rows}
-    print(f"| population | mean modules | make_offspring ms per generation of 10 | layout ms per body | rest_overlaps ms per body |\n|---|---|---|---|---|")
+    print("| population | mean modules | make_offspring ms per generation of 10 | layout ms per body | rest_overlaps ms per body |\n|---|---|---|---|---|")
     cases = [(f"after {g} generations of selection for size", lambda g=g: grown_population(g, a.seed)) for g in (0, 10, 60)]
     cases.append(("random max-size bodies", lambda: max_size_population(a.seed + 11)))
     for name, make in cases:

@@ -470,9 +470,9 @@ def measure_host(full, measured, backend, reps: int, generations: int, log, late
             log(f"  forced template growth: {t1 - t0:.2f} s, rewrite of {rows} live rows {t2 - t1:.2f} s")
     # Late in a run: the EA's bodies grow, and planning, preparing and recording a generation
     # of big bodies cost more (a 30-module body is laid out, checked and written in ~3x the
-    # time of an 8-module one).  Every measured run's members get random bodies of the most
-    # modules allowed, then one generation warms up (it grows the template for them) and two
-    # more are counted: ``per_budget_late``, the host work of generations of max-size bodies
+    # time of an 8-module one).  Every measured run's members get random bodies of
+    # ``late_modules`` modules (default the most allowed: an upper bound), then one generation
+    # warms up (it grows the template for them) and two more are counted: ``per_budget_late``
     # (a prepare that grew the template is left out: growths are projected as such).
     import dataclasses
 

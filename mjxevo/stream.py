@@ -38,8 +38,6 @@ from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
-import numpy as np
-
 from mjxevo.run.backends import backend_state, decide_backends, restore_backend, sim_settings
 from mjxevo.run.config import RunConfig, UsageError
 from mjxevo.run.generation import GenerationPlan, GenerationRecord, commit_generation, evaluations_per_body, plan_generation, record_generation, row_backends, write_generation

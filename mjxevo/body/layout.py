@@ -94,7 +94,7 @@ class _Tables:
             return a
 
         unit_x = np.array([1.0, 0.0, 0.0])
-        self.rot = [frozen(r.astype(float)) for r in ROTATIONS]
+        self.rot = list(_ROTATION_STACK)  # read-only rows of the stack
         self.rot_t = [r.T for r in self.rot]  # what `cluster.world_rot.T` was (a transposed view)
         ex = [r @ unit_x for r in self.rot]
         # (kind, rotation, face) -> where that face's slot lies from the module's centre

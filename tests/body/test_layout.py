@@ -10,7 +10,6 @@ clusters); nothing in the package runs it.
 from __future__ import annotations
 
 import numpy as np
-import pytest
 
 from mjxevo.body import random_body
 from mjxevo.body.genotype import Body
