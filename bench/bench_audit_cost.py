@@ -27,7 +27,7 @@ sys.path.insert(0, str(ROOT))
 from mjxevo import audit  # noqa: E402
 from mjxevo import config as C  # noqa: E402
 from mjxevo.run import RunConfig  # noqa: E402
-from mjxevo.sim.cpu import CpuPool  # noqa: E402
+from mjxevo.sim.backends.cpu import CpuPool  # noqa: E402
 from harness import write_json  # noqa: E402  (bench/ on the path)
 
 

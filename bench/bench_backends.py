@@ -1,14 +1,14 @@
 """Per-step latency and 30-s evaluations/s of every simulator path, side by side, one command.
 
 Rows are (impl, model, env, batch):
-  impl    warp        mjxevo.sim.warp_backend: MuJoCo Warp, one control tick (controller +
+  impl    warp        mjxevo.sim.backends.warp_backend: MuJoCo Warp, one control tick (controller +
                       physics substeps) per captured CUDA graph
           warp-t10    the same with 10 ticks per graph          } padded hills, two batches:
           warp-sap    sweep-and-prune broadphase (not NXN)      } what graphs and
           warp-eager  every kernel launched from Python         } broadphase buy
           mjx-warp    mjx.put_model(m, impl="warp"): one FFI call per physics step in lax.scan
-          mjx-jax     MJX's JAX implementation (mjxevo.sim.mjx_backend), as shipped
-          mujoco      MuJoCo C on all host cores (mjxevo.sim.cpu pool), full 30-s evaluations;
+          mjx-jax     MJX's JAX implementation (mjxevo.sim.backends.mjx_backend), as shipped
+          mujoco      MuJoCo C on all host cores (mjxevo.sim.backends.cpu pool), full 30-s evaluations;
                       a batch of B bodies takes ceil(B / cores) evaluation times
   model   padded      the batch cycles through --distinct random bodies in one template
           raw         one fixed (median) body in its own unpadded template, replicated
@@ -98,7 +98,7 @@ def _batch_bodies(s, model: str, batch: int):
 
 
 def _warp_rows(s, impl, model, env, batch):
-    from mjxevo.sim.warp_backend import WarpSimulator
+    from mjxevo.sim.backends.warp_backend import WarpSimulator
 
     extra = WARP_VARIANTS.get(impl, {})
     sim = WarpSimulator(s["body"], s["terrain"](env), s["physics"], s["control"], s["fit"], batch_size=batch, **_template_kwargs(model), **extra)
@@ -120,7 +120,7 @@ def _warp_rows(s, impl, model, env, batch):
 def _mjx_jax_rows(s, impl, model, env, batch):
     import jax
 
-    from mjxevo.sim.mjx_backend import MjxSimulator
+    from mjxevo.sim.backends.mjx_backend import MjxSimulator
 
     sim = MjxSimulator(s["body"], s["terrain"](env), s["physics"], s["control"], s["fit"], batch_size=batch, **_template_kwargs(model))
     bodies, learned, context = _batch_bodies(s, model, batch)
@@ -140,7 +140,7 @@ def _mjx_warp_rows(s, impl, model, env, batch):
     from mujoco import mjx
 
     from mjxevo.control import control_step, decode_genes
-    from mjxevo.sim.warp_backend import WarpSimulator, contact_capacity
+    from mjxevo.sim.backends.warp_backend import WarpSimulator, contact_capacity
 
     np = s["np"]
     # The host derives what mj_setConst derives (the rows go to MJX as they are, without a load's set_const).
@@ -199,7 +199,7 @@ def _mujoco_rows(s, a, deadline):
     from mjxevo.body.mjcf import body_to_mjcf
     from mjxevo.config import ControlConfig
     from mjxevo.control import hinge_genes
-    from mjxevo.sim.cpu import CpuJob, CpuPool
+    from mjxevo.sim.backends.cpu import CpuJob, CpuPool
 
     workers = a.cpu_workers or len(os.sched_getaffinity(0))
     control30 = ControlConfig(duration=30.0)

@@ -42,7 +42,7 @@ def main() -> int:
 
     import jax
 
-    from mjxevo.sim.mjx_backend import MjxSimulator
+    from mjxevo.sim.backends.mjx_backend import MjxSimulator
 
     physics = PHYSICS_PRESETS[a.physics]
     cap = physics.max_contacts

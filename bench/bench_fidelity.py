@@ -34,7 +34,7 @@ from mjxevo.control import hinge_genes  # noqa: E402
 def _evaluate(task):
     import mujoco
 
-    from mjxevo.sim.cpu import CpuJob, compiled_model, rollout
+    from mjxevo.sim.backends.cpu import CpuJob, compiled_model, rollout
 
     xml, genes, neighbours, perturb = task
     model = compiled_model(xml)
@@ -93,7 +93,7 @@ def main() -> int:
                 print(f"{env:6} {name:16} {secs[name]:7.3f} s/eval  rho={row.get('spearman_vs_reference', 1.0):.3f}  nonfinite={nonfinite}", flush=True)
                 write_json(a.out, result)
             if a.mjx:
-                from mjxevo.sim.mjx_backend import MjxSimulator
+                from mjxevo.sim.backends.mjx_backend import MjxSimulator
 
                 physics = PHYSICS_PRESETS[a.mjx_preset]
                 sim = MjxSimulator(body_cfg, TerrainConfig(env), physics, ControlConfig(), FitnessConfig(), batch_size=a.pairs)

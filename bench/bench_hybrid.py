@@ -140,7 +140,7 @@ def main() -> int:
 
     from mjxevo.sim import MujocoBackend, WarpBackend
     from mjxevo.sim import calibrate as cal
-    from mjxevo.sim.hybrid import HybridBackend, default_cpu_workers
+    from mjxevo.sim.backends.hybrid import HybridBackend, default_cpu_workers
 
     if os.environ.get("WARP_CACHE_PATH"):
         import warp as wp

@@ -48,7 +48,7 @@ def child(env: str, batches: list[int], unroll: int, duration: float) -> list[di
 
     from mjxevo.body import random_body
     from mjxevo.config import PHYSICS_PRESETS, BodyConfig, ControlConfig, FitnessConfig, TerrainConfig
-    from mjxevo.sim.mjx_backend import MjxSimulator
+    from mjxevo.sim.backends.mjx_backend import MjxSimulator
 
     physics = PHYSICS_PRESETS["fast"]
     control = ControlConfig(duration=duration)

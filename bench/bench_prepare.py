@@ -1,7 +1,7 @@
 """Host work of a template backend: preparing new bodies, and a template growth (issue 19).
 
 `prepare` is what a study's host does for every new body on the warp and mjx backends: fit
-it into the template and write its rows (mjxevo.sim.writer).  Measured in CPU seconds of
+it into the template and write its rows (mjxevo.sim.templates.writer).  Measured in CPU seconds of
 this process (one core; the machine may be shared), for new bodies made as evolution makes
 them (random bodies of --modules modules, validated with the module geometry, so their
 layouts are kept from their validation), in chunks of 10 (a run's offspring) and 100:
@@ -41,7 +41,7 @@ def cpu() -> float:
 
 def make_backend(name: str, terrain, batch: int):
     """``warp-device`` / ``mjx-device``: the backend as on a GPU, where what mj_setConst
-    would derive is derived on the device (MuJoCo Warp's set_const; mjxevo.sim.derive for
+    would derive is derived on the device (MuJoCo Warp's set_const; mjxevo.sim.templates.derive for
     MJX) and the host writes the values only (the host's share of prepare; on this CPU both
     backends derive on the host, which is faster here)."""
     from mjxevo.config import BodyConfig, ControlConfig, FitnessConfig, physics_preset

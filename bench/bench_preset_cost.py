@@ -4,8 +4,8 @@ For every preset (registered in mjxevo.config, or a candidate of bench_evolved_f
 and batch size: a padded heterogeneous batch of random valid bodies (5-15 modules, 4
 controller sets, self-collision on) is rolled out for ``--duration`` simulated seconds on
 
-- MJX (JAX implementation, ``mjxevo.sim.mjx_backend.MjxSimulator``), and
-- MuJoCo Warp (``mjxevo.sim.warp_backend.WarpSimulator``) when that module exists (helper
+- MJX (JAX implementation, ``mjxevo.sim.backends.mjx_backend.MjxSimulator``), and
+- MuJoCo Warp (``mjxevo.sim.backends.warp_backend.WarpSimulator``) when that module exists (helper
   i11's backend; skipped with a note otherwise),
 
 after one compiling rollout; the best of ``--repeats`` timed rollouts is reported as ms per
@@ -37,11 +37,11 @@ from harness import write_json  # noqa: E402  (bench/ on the path)
 
 
 def _simulators():
-    from mjxevo.sim.mjx_backend import MjxSimulator
+    from mjxevo.sim.backends.mjx_backend import MjxSimulator
 
     sims = {"mjx": MjxSimulator}
     try:
-        from mjxevo.sim.warp_backend import WarpSimulator
+        from mjxevo.sim.backends.warp_backend import WarpSimulator
 
         sims["warp"] = WarpSimulator
     except ImportError as e:  # the Warp backend is not merged (or warp is missing)

@@ -149,7 +149,7 @@ def cull(a) -> list[dict]:
 
 
 def cost_c(a) -> list[dict]:
-    from mjxevo.sim.cpu import CpuJob, rollout
+    from mjxevo.sim.backends.cpu import CpuJob, rollout
 
     rows = []
     for env in a.envs.split(","):
@@ -169,7 +169,7 @@ def cost_c(a) -> list[dict]:
 def mjx_cost(a) -> list[dict]:
     import jax
 
-    from mjxevo.sim.mjx_backend import MjxSimulator
+    from mjxevo.sim.backends.mjx_backend import MjxSimulator
 
     rows = []
     control = C.ControlConfig(duration=a.duration)

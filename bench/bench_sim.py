@@ -83,8 +83,8 @@ def main() -> int:
     p.add_argument("--out", type=Path, default=Path("bench/sim.json"))
     a = p.parse_args()
 
-    from mjxevo.sim.cpu import CpuJob, CpuPool
-    from mjxevo.sim.mjx_backend import MjxSimulator, compile_count
+    from mjxevo.sim.backends.cpu import CpuJob, CpuPool
+    from mjxevo.sim.backends.mjx_backend import MjxSimulator, compile_count
     from mjxevo.body.mjcf import body_to_mjcf
     from mjxevo.control import hinge_genes
 

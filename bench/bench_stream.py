@@ -69,6 +69,7 @@ Prints tables and writes JSON.
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import os
 import platform
@@ -510,11 +511,35 @@ def measure_host(full, measured, backend, reps: int, generations: int, log, late
 # ---- the two schedules, replayed ------------------------------------------------------------------
 
 
+@functools.lru_cache(maxsize=None)
+def _steps(budget: int) -> int:
+    """Sequential steps of a generation: the LHS rows in one (`lifetime.learning_steps`)."""
+    from mjxevo.config import LearnConfig
+    from mjxevo.lifetime import learning_steps
+
+    return learning_steps(LearnConfig(budget=budget))
+
+
+@functools.lru_cache(maxsize=None)
+def _step_rows(budget: int, step_in_generation: int) -> int:
+    """Vectors per body a step of a chunk evaluates: its LHS rows at step 0, else 1."""
+    from mjxevo.config import LearnConfig
+    from mjxevo.lifetime import lhs_rows
+
+    return max(1, lhs_rows(LearnConfig(budget=budget))) if step_in_generation == 0 else 1
+
+
 def _bo_kind(budget: int, step_in_generation: int) -> str | None:
-    """Which learner work a step of a chunk costs: random (B=1), the LHS design (no GP), UCB."""
+    """Which learner work a step of a chunk costs: random (B=1), the LHS design (no GP; step
+    0, with every LHS row: `_bo_cost` counts one per row), UCB."""
     if budget == 1:
         return "random"
-    return "design" if step_in_generation < max(1, budget // 10) else "ucb"
+    return "design" if step_in_generation == 0 else "ucb"
+
+
+def _bo_cost(bo_s: dict, budget: int, step_in_generation: int, n: int) -> float:
+    """Learner seconds of a chunk of ``n`` at this step (the LHS step: a tell per row)."""
+    return _step_rows(budget, step_in_generation) * bo_s[_bo_kind(budget, step_in_generation)](n)
 
 
 def _bo_seconds(learn: dict) -> dict:
@@ -541,14 +566,17 @@ def project_groups(configs, group_sim: dict, learn: dict, host: dict) -> dict:
         sim_step = group_sim[env]
         h = host[str(budget)]
         per_gen_host = n * (h["plan"] + h["record"] + h["transaction"] + h["checkpoint"])
+        steps = _steps(budget)
+        # A step: one rollout of the group's chunk per vector of each body (the LHS step: one per row).
+        step_s = [_step_rows(budget, s) * sim_step + _bo_cost(bo_s, budget, s, width) for s in range(steps)]
         seconds = 0.0
         for g in range(generations + 1):
             chunks = gen0_chunks if g == 0 else 1
-            seconds += chunks * sum(sim_step + bo_s[_bo_kind(budget, s)](width) for s in range(budget))
+            seconds += chunks * sum(step_s)
             plan = n * (h["plan0"] - h["plan"]) if g == 0 else 0.0
             seconds += per_gen_host + plan + chunks * h["prepare"] * width / offspring  # prepare grows with bodies
-        steady = sim_step + np.mean([bo_s[_bo_kind(budget, s)](width) for s in range(budget)]) + (per_gen_host + h["prepare"] * width / offspring) / budget
-        groups[f"{env}-b{budget}"] = {"steps": (gen0_chunks + generations) * budget, "hours": seconds / 3600, "steady_s_per_step": float(steady), "width": width}
+        steady = np.mean(step_s) + (per_gen_host + h["prepare"] * width / offspring) / steps
+        groups[f"{env}-b{budget}"] = {"steps": (gen0_chunks + generations) * steps, "hours": seconds / 3600, "steady_s_per_step": float(steady), "width": width}
     return {"groups": groups, "groups_hours": sum(g["hours"] for g in groups.values())}
 
 
@@ -653,15 +681,15 @@ def project_stream(configs, rollout, batch_host, learn: dict, host: dict, overla
         for k in active:
             st = state[k]
             chunks = chunks_of(k, st["gen"])
-            rows += chunks * k[4]
-            pieces["learner"] += chunks * bo_s[_bo_kind(k[1], st["step"])](k[4])
-            learner_host += chunks * host_part[_bo_kind(k[1], st["step"])](k[4])
+            rows += chunks * k[4] * _step_rows(k[1], st["step"])
+            pieces["learner"] += chunks * _bo_cost(bo_s, k[1], st["step"], k[4])
+            learner_host += chunks * _bo_cost(host_part, k[1], st["step"], k[4])
         writer = 0.0
         committed = []
         for k in active:
             st, budget, generations = state[k], k[1], k[2]
             st["step"] += 1
-            if st["step"] == budget:  # committed: recorded in the main thread, written by the writer
+            if st["step"] == _steps(budget):  # committed: recorded in the main thread, written by the writer
                 h = per[str(budget)]
                 pieces["record"] += count[k] * h["record"]
                 writer += count[k] * (h["transaction"] + h["checkpoint"])
@@ -670,11 +698,11 @@ def project_stream(configs, rollout, batch_host, learn: dict, host: dict, overla
                     del state[k]
                 else:
                     committed.append(k)
-        longest = max(((k[2] + 1 - st["gen"]) * k[1] - st["step"] for k, st in state.items()), default=0)
+        longest = max(((k[2] + 1 - st["gen"]) * _steps(k[1]) - st["step"] for k, st in state.items()), default=0)
         crit_start, over_start = set(), set()
         for k in committed:
             st = state[k]
-            if overlap and (k[2] + 1 - st["gen"]) * (k[1] + 1) <= longest:  # slack: planned during the next rollout
+            if overlap and (k[2] + 1 - st["gen"]) * (_steps(k[1]) + 1) <= longest:  # slack: planned during the next rollout
                 st["join"] = t + 2
                 over_start.add(k)
                 deferrals[k] += 1

@@ -70,8 +70,8 @@ def _flatten(trace: dict, prefix: str = "") -> dict[str, tuple[float, int]]:
 def measure(kind: str, env: str, worlds: int, steps: int, s: dict, device: str | None, broadphase: str | None = None) -> dict:
     import warp as wp
 
-    from mjxevo.sim.warp_backend import WarpSimulator
-    from mjxevo.sim.warp_program import mjw
+    from mjxevo.sim.backends.warp_backend import WarpSimulator
+    from mjxevo.sim.backends.warp_program import mjw
     from mujoco.mjx.third_party.mujoco_warp._src import warp_util
 
     template = bench_backends._template_kwargs("padded" if kind.startswith("padded") else "raw")

@@ -1,7 +1,7 @@
 """Issue 19 on a GPU: what mj_setConst derives, derived for an MJX batch on the device.
 
 The MJX backend on a GPU writes a body's values on the host and derives the rest on the device
-(mjxevo.sim.derive).  This checks, on the default JAX device, that every leaf of a batch of
+(mjxevo.sim.templates.derive).  This checks, on the default JAX device, that every leaf of a batch of
 random bodies (flat and box hills in one batch) equals the compiler's to float32 tolerance
 (tests/sim/test_derive.py does the same on the CPU), and times the derivation of a batch of
 --worlds worlds (device seconds a submit spends on it, after its compile).
@@ -37,7 +37,7 @@ def main() -> int:
 
     from mjxevo.body import random_body
     from mjxevo.config import BodyConfig, ControlConfig, FitnessConfig, TerrainConfig, physics_preset
-    from mjxevo.sim.mjx_backend import MjxSimulator
+    from mjxevo.sim.backends.mjx_backend import MjxSimulator
 
     body, hills, flat = BodyConfig(), TerrainConfig(name="hills"), TerrainConfig(name="flat")
     rng = np.random.default_rng(3)

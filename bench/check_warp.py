@@ -43,8 +43,8 @@ def main() -> int:
     from mjxevo.body.mjcf import body_to_mjcf
     from mjxevo.config import PHYSICS_PRESETS, BodyConfig, ControlConfig, FitnessConfig, PhysicsConfig, TerrainConfig
     from mjxevo.control import hinge_genes
-    from mjxevo.sim.cpu import CpuJob, rollout
-    from mjxevo.sim.warp_backend import WarpSimulator
+    from mjxevo.sim.backends.cpu import CpuJob, rollout
+    from mjxevo.sim.backends.warp_backend import WarpSimulator
 
     # Euler: under implicitfast MuJoCo C and MuJoCo Warp treat the velocity servo's implicit
     # damping differently while the joint torque limit clamps (tests/sim/test_warp_backend.py).

@@ -55,6 +55,13 @@ for step in "$@"; do
       python3 bench/slice_summary.py /tmp/slice --seconds ${SLICE_S:-300} --log "$OUT/slice-log.txt" --out "$OUT/slice.json" 2>&1 | tee -a "$OUT/log.txt" ;;
     prepare)  # issue 19: host work of the warp backend per new body and per template growth (one process, one core)
       log prepare; timeout ${PREPARE_BOX:-300} python3 bench/bench_prepare.py --backends ${PREPARE_BACKENDS:-warp} ${PREPARE_ARGS:-} --out "$OUT/prepare.json" 2>&1 | grep -v -i "^warp\|^module " | tee -a "$OUT/log.txt" ;;
+    classes)  # issue 29 item 3: one template vs per-terrain vs template classes side by side (own streams), 30-s rollouts, + raw-median
+      for w in ${CLASSES_WORLDS:-900}; do
+        log "classes $w worlds ${CLASSES_ARGS:-}"
+        timeout ${CLASSES_BOX:-300} python3 bench/bench_classes.py --worlds $w --rollout --sequential --kernel-cache /tmp/warp-cache ${CLASSES_ARGS:-} --out "$OUT/classes-$w${CLASSES_TAG:-}.json" 2>&1 | grep -v -i "^warp\|^module " | tee -a "$OUT/log.txt"
+      done ;;
+    step)  # issue 29 item 1: where a steady 900-body step of the study goes (bench/paper-steady.toml), + replay + raw; STEP_ARGS (--own-flat, --ticks N, --study)
+      log "step ${STEP_ARGS:-}"; timeout ${STEP_BOX:-300} python3 bench/bench_gpu_step.py --kernel-cache /tmp/warp-cache ${STEP_ARGS:-} --out "$OUT/step${STEP_TAG:-}.json" 2>&1 | grep -v -i "^warp\|^module " | tee -a "$OUT/log.txt" ;;
     cache) tar czf "$OUT/warp-cache.tgz" -C /tmp warp-cache && ls -la "$OUT/warp-cache.tgz" ;;
     sim) log sim; timeout 330 python3 bench/bench_sim.py --batches 1,1024,8192,32768 --envs flat,hills --duration 1 --distinct 256 --cpu-workers 16 --time-budget 290 --out "$OUT/sim.json" 2>&1 | grep -v -i warp | tee -a "$OUT/log.txt" ;;
     sim2) log sim2; timeout 540 python3 bench/bench_sim.py --batches 1,1024,8192,32768 --envs flat,hills --duration 1 --distinct 256 --cpu-workers 16 --cpu-evals 256 --cpu-duration 30 --time-budget 480 --out "$OUT/sim2.json" 2>&1 | grep -v -i warp | tee -a "$OUT/log.txt" ;;

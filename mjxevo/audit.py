@@ -116,7 +116,7 @@ def jobs(phys: RunPhysics, elites: list[Elite]) -> dict[str, list]:
     from mjxevo.body.genotype import Body
     from mjxevo.body.mjcf import body_to_mjcf
     from mjxevo.control import hinge_genes
-    from mjxevo.sim.cpu import CpuJob
+    from mjxevo.sim.backends.cpu import CpuJob
 
     clearance = phys.fitness.spawn_clearance
     setups = {"replay": (phys.own, clearance), "own_perturbed": (phys.own, clearance + PERTURBATION), "reference": (phys.reference, clearance)}
@@ -134,8 +134,8 @@ def jobs(phys: RunPhysics, elites: list[Elite]) -> dict[str, list]:
 
 
 def _timed_job(job) -> tuple[float, bool, float]:
-    """One rollout in a pool worker (`mjxevo.sim.cpu`'s settings): fitness, non-finite, CPU s."""
-    from mjxevo.sim import cpu
+    """One rollout in a pool worker (`mjxevo.sim.backends.cpu`'s settings): fitness, non-finite, CPU s."""
+    from mjxevo.sim.backends import cpu
 
     control, fitness_cfg, joint_range = cpu._WORKER_SETTINGS
     t0 = time.process_time()
@@ -159,9 +159,9 @@ def pool_of(backend):
 
 
 def run_jobs(pool, joblist: list) -> tuple[np.ndarray, np.ndarray]:
-    """(fitness, CPU s) of every job, over ``pool`` (a `mjxevo.sim.cpu.CpuPool`), one job at a time
+    """(fitness, CPU s) of every job, over ``pool`` (a `mjxevo.sim.backends.cpu.CpuPool`), one job at a time
     per worker (the reference's jobs are long: no chunks)."""
-    from mjxevo.sim import cpu
+    from mjxevo.sim.backends import cpu
 
     if not joblist:
         return np.zeros(0), np.zeros(0)
@@ -203,7 +203,7 @@ def run_audits(items: list[tuple[dict, sqlite3.Connection]], pools: list | None 
     run has no generation.  ``pools[i]``: a MuJoCo C pool to use for item i (None: one made
     here, ``workers`` processes, shared by the items of the same settings and closed after).
     All jobs of one pool go in one map, the reference's (longest) first."""
-    from mjxevo.sim.cpu import CpuPool
+    from mjxevo.sim.backends.cpu import CpuPool
 
     pools = list(pools) if pools is not None else [None] * len(items)
     plans, out = [], [None] * len(items)
@@ -385,7 +385,7 @@ class Auditor:
         key = _settings_key(phys.control, phys.fitness, phys.body.geometry.joint_range)
         pool = pool_of(backend)
         if pool is None or _settings_key(*pool.settings) != key:
-            from mjxevo.sim.cpu import CpuPool
+            from mjxevo.sim.backends.cpu import CpuPool
 
             pool = self.own_pools.get(key) or self.own_pools.setdefault(
                 key, CpuPool(phys.control, phys.fitness, phys.body.geometry.joint_range, self.workers))
@@ -395,7 +395,7 @@ class Auditor:
         t0 = time.perf_counter()
         workers = pool._ensure()
         if workers is None:  # one worker: in this process, now
-            from mjxevo.sim import cpu
+            from mjxevo.sim.backends import cpu
 
             cpu._init_worker(pool.settings)
             handle = [_timed_job(j) for j in joblist]

@@ -3,7 +3,9 @@
 Glue between `mjxevo.learn` (pure batched BO state) and `mjxevo.sim` (backends): the
 bodies of a generation (of every run batched in this process) are cut into chunks of
 the backend's fixed batch size, padded so shapes never change (no recompiles), and every
-BO step evaluates one candidate per body in a single batched rollout.  A chunk's learning
+BO step evaluates one candidate per body in a single batched rollout; the first step
+evaluates every body's Latin-hypercube rows at once (they depend on nothing learned), so a
+body's learning takes `learning_steps` sequential steps, not its budget.  A chunk's learning
 is a generator (`chunk_learning`), so one driver can run it alone (`drive`, the lockstep
 path) and `mjxevo.stream` can keep the chunks of many runs in flight at once.
 """
@@ -71,6 +73,19 @@ def bo_config(cfg: LearnConfig) -> bo.BOConfig:
     )
 
 
+def lhs_rows(cfg: LearnConfig) -> int:
+    """Latin-hypercube rows of a body's BO (max(1, B // 10)), all evaluated in its learning's
+    first step; 0 without any (B = 1, evosearch)."""
+    return 0 if cfg.learner == "evosearch" else bo_config(cfg).n_init
+
+
+def learning_steps(cfg: LearnConfig) -> int:
+    """Sequential steps of a body's learning: its evaluations, its Latin-hypercube rows
+    counted as one step (B=30: 28, B=50: 46; B=1 and evosearch: 1)."""
+    evaluations = 1 if cfg.learner == "evosearch" else cfg.budget
+    return evaluations - max(lhs_rows(cfg) - 1, 0)
+
+
 def chunk_slices(n_bodies: int, size: int) -> list[slice]:
     """Consecutive chunks of at most ``size`` bodies (the last one may be short)."""
     return [slice(start, min(start + size, n_bodies)) for start in range(0, n_bodies, size)]
@@ -98,50 +113,74 @@ def learn_bodies(backend, bodies: list[Body], keys: np.ndarray, cfg: LearnConfig
 
 
 def _evaluator(backend, handle, n_bodies: int, on_evaluated):
-    def evaluate(x):
-        result = backend.evaluate(handle, x)
+    def evaluate(proposal: "Proposal"):
+        if proposal.rows == 1:
+            result = backend.evaluate(handle, proposal.vectors())
+        else:  # the LHS step: each row of every body, in one call (the handle once per row)
+            result = joined(backend.evaluate_many(proposal.requests(handle)))
         if on_evaluated is not None:
-            on_evaluated(n_bodies)
+            on_evaluated(n_bodies * proposal.rows)
         return result
 
     return evaluate
 
 
 class Proposal:
-    """The controller vectors a chunk's learner proposes, [bodies, D_MAX] float32, read off
-    the device only when `vectors` is first called.  The learner's tell and propose are
+    """The controller vectors a chunk's learner proposes, read off the device only when
+    `vectors` is first called: one per body ([size, D_MAX] ``x``), or ``rows`` per body
+    ([rows, size, D_MAX] ``x``: the Latin-hypercube step).  The learner's tell and propose are
     dispatched without waiting (JAX runs them asynchronously), so a driver can send every
     chunk its results, do other host work while the device (or JAX's CPU threads) computes
     the proposals, and wait only when it hands them to the simulator."""
 
-    __slots__ = ("_x", "_n", "_vectors")
+    __slots__ = ("_x", "_n", "rows", "_vectors")
 
     def __init__(self, x, n_bodies: int):
         self._x, self._n, self._vectors = x, n_bodies, None
+        self.rows = int(x.shape[0]) if x.ndim == 3 else 1
 
     def __len__(self) -> int:
-        return self._n
+        """Evaluations it asks for: rows x bodies."""
+        return self._n * self.rows
 
     def vectors(self) -> np.ndarray:
+        """[rows x bodies, D_MAX] float32: row j's block holds every body's j-th vector."""
         if self._vectors is None:
-            self._vectors, self._x = np.asarray(self._x, np.float32)[: self._n], None
+            x = np.asarray(self._x, np.float32)
+            self._vectors = x[: self._n] if self.rows == 1 else x[:, : self._n].reshape(-1, x.shape[-1])
+            self._x = None
         return self._vectors
+
+    def requests(self, handle) -> list[tuple[object, np.ndarray]]:
+        """One backend request per row, each of the handle's bodies (the same handle ``rows``
+        times: a body's result depends only on the body and its vector); `joined` puts their
+        results back into the order `vectors` has."""
+        v, n = self.vectors(), self._n
+        return [(handle, v[j * n : (j + 1) * n]) for j in range(self.rows)]
+
+
+def joined(results: list[tuple[np.ndarray, np.ndarray]]) -> tuple[np.ndarray, np.ndarray]:
+    """The (fitness, nonfinite) of a proposal's `requests`, concatenated in their order."""
+    if len(results) == 1:
+        return results[0]
+    return np.concatenate([f for f, _ in results]), np.concatenate([b for _, b in results])
 
 
 # A chunk's learning as a resumable computation: it yields the controller vectors it wants
-# evaluated (a `Proposal` of [n_bodies, D_MAX] float32, one per body) and is sent (fitness
-# [n_bodies], nonfinite [n_bodies]) back; its return value is the chunk's outcomes.  `drive`
+# evaluated (a `Proposal`: one per body, or its Latin-hypercube rows per body at once) and is
+# sent (fitness, nonfinite) back, each [len(proposal)] in the order of `Proposal.vectors`;
+# its return value is the chunk's outcomes.  `drive`
 # runs one to the end against one backend handle (the lockstep path); mjxevo.stream keeps
 # many in flight and merges their requests into one rollout per step.
 ChunkLearning = Generator[Proposal, "tuple[np.ndarray, np.ndarray]", "list[BodyOutcome]"]
 
 
 def drive(learning: ChunkLearning, evaluate) -> list[BodyOutcome]:
-    """Run a chunk's learning to the end with ``evaluate(x) -> (fitness, nonfinite)``."""
+    """Run a chunk's learning to the end with ``evaluate(proposal) -> (fitness, nonfinite)``."""
     try:
         x = next(learning)
         while True:
-            x = learning.send(evaluate(x.vectors()))
+            x = learning.send(evaluate(x))
     except StopIteration as done:
         return done.value
 
@@ -164,11 +203,15 @@ def chunk_learning(bodies: list[Body], keys: np.ndarray, cfg: LearnConfig, size:
     nonfinite = np.zeros(size, int)
 
     def objective(x):
-        f, bad = yield Proposal(x, n_real)
-        nonfinite[:n_real] += bad
-        full = np.zeros(size)
-        full[:n_real] = f
-        return full
+        """Yield ``x`` ([size, D_MAX], or [rows, size, D_MAX]); the fitness of the same shape
+        less the last axis (padding rows 0)."""
+        proposal = Proposal(x, n_real)
+        f, bad = yield proposal
+        rows = proposal.rows
+        nonfinite[:n_real] += np.asarray(bad).reshape(rows, n_real).sum(axis=0)
+        full = np.zeros((rows, size))
+        full[:, :n_real] = np.asarray(f).reshape(rows, n_real)
+        return full if x.ndim == 3 else full[0]
 
     if cfg.learner == "evosearch":
         genes = _inherited_batch(bodies, dims, size)
@@ -183,7 +226,16 @@ def chunk_learning(bodies: list[Body], keys: np.ndarray, cfg: LearnConfig, size:
             first = _inherited_batch(bodies, dims, size)
             design = state.initial_design.at[:, 0].set(jnp.asarray(first, state.initial_design.dtype))
             state = dataclasses.replace(state, initial_design=design)
-        for _ in range(config.budget):
+        steps = config.budget
+        if config.n_init > 1:
+            # The LHS rows depend on nothing learned: every row of every body in one step, then
+            # told one by one in their order, as `propose` hands them out (the same GP data).
+            x = jnp.swapaxes(state.initial_design[:, : config.n_init], 0, 1)  # [n_init, size, D_MAX]
+            f = yield from objective(x)
+            for j in range(config.n_init):
+                state = bo.tell_jit(state, x[j], jnp.asarray(f[j], state.y.dtype))
+            steps -= config.n_init
+        for _ in range(steps):
             x = bo.propose_jit(state, config)
             f = yield from objective(x)  # read off the device when the simulator needs it
             state = bo.tell_jit(state, x, jnp.asarray(f, state.y.dtype))

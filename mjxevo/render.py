@@ -5,8 +5,8 @@
 
 Everything comes from the run's database: the config (meta 'config'), the body (the
 individual's genotype) and its controller (its learned_params, i.e. its best learning
-sample).  The body is simulated with MuJoCo C exactly as `mjxevo.sim.cpu.rollout` does
-(`mjxevo.sim.cpu.rollout` with an observer: each 20 Hz control tick: touch, `control_step`, ctrl, mj_step
+sample).  The body is simulated with MuJoCo C exactly as `mjxevo.sim.backends.cpu.rollout` does
+(`mjxevo.sim.backends.cpu.rollout` with an observer: each 20 Hz control tick: touch, `control_step`, ctrl, mj_step
 substeps) and one frame is rendered per control tick (20 fps) by `mujoco.Renderer`,
 with a camera tracking the core, on a checker ground of 0.5-m squares (the terrain's
 looks only), each frame captioned with the simulated time and the distance walked.
@@ -164,7 +164,7 @@ def simulate_frames(xml: str, genes, neighbours, control, fitness_cfg, joint_ran
 
     import mujoco
 
-    from mjxevo.sim.cpu import CpuJob, rollout
+    from mjxevo.sim.backends.cpu import CpuJob, rollout
 
     if duration is not None:
         control = dataclasses.replace(control, duration=float(duration))

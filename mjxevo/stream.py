@@ -5,7 +5,9 @@ used to run its groups one after another, so its wall time was the sum of the gr
 sequential BO steps.  A `Stream` keeps every run of a study in flight in one process.
 At every *step* it collects each run's pending evaluations (the next BO step of each chunk
 of each run's current generation: a B=1 run's whole generation, a B=30 run's 17th BO
-step, a chunk of an initial population) and hands them to the backend in ONE
+step, a chunk of an initial population; a chunk's first step of B >= 20 holds its bodies'
+Latin-hypercube rows, all of them, so a generation of B=30 takes 28 steps, of B=50 46:
+`lifetime.learning_steps`) and hands them to the backend in ONE
 `evaluate_many` call, i.e. one rollout of up to hundreds of bodies.  Runs with fewer
 sequential steps per generation advance more generations meanwhile; nothing waits for
 the slowest run but the end of the study.
@@ -38,9 +40,9 @@ from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
-from mjxevo.run.backends import backend_state, decide_backends, restore_backend, sim_settings
-from mjxevo.run.config import RunConfig, UsageError
-from mjxevo.run.generation import GenerationPlan, GenerationRecord, commit_generation, evaluations_per_body, plan_generation, record_generation, row_backends, write_generation
+from mjxevo.run.backends import backend_state, build_backends, restore_backend, stream_configs
+from mjxevo.run.config import RunConfig
+from mjxevo.run.generation import GenerationPlan, GenerationRecord, commit_generation, evaluations_per_body, learning_steps, plan_generation, record_generation, row_backends, write_generation
 from mjxevo.run.progress import hms
 from mjxevo.run.state import RunState
 from mjxevo.stream_progress import PROGRESS_INTERVAL, StreamProgress  # run_stream reads PROGRESS_INTERVAL here (tests set it)
@@ -52,10 +54,11 @@ class _Chunk:
     bodies: list
     handle: object
     learning: object  # lifetime.ChunkLearning
-    evaluations: int  # per body, all told: the step with which its learning ends
+    last_step: int  # its steps all told: the step with which its learning ends (`lifetime.learning_steps`)
     request: object | None = None  # the vectors it waits to have evaluated (a lifetime.Proposal)
     outcomes: list | None = None
-    steps: int = 0  # evaluations done per body
+    steps: int = 0  # steps done
+    evaluated: int = 0  # evaluations done per body (an LHS step does several)
 
 
 @dataclass
@@ -82,13 +85,18 @@ class StreamRun:
     def evals_per_body(self) -> int:
         return evaluations_per_body(self.state.cfg.learn)
 
+    @property
+    def steps_per_body(self) -> int:
+        """Sequential steps of a generation (`lifetime.learning_steps`: B=30 28, B=50 46)."""
+        return learning_steps(self.state.cfg.learn)
+
     def remaining_steps(self) -> int:
         """Sequential steps this run still needs (its generations one after another; the
         chunks of one generation run side by side)."""
         cfg = self.state.cfg
-        left = max(0, cfg.generations + 1 - self.state.next_generation) * self.evals_per_body
+        left = max(0, cfg.generations + 1 - self.state.next_generation) * self.steps_per_body
         if self.flight is not None:
-            left -= min(self.evals_per_body, self.flight_steps_done())
+            left -= min(self.steps_per_body, self.flight_steps_done())
         return left
 
     def remaining_generations(self) -> int:
@@ -110,7 +118,7 @@ class StreamRun:
         return max(0, planned * self.evals_per_body - self.state.evaluations - self.flight_evaluations())
 
     def flight_evaluations(self) -> int:
-        return sum(c.steps * len(c.bodies) for c in self.flight.chunks) if self.flight else 0
+        return sum(c.evaluated * len(c.bodies) for c in self.flight.chunks) if self.flight else 0
 
 
 class Writer:
@@ -190,6 +198,7 @@ class Stream:
         self.evaluations = 0
         self.last_rows = 0
         self.device_seconds = 0.0  # how long the backends' devices (or pools) were busy
+        self.load_seconds = 0.0  # of which the devices spent loading rows (MuJoCo Warp: set_const included)
         self._phase = "starting"
         self._in_flight: list = []  # the submissions of the step under way
         # Seconds by kind, reported at the end: planning (EA), preparing bodies, learning (BO
@@ -209,6 +218,8 @@ class Stream:
     def step(self) -> bool:
         """Start what must start, evaluate everything pending once (starting the runs with
         slack meanwhile), commit what finished.  Returns False when every run is done."""
+        from mjxevo.lifetime import joined
+
         t_step = time.perf_counter()
         self._start_generations([r for r in self.runs if r.flight is None and not r.state.done and not r.deferred])
         live = [r for r in self.runs if r.flight is not None]
@@ -226,7 +237,8 @@ class Stream:
             pending = [c for r in live if r.backend is backend for c in r.flight.chunks if c.request is not None]
             if pending:
                 t_wait = time.perf_counter()
-                requests = [(c.handle, c.request.vectors()) for c in pending]  # waits for the learners' proposals
+                # Waits for the learners' proposals; a chunk's LHS step is one request per row.
+                requests = [req for c in pending for req in c.request.requests(c.handle)]
                 self.seconds["learn"] += time.perf_counter() - t_wait
                 submitted.append((pending, backend.submit(requests)))
         self._in_flight = [s for _, s in submitted]
@@ -240,16 +252,18 @@ class Stream:
         self.seconds["beside"] += t2 - t1
         for pending, sub in submitted:
             t3 = time.perf_counter()
-            results = sub.result()
+            flat = iter(sub.result())
+            results = [joined([next(flat) for _ in range(c.request.rows)]) for c in pending]  # per chunk again
             t4 = time.perf_counter()
             self.seconds["evaluate"] += t4 - t3
             self.device_seconds += sub.device_seconds
+            self.load_seconds += getattr(sub, "load_seconds", 0.0)
             # The chunks whose learning ends now first: reading their outcomes off the device
             # waits for what was dispatched before them.  The others' tell and next propose
             # are only dispatched: they compute while the host commits, plans and prepares,
             # and the next step waits for them when it submits (`Proposal.vectors`).
-            done = [k for k, c in enumerate(pending) if c.steps + 1 >= c.evaluations]
-            for k in done + [k for k, c in enumerate(pending) if c.steps + 1 < c.evaluations]:
+            done = [k for k, c in enumerate(pending) if c.steps + 1 >= c.last_step]
+            for k in done + [k for k, c in enumerate(pending) if c.steps + 1 < c.last_step]:
                 rows += len(pending[k].request)
                 self._advance(pending[k], results[k])
             self.seconds["learn"] += time.perf_counter() - t4
@@ -309,7 +323,7 @@ class Stream:
                 bodies = plan.bodies[part]
                 handle = r.backend.prepare(bodies, context[id(r.backend)], r.state.cfg.terrain)
                 chunks.append(_Chunk(bodies, handle, chunk_learning(bodies, plan.keys[part], r.state.cfg.learn, size),
-                                     evaluations_per_body(r.state.cfg.learn)))
+                                     learning_steps(r.state.cfg.learn)))
             r.flight = _Flight(plan, chunks, time.perf_counter(), self.evaluations, _compiles(r.backend))
         t2 = time.perf_counter()
         for r in starting:
@@ -321,12 +335,13 @@ class Stream:
     @staticmethod
     def _advance(chunk: _Chunk, result) -> None:
         """Send a chunk its results (None: start it); keep its next request or its outcomes."""
+        if result is not None:
+            chunk.steps += 1
+            chunk.evaluated += chunk.request.rows
         try:
             chunk.request = next(chunk.learning) if result is None else chunk.learning.send(result)
         except StopIteration as done:
             chunk.request, chunk.outcomes = None, done.value
-        if result is not None:
-            chunk.steps += 1
 
     def _commit(self, r: StreamRun) -> None:
         t0 = time.perf_counter()
@@ -363,47 +378,19 @@ def _distinct(backends: list) -> list:
     return list({id(b): b for b in backends}.values())
 
 
-# ---- building a stream from run configs ------------------------------------------------------------
+# ---- building a stream from run configs: decided and built in `mjxevo.run.backends` ---------------
 
 
 def resolve_stream_backends(configs: list[RunConfig], folders: list[Path] | None = None, cache_dir: Path | None = None,
                             workers: int | None = None, quiet: bool = True) -> list[RunConfig]:
-    """Each run's config with its backend resolved (`run.decide_backends`): ``auto`` and
-    ``hybrid`` are decided for the stream's width (one generation of every run at once: the
-    batch a stream step has) and its handles (each run's offspring), as the runs' databases
-    store it or by a calibration cached in ``cache_dir``; says once which and why."""
-    width = sum(cfg.evolve.offspring for cfg in configs)
-    return decide_backends(configs, folders or [None] * len(configs), width, [cfg.evolve.offspring for cfg in configs],
-                             cache_dir, workers, quiet)
+    """Each run's config with its backend resolved for a stream (`run.backends.stream_configs`)."""
+    return stream_configs(configs, folders, cache_dir, workers, quiet)
 
 
 def make_stream_backends(configs: list[RunConfig], workers: int | None = None, devices: int | None = None,
                          quiet: bool = False, cache_dir: Path | None = None) -> list:
-    """One backend per set of runs that can share rollouts (`mjxevo.sim.shared_backends`);
-    returns the backend of each run.  A backend's batch is the sum of its runs' offspring,
-    i.e. one generation of every run at once.  Configs not yet resolved are resolved first
-    (`resolve_stream_backends`)."""
-    from mjxevo.sim import make_backend, shared_backends
-
-    if any(c.backend == "auto" or (c.backend == "hybrid" and c.gpu_share is None) for c in configs):
-        configs = resolve_stream_backends(configs, cache_dir=cache_dir, workers=workers, quiet=quiet)
-    settings = [sim_settings(c) for c in configs]
-    of_run = [None] * len(configs)
-    kinds: dict[tuple, list[int]] = {}  # runs of one backend and share
-    for i, c in enumerate(configs):
-        kinds.setdefault((c.backend, c.gpu_share), []).append(i)
-    for (name, share), runs in kinds.items():
-        for members, shared, world in shared_backends([name] * len(runs), [settings[i] for i in runs]):
-            members = [runs[m] for m in members]
-            capacity = sum(configs[i].evolve.offspring for i in members)
-            try:
-                backend = make_backend(name, shared, batch_size=capacity, workers=workers, devices=devices, world=world,
-                                       gpu_share=share, handle_sizes=[configs[i].evolve.offspring for i in members])
-            except ValueError as e:
-                raise UsageError(str(e)) from None
-            for i in members:
-                of_run[i] = backend
-    return of_run
+    """The backend of each run, one per set of runs that share rollouts (`run.backends.build_backends`)."""
+    return build_backends(configs, workers, devices, quiet, cache_dir)
 
 
 def run_stream(entries: list[tuple[RunConfig, Path]], resume: bool = True, workers: int | None = None, quiet: bool = False,

@@ -11,14 +11,25 @@ import sys
 import threading
 import time
 from collections import deque
-from typing import TYPE_CHECKING
+from typing import Protocol
 
 import numpy as np
 
 from mjxevo.run.progress import hms
 
-if TYPE_CHECKING:  # annotations only: the stream reports to this module
-    from mjxevo.stream import Stream
+
+class Stream(Protocol):
+    """What a progress line reads of the stream it reports on (`mjxevo.stream.Stream`, which
+    imports this module): its runs (`mjxevo.stream.StreamRun`) and its counters."""
+
+    runs: list
+    steps: int
+    evaluations: int
+    device_seconds: float
+    last_rows: int
+
+    @property
+    def doing(self) -> str: ...
 
 PROGRESS_INTERVAL = 10.0  # seconds between progress lines (and one whenever a run finishes)
 
@@ -31,8 +42,10 @@ class StreamProgress:
 
     ETA: every live run's remaining sequential steps (one more per generation for a run
     whose generations start beside the rollouts), each step costing what the measured
-    steps say a step of that many bodies costs (a line fitted to the recent steps' bodies
-    and seconds: a GPU's cost is nearly flat in the bodies, MuJoCo C's grows with them).
+    steps say a step of that many bodies costs (`step_cost`: a fixed cost per step and a
+    cost per body, neither negative: a GPU's cost is nearly flat in the bodies, MuJoCo C's
+    grows with them).  Device busy: the share of the time the backends' devices (or pools)
+    worked, since the start and over the recent window.
     """
 
     def __init__(self, quiet: bool, interval: float = PROGRESS_INTERVAL, window: float = 120.0):
@@ -40,7 +53,10 @@ class StreamProgress:
         self.start = time.perf_counter()
         self.last_print = -np.inf
         self.history: deque[tuple[float, int, int]] = deque()  # (time, steps, evaluations)
+        self.busy: deque[tuple[float, float]] = deque()  # (time, the stream's device seconds), the same window
         self.step_costs: deque[tuple[int, float]] = deque(maxlen=200)  # (bodies, seconds) of recent steps
+        self.first_step: tuple[int, float] | None = None  # the first one (compiles, pool start): used only alone
+        self._model: tuple[tuple, tuple[float, float]] | None = None  # (the step costs it was fitted to, (fixed, per body))
         self._ticker: threading.Thread | None = None
         self._stop = threading.Event()
         self._lock = threading.Lock()
@@ -55,8 +71,20 @@ class StreamProgress:
         dt = max(t1 - t0, 1e-9)
         return (e1 - e0) / dt, dt / max(s1 - s0, 1)
 
+    def recent_busy(self) -> tuple[float, float] | None:
+        """(the share of the recent window the devices were busy, the window's seconds), or
+        None before two updates.  The stream adds a step's device seconds when the step
+        ends, so the window runs from one update to the last: the steps that ended in it."""
+        if len(self.busy) < 2:
+            return None
+        (t0, d0), (t1, d1) = self.busy[0], self.busy[-1]
+        return ((d1 - d0) / (t1 - t0), t1 - t0) if t1 > t0 else None
+
     def step_done(self, stream: "Stream", bodies: int, seconds: float) -> None:
-        self.step_costs.append((bodies, seconds))
+        if self.first_step is None and not self.step_costs:
+            self.first_step = (bodies, seconds)  # its compiles (a GPU's programs, C's pool) are no step's cost
+        else:
+            self.step_costs.append((bodies, seconds))
         self.update(stream)
 
     def update(self, stream: "Stream", force: bool = False) -> str | None:
@@ -64,6 +92,9 @@ class StreamProgress:
         self.history.append((now, stream.steps, stream.evaluations))
         while len(self.history) > 2 and now - self.history[1][0] > self.window:
             self.history.popleft()
+        self.busy.append((now, float(getattr(stream, "device_seconds", 0.0))))
+        while len(self.busy) > 2 and now - self.busy[1][0] > self.window:
+            self.busy.popleft()
         return self._maybe_print(stream, force)
 
     def _maybe_print(self, stream: "Stream | None", force: bool = False) -> str | None:
@@ -96,16 +127,21 @@ class StreamProgress:
             self._ticker.join()
 
     def step_cost(self, bodies: float) -> float | None:
-        """Seconds of a step of ``bodies`` bodies, from the recent steps (None: none yet)."""
-        if not self.step_costs:
+        """Seconds of a step of ``bodies`` bodies, from the recent steps (None: none yet):
+        a fixed cost per step plus a cost per body, neither negative (`cost_model`), so a
+        step of bodies never costs 0, nor less than the fixed cost measured steps show.  The
+        stream's first step (its compiles) counts only while it is the only one."""
+        costs = self.step_costs or ([self.first_step] if self.first_step is not None else [])
+        if not costs:
             return None
-        n, t = np.array(self.step_costs, float).T
+        n, t = np.array(costs, float).T
         if len(n) < 3 or np.ptp(n) == 0:
             return float(t.mean())
-        slope, icpt = np.polyfit(n, t, 1)
-        slope = max(slope, 0.0)
-        icpt = float(np.mean(t - slope * n))  # the line through the mean, slope kept >= 0
-        return max(icpt + slope * bodies, 0.0)
+        key = tuple(self.step_costs)
+        if self._model is None or self._model[0] != key:
+            self._model = (key, cost_model(n, t))
+        fixed, per_body = self._model[1]
+        return fixed + per_body * max(bodies, 0.0)
 
     def eta(self, stream: "Stream") -> float | None:
         """Seconds left: the remaining steps replayed with the measured cost per step size."""
@@ -139,7 +175,10 @@ class StreamProgress:
         done = len(stream.runs) - len(live)
         eta = self.eta(stream)
         elapsed = max(now - self.start, 1e-9)
-        busy = f"device busy {100 * stream.device_seconds / elapsed:.0f} %"
+        busy = f"device busy {100 * stream.device_seconds / elapsed:.0f} % since start"
+        recent = self.recent_busy()
+        if recent is not None:
+            busy += f", {100 * recent[0]:.0f} % over the last {hms(recent[1])}"
         doing = stream.doing()
         return (
             f"[stream] runs {done}/{len(stream.runs)} done, {len(live)} in flight | step {stream.steps:,} "
@@ -147,3 +186,26 @@ class StreamProgress:
             f"| {busy} | elapsed {hms(now - self.start)} | ETA {hms(eta) if eta is not None else '?'}"
             + (f" | now: {doing}" if doing else "")
         )
+
+
+def cost_model(bodies: np.ndarray, seconds: np.ndarray) -> tuple[float, float]:
+    """(fixed seconds per step, seconds per body) through measured steps, neither negative.
+
+    The cost per body is Theil-Sen's slope (the median of the slopes between pairs of steps
+    of different sizes), so that one slow step (the first one's compile, a generation's
+    host work) does not tilt the line: a least-squares line through GPU steps of 3,000-4,500
+    bodies that cost about the same went negative at 900 bodies (issue 29).  The fixed cost
+    is the median of what the steps leave over.  Where that is negative (steps that look
+    dearer than their bodies: no backend is), the cost is proportional to the bodies, at
+    the steps' median cost per body.  So a GPU's steps (flat) give a flat cost, MuJoCo C's
+    (growing) a line, and a step of fewer bodies than any measured one costs at least the
+    fixed cost (a GPU's: what its steps cost) or, with none, its bodies at the measured cost
+    per body: never 0."""
+    n, t = np.asarray(bodies, float), np.asarray(seconds, float)
+    i, j = np.triu_indices(len(n), 1)
+    apart = n[i] != n[j]
+    per_body = max(float(np.median((t[j] - t[i])[apart] / (n[j] - n[i])[apart])), 0.0) if apart.any() else 0.0
+    fixed = float(np.median(t - per_body * n))
+    if fixed < 0:
+        fixed, per_body = 0.0, float(np.median(t / np.maximum(n, 1.0)))
+    return fixed, per_body

@@ -18,7 +18,7 @@ from mjxevo.body.genotype import BRICK, CORE, HINGE, Body, Module
 from mjxevo.body.mjcf import body_to_mjcf
 from mjxevo.config import PHYSICS_PRESETS, BodyConfig, ControlConfig, FitnessConfig, TerrainConfig
 from mjxevo.control import control_step, decode_genes, hinge_genes
-from mjxevo.sim.cpu import CpuJob, rollout
+from mjxevo.sim.backends.cpu import CpuJob, rollout
 
 JOINT_RANGE = 1.047197551  # SPEC 1
 DT, F = 0.05, 4.0  # SPEC 3: 20 Hz, F = 4

@@ -1,11 +1,12 @@
 """Learning many bodies in chunks (mjxevo.lifetime) against a template-growing backend."""
 
 import numpy as np
+import pytest
 
 from mjxevo.body import random_body
 from mjxevo.config import BodyConfig, ControlConfig, FitnessConfig, LearnConfig, PHYSICS_PRESETS, TerrainConfig
 from mjxevo.lifetime import body_key, body_keys, learn_bodies
-from mjxevo.sim.mjx_backend import MjxSimulator
+from mjxevo.sim.backends.mjx_backend import MjxSimulator
 
 
 class TemplateOnlyBackend:
@@ -46,3 +47,81 @@ def test_batched_body_keys_equal_one_by_one():
         batch = body_keys(seed, generation, 60)
         assert batch.shape == (60, 2)
         np.testing.assert_array_equal(batch, np.stack([body_key(seed, generation, i) for i in range(60)]))
+
+
+STEPS = {1: 1, 3: 3, 5: 5, 30: 28, 50: 46}  # budget: sequential steps of a generation (LHS rows: 0, 1, 1, 3, 5)
+
+
+@pytest.mark.parametrize("budget,lamarckian", [(1, False), (3, False), (5, False), (30, False), (30, True), (50, False)])
+def test_the_lhs_rows_are_one_step_told_in_their_order(monkeypatch, budget, lamarckian):
+    """A chunk's learning (`chunk_learning`, driven by `learn_bodies` on a host backend):
+    the first step asks for every body's Latin-hypercube rows at once (rows x bodies
+    vectors, row j = every body's j-th design row, padding rows never asked), then one
+    vector per body per step: B=30 takes 28 steps, B=50 46, B=1 1, B=3 3, B=5 5 (one LHS
+    row: nothing changes), as `learning_steps` and `StreamRun.remaining_steps` count.  The
+    GP is then told the rows one by one in their order, each with its own fitness, and a
+    non-finite result counts once per vector.  The UCB proposals are replaced by a cheap
+    stand-in (a function of the state; the real ones: tests/run/test_cli.py).
+
+    Catches: the LHS rows still one per step (30 steps), the LHS step followed by a full
+    budget of BO steps (31), rows laid out body-major where the results are read row-major
+    (or the reverse: fitness told to the wrong row or body), rows told in another order,
+    padding rows evaluated, non-finite counted once per step instead of per vector, the
+    inherited first row (Lamarckian) lost, and a step count that still counts evaluations."""
+    from types import SimpleNamespace
+
+    import jax.numpy as jnp
+
+    from mjxevo import lifetime
+    from mjxevo.learn import bo
+    from mjxevo.stream import StreamRun
+
+    def stand_in(state, config):  # what propose does in the design phase, a state hash after it
+        if config.budget > 1 and int(state.count[0]) < config.n_init:
+            return bo._propose_design(state)
+        h = jnp.sin(state.X.sum(axis=(1, 2))[:, None] * 7.1 + state.y.sum(axis=1)[:, None] + jnp.arange(state.X.shape[2]))
+        return (0.5 + 0.5 * h) * state.dim_mask
+
+    tells = []
+    real_tell = bo.tell_jit
+    monkeypatch.setattr(bo, "propose_jit", stand_in)
+    monkeypatch.setattr(bo, "tell_jit", lambda state, x, f: (tells.append((state, np.asarray(x), np.asarray(f))), real_tell(state, x, f))[1])
+
+    class Host:  # fitness a function of the vector; non-finite where its first gene is above 0.5 (several LHS rows a body)
+        batch_size = 3
+        requests = []
+
+        def prepare(self, bodies, context=()):
+            return bodies
+
+        def evaluate(self, handle, learned):
+            return self.evaluate_many([(handle, learned)])[0]
+
+        def evaluate_many(self, requests):
+            self.requests.append([len(x) for _, x in requests])
+            return [(np.where(x[:, 0] > 0.5, np.nan, np.sin(9 * x).sum(axis=1)), x[:, 0] > 0.5) for _, x in requests]
+
+    rng = np.random.default_rng(5)
+    bodies = [random_body(rng, int(rng.integers(5, 11)), 3) for _ in range(2)]  # a chunk of 3: one padding row
+    cfg = LearnConfig(budget=budget, lamarckian=lamarckian)
+    host = Host()
+    out = learn_bodies(host, bodies, body_keys(1, 2, 2), cfg)
+    rows = max(1, budget // 10) if budget > 1 else 1
+    assert len(host.requests) == STEPS[budget] == lifetime.learning_steps(cfg)
+    assert host.requests[0] == [2] * rows and all(r == [2] for r in host.requests[1:])
+    run = StreamRun(SimpleNamespace(cfg=SimpleNamespace(generations=4, learn=cfg), next_generation=0), None)
+    assert run.remaining_steps() == 5 * STEPS[budget]
+    if budget == 1:
+        return
+    design = np.asarray(tells[0][0].initial_design)
+    assert len(tells) == budget
+    for j, (_, x, f) in enumerate(tells[:rows]):  # the LHS rows, told one by one in their order
+        np.testing.assert_array_equal(x, design[:, j])
+        np.testing.assert_array_equal(f[:2], np.where(x[:2, 0] > 0.5, np.nan, np.sin(9 * x[:2].astype(np.float32)).sum(axis=1)))
+        assert f[2] == 0.0  # padding: never evaluated
+    for i, o in enumerate(out):
+        d = bodies[i].learn_dimension(lifetime.GENES_PER_SET)
+        np.testing.assert_array_equal(o.samples_x[:rows], design[i, :rows, :d])
+        if lamarckian:
+            np.testing.assert_allclose(o.samples_x[0], lifetime._inherited(bodies[i])[:d], atol=1e-6)
+        assert o.nonfinite == int((o.samples_x[:, 0] > 0.5).sum())

@@ -1,15 +1,22 @@
-"""Check that mjxevo's imports run down its floors and close no circle.
+"""Check that mjxevo's imports run down its floors, close no circle, and pair no two modules.
 
-    python tools/check_imports.py            # exit 1 and one line per problem, else a summary
-    python tools/check_imports.py --graph    # also print every import edge
+    python tools/check_imports.py                     # exit 1 and one line per problem, else a summary
+    python tools/check_imports.py --graph             # also print every import edge
+    python tools/check_imports.py --function-imports  # also count the imports inside functions, per module
 
 Every module of the package is put on a floor (`FLOORS`, lowest first).  A module may import
-modules of its own floor or of lower floors, never of a higher one, and the imports between
-modules may form no circle.  Both checks read every import statement, the ones inside
-functions included: the project imports heavy modules (JAX, MuJoCo, orbax) inside the
-functions that need them so that `--help` stays fast, and such a lazy import is still a
-dependency.  An import inside a function that only exists to dodge a circle is a circle.
-Only imports under ``if TYPE_CHECKING:`` are left out: they never run (annotations).
+modules of its own floor or of lower floors, never of a higher one; no two modules may import
+each other; and the imports that run may form no circle.  The checks read every import
+statement: the ones inside functions (the project imports heavy modules, JAX, MuJoCo, orbax,
+inside the functions that need them so that `--help` stays fast, and such a lazy import is
+still a dependency; one that only exists to dodge a circle is a circle), and the ones under
+``if TYPE_CHECKING:``.  Those never run, so they close no import-time circle, but they are a
+dependency all the same: a type that two modules share belongs in the lower one, so an
+annotation import counts for the floors and for the pairs.
+
+`KNOWN_PAIRS` lists the pairs that exist today in files being rewritten elsewhere; they are
+reported, not failed, while one direction is an annotation import only, and an entry that no
+longer pairs its modules is a problem (remove it).
 
 The file is read, never imported, so the check needs nothing installed but Python.
 """
@@ -28,7 +35,17 @@ FLOORS: list[tuple[str, ...]] = [
     ("mjxevo", "mjxevo.config", "mjxevo.linalg"),  # the study's parameters (re-exporting their checks); plain arithmetic
     ("mjxevo.body",),  # genotypes, their layout in space, MJCF, terrains
     ("mjxevo.control", "mjxevo.learn"),  # controllers of a body; the learners (GP, BO, evosearch)
-    ("mjxevo.sim",),  # simulators of bodies with controllers
+    # Simulators of bodies with controllers (mjxevo/sim/): each room stands on the ones before it.
+    ("mjxevo.sim.interface",),  # the backend contract (Backend, Submitted, results), SimSettings, the backends' names
+    ("mjxevo.sim.templates",),  # the template machinery MJX and MuJoCo Warp share
+    ("mjxevo.sim.backends.cpu", "mjxevo.sim.backends.sharding", "mjxevo.sim.backends.warp_types"),  # MuJoCo C; MJX's devices; MuJoCo Warp's shared types
+    ("mjxevo.sim.backends.mjx_backend", "mjxevo.sim.backends.warp_program"),  # MJX's simulator; MuJoCo Warp's device program
+    ("mjxevo.sim.backends.warp_backend",),  # MuJoCo Warp's simulator (host side)
+    ("mjxevo.sim.backends.template_backend",),  # the template backends (MJX, MuJoCo Warp), loading their simulators late
+    ("mjxevo.sim.backends.hybrid",),  # MuJoCo Warp and MuJoCo C at once
+    ("mjxevo.sim.backends",),  # make_backend: a backend by name
+    ("mjxevo.sim.calibrate",),  # timing this machine's backends on a run's bodies
+    ("mjxevo.sim",),  # the face: re-exports only
     ("mjxevo.lifetime", "mjxevo.evolve"),  # one body's lifetime learning on a simulator; the EA's operators
     ("mjxevo.store",),  # a run's database
     ("mjxevo.analysis",),  # read-only views of stored runs
@@ -37,7 +54,7 @@ FLOORS: list[tuple[str, ...]] = [
     ("mjxevo.run.config",),  # RunConfig, the flags and the --config file
     ("mjxevo.run.state", "mjxevo.run.progress"),  # a run's folder, database meta and checkpoints; progress lines
     ("mjxevo.run.generation",),  # one generation: plan, evaluate, record, commit
-    ("mjxevo.run.backends",),  # which simulator a run uses (reads stored runs), and its checkpointed state
+    ("mjxevo.run.backends",),  # the room that decides and builds the simulators (reads stored runs), and their checkpointed state
     ("mjxevo.run.group", "mjxevo.run.resume"),  # the lockstep group; --resume
     ("mjxevo.run",),  # the command line (cli, __main__) and the package that re-exports the rooms
     ("mjxevo.stream_progress", "mjxevo.study_plan"),  # a stream's progress line; a study file -> its groups
@@ -45,13 +62,23 @@ FLOORS: list[tuple[str, ...]] = [
     ("mjxevo.audit_report", "mjxevo.report", "mjxevo.render", "mjxevo.export"),  # what people read of finished runs
 ]
 
+# Pairs of modules that import each other today, each through an annotation import under
+# ``if TYPE_CHECKING:``, in files others are rewriting.  Reported, not failed; a new pair fails.
+# None left: the sim/ split (issue 30) moved the shared types to the lower modules.
+KNOWN_PAIRS: frozenset[frozenset[str]] = frozenset()
 
-def floor_of(module: str) -> int:
+# One import: (imported package module, line, inside a function, under ``if TYPE_CHECKING:``).
+Edge = tuple[str, int, bool, bool]
+
+
+def floor_of(module: str, floors: list[tuple[str, ...]] | None = None) -> int:
+    floors = FLOORS if floors is None else floors
+    root = floors[0][0].partition(".")[0]
     best, floor = -1, None
-    for i, prefixes in enumerate(FLOORS):
+    for i, prefixes in enumerate(floors):
         for p in prefixes:
             # The package itself ("mjxevo") names only its __init__: a new module must be placed.
-            within = module == p or (module.startswith(p + ".") and p != ROOT)
+            within = module == p or (module.startswith(p + ".") and p != root)
             if within and len(p) > best:
                 best, floor = len(p), i
     if floor is None:
@@ -82,56 +109,93 @@ def _type_checking_only(node: ast.AST) -> bool:
     return (isinstance(test, ast.Name) and test.id == "TYPE_CHECKING") or (isinstance(test, ast.Attribute) and test.attr == "TYPE_CHECKING")
 
 
-def imports_of(path: Path, module: str, is_package: bool, known: set[str]) -> list[tuple[str, int, bool]]:
-    """(imported mjxevo module, line, inside a function) for every import in ``path``."""
-    tree = ast.parse(path.read_text(), str(path))
-    out: list[tuple[str, int, bool]] = []
+def _import_names(node: ast.AST, module: str, is_package: bool) -> list[str]:
+    """The dotted names an import statement executes (empty for anything else)."""
+    if isinstance(node, ast.Import):
+        return [alias.name for alias in node.names]
+    if not isinstance(node, ast.ImportFrom):
+        return []
+    base = node.module or ""
+    if node.level:  # relative: from the importer's package
+        package = module if is_package else module.rpartition(".")[0]
+        for _ in range(node.level - 1):
+            package = package.rpartition(".")[0]
+        base = f"{package}.{base}" if base else package
+    return [f"{base}.{alias.name}" for alias in node.names]  # `from pkg import sub` imports pkg.sub
 
-    def visit(node: ast.AST, in_function: bool) -> None:
+
+def _walk(tree: ast.AST):
+    """(node, inside a function, under ``if TYPE_CHECKING:``) for every node below ``tree``."""
+
+    def visit(node: ast.AST, in_function: bool, annotations: bool):
         for child in ast.iter_child_nodes(node):
-            if _type_checking_only(child):
-                continue
+            yield child, in_function, annotations
             nested = in_function or isinstance(child, (ast.FunctionDef, ast.AsyncFunctionDef, ast.Lambda))
-            if isinstance(child, ast.Import):
-                for alias in child.names:
-                    target = _resolve(alias.name, known)
-                    if target:
-                        out.append((target, child.lineno, in_function))
-            elif isinstance(child, ast.ImportFrom):
-                base = child.module or ""
-                if child.level:  # relative: from the importer's package
-                    package = module if is_package else module.rpartition(".")[0]
-                    for _ in range(child.level - 1):
-                        package = package.rpartition(".")[0]
-                    base = f"{package}.{base}" if base else package
-                for alias in child.names:  # `from pkg import sub` imports the submodule pkg.sub
-                    target = _resolve(f"{base}.{alias.name}", known)
-                    if target:
-                        out.append((target, child.lineno, in_function))
-            visit(child, nested)
+            yield from visit(child, nested, annotations or _type_checking_only(child))
 
-    visit(tree, False)
-    return [(t, line, f) for t, line, f in out if t != module]
+    yield from visit(tree, False, False)
 
 
-def read_graph(root: Path) -> tuple[dict[str, Path], dict[str, list[tuple[str, int, bool]]]]:
+def imports_of(path: Path, module: str, is_package: bool, known: set[str]) -> list[Edge]:
+    """(imported mjxevo module, line, inside a function, under TYPE_CHECKING) for every import in ``path``."""
+    tree = ast.parse(path.read_text(), str(path))
+    out: list[Edge] = []
+    for node, in_function, annotations in _walk(tree):
+        for name in _import_names(node, module, is_package):
+            target = _resolve(name, known)
+            if target and target != module:
+                out.append((target, node.lineno, in_function, annotations))
+    return out
+
+
+def function_imports(path: Path) -> int:
+    """How many import statements (of any module, the package's or not) sit inside functions."""
+    return sum(1 for node, in_function, _ in _walk(ast.parse(path.read_text(), str(path)))
+               if in_function and isinstance(node, (ast.Import, ast.ImportFrom)))
+
+
+def read_graph(root: Path) -> tuple[dict[str, Path], dict[str, list[Edge]]]:
     files = {module_name(root, p): p for p in sorted(root.rglob("*.py"))}
     known = set(files)
     graph = {m: imports_of(p, m, p.name == "__init__.py", known) for m, p in files.items()}
     return files, graph
 
 
-def upward_imports(graph: dict) -> list[str]:
+def _how(in_function: bool, annotations: bool) -> str:
+    if annotations:
+        return "under TYPE_CHECKING"
+    return "inside a function" if in_function else "at module level"
+
+
+def upward_imports(graph: dict, floors: list[tuple[str, ...]] | None = None, excused: frozenset = frozenset()) -> list[str]:
+    """Imports up a floor (``excused``: pairs of modules whose annotation imports are let be)."""
     problems = []
     for module, edges in sorted(graph.items()):
-        for target, line, in_function in edges:
+        for target, line, in_function, annotations in edges:
             # A package's __init__ re-exporting its own modules is the package, not a floor above.
             if target.startswith(module + "."):
                 continue
-            if floor_of(target) > floor_of(module):
-                where = "inside a function" if in_function else "at module level"
-                problems.append(f"{module}:{line} imports {target} {where}: floor {floor_of(module)} may not import floor {floor_of(target)}")
+            if annotations and frozenset({module, target}) in excused:
+                continue
+            if floor_of(target, floors) > floor_of(module, floors):
+                problems.append(f"{module}:{line} imports {target} {_how(in_function, annotations)}: "
+                                f"floor {floor_of(module, floors)} may not import floor {floor_of(target, floors)}")
     return problems
+
+
+def pairs(graph: dict) -> list[tuple[str, str, bool]]:
+    """Every two modules that import each other, TYPE_CHECKING imports included (a package's
+    imports of its own modules left out, see `_package_edges_removed`): (a, b, whether both
+    directions have an import that runs), a < b."""
+    graph = _package_edges_removed(graph)
+    runs = {(m, t) for m, edges in graph.items() for t, _, _, annotations in edges if not annotations}
+    every = {(m, t) for m, edges in graph.items() for t, _, _, _ in edges}
+    return sorted((a, b, (a, b) in runs and (b, a) in runs) for a, b in every if a < b and (b, a) in every)
+
+
+def _pair_edges(graph: dict, a: str, b: str) -> str:
+    return "; ".join(sorted({f"{m}:{line} -> {t}{' (TYPE_CHECKING)' if ann else ''}"
+                             for m, o in ((a, b), (b, a)) for t, line, _, ann in graph[m] if t == o}))
 
 
 def circles(graph: dict) -> list[list[str]]:
@@ -148,7 +212,7 @@ def circles(graph: dict) -> list[list[str]]:
         counter[0] += 1
         stack.append(v)
         on_stack.add(v)
-        for w in {t for t, _, _ in graph.get(v, [])}:
+        for w in {t for t, _, _, _ in graph.get(v, [])}:
             if w not in index:
                 strong(w)
                 low[v] = min(low[v], low[w])
@@ -178,12 +242,35 @@ def _package_edges_removed(graph: dict) -> dict:
     return {m: [e for e in edges if not e[0].startswith(m + ".")] for m, edges in graph.items()}
 
 
-def check(root: Path) -> list[str]:
+def _runtime_edges(graph: dict) -> dict:
+    """The imports that run (TYPE_CHECKING ones never do, so they close no import-time circle)."""
+    return {m: [e for e in edges if not e[3]] for m, edges in graph.items()}
+
+
+def known_pairs_found(graph: dict, known_pairs: frozenset = KNOWN_PAIRS) -> list[str]:
+    """The known pairs still there (reported, not failed)."""
+    return [f"known pair {a} <-> {b} ({_pair_edges(graph, a, b)}): to be removed by the sim/ split"
+            for a, b, runs in pairs(graph) if frozenset({a, b}) in known_pairs and not runs]
+
+
+def check(root: Path, floors: list[tuple[str, ...]] | None = None, known_pairs: frozenset = KNOWN_PAIRS) -> list[str]:
+    """Every problem of the package at ``root`` (``floors``: default `FLOORS`)."""
     _, graph = read_graph(root)
-    problems = upward_imports(graph)
-    for group in circles(_package_edges_removed(graph)):
+    found = pairs(graph)
+    # A known pair is let be only while one of its directions is an annotation import.
+    excused = frozenset(frozenset({a, b}) for a, b, runs in found if frozenset({a, b}) in known_pairs and not runs)
+    problems = upward_imports(graph, floors, excused)
+    for a, b, _ in found:
+        if frozenset({a, b}) not in excused:
+            problems.append(f"pair {a} <-> {b} import each other ({_pair_edges(graph, a, b)})")
+    for stale in sorted(sorted(p) for p in known_pairs - {frozenset({a, b}) for a, b, _ in found}):
+        problems.append(f"known pair {' <-> '.join(stale)} no longer imports each other: remove it from KNOWN_PAIRS")
+    # Circles of three or more modules (one of two is a pair, reported above).
+    for group in circles(_package_edges_removed(_runtime_edges(graph))):
+        if len(group) < 3:
+            continue
         members = set(group)
-        edges = sorted({f"{m}:{line} -> {t}" for m in group for t, line, _ in graph[m] if t in members})
+        edges = sorted({f"{m}:{line} -> {t}" for m in group for t, line, _, ann in graph[m] if t in members and not ann})
         problems.append(f"circle between {', '.join(group)} ({'; '.join(edges)})")
     return problems
 
@@ -193,15 +280,25 @@ def main(argv: list[str]) -> int:
     files, graph = read_graph(root)
     if "--graph" in argv:
         for module, edges in sorted(graph.items()):
-            for target, line, in_function in edges:
-                print(f"{module}:{line} -> {target}{' (in a function)' if in_function else ''}")
+            for target, line, in_function, annotations in edges:
+                how = " (under TYPE_CHECKING)" if annotations else " (in a function)" if in_function else ""
+                print(f"{module}:{line} -> {target}{how}")
+    if "--function-imports" in argv:
+        counts = {m: function_imports(p) for m, p in files.items()}
+        for module, n in sorted(counts.items(), key=lambda kv: (-kv[1], kv[0])):
+            if n:
+                print(f"{n:4d}  {module}")
+        print(f"{sum(counts.values()):4d}  imports inside functions in {sum(1 for n in counts.values() if n)} of {len(files)} modules")
+    for note in known_pairs_found(graph):
+        print(note)
     problems = check(root)
     for p in problems:
         print(p)
     if problems:
         return 1
     floors = " < ".join("/".join(p.removeprefix("mjxevo.") for p in prefixes) for prefixes in FLOORS)
-    print(f"check_imports: {len(files)} modules, {sum(len(e) for e in graph.values())} imports, no circle, none runs up a floor ({floors})")
+    print(f"check_imports: {len(files)} modules, {sum(len(e) for e in graph.values())} imports, no circle, "
+          f"no new pair, none runs up a floor ({floors})")
     return 0
 
 

@@ -332,7 +332,7 @@ def add_random_modules(body: Body, rng: np.random.Generator, count: int, brick_p
     """``count`` times `add_random_module` (cells only, no geometry) while the body has fewer
     than ``max_modules`` modules, in place: the same draws and the same body, from one walk
     of the body instead of one per add (a template growth looks ahead of ~1,000 bodies by two
-    adds each: mjxevo.sim.template_host).  The free slots after the first add follow from
+    adds each: mjxevo.sim.templates.template_host).  The free slots after the first add follow from
     those before it: the new module's cell is taken, its own faces open where its place in
     `Body.placed`'s order puts them."""
     placement = body._placement()

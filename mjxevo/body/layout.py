@@ -13,15 +13,24 @@ built from the same `BodyLayout`, so the two backends simulate identical geometr
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, NamedTuple
+from typing import Any, Callable, NamedTuple, Protocol
 
 import numpy as np
 
 from mjxevo.body.grid import BRICK, CHILD_ROTATION, CORE, FACE_DIRECTIONS, HINGE, IDENTITY_ROTATION, ROTATIONS
 from mjxevo.config import ModuleGeometry
 
-if TYPE_CHECKING:  # annotations only: genotype imports this module to check a body at rest
-    from mjxevo.body.genotype import Body
+
+class PlacedBody(Protocol):
+    """What a layout reads of a body: `mjxevo.body.genotype.Body` is one.  Named here, in the
+    lower module, because genotype imports this one (to check a body at rest): an import of
+    genotype, even for annotations, would make the two modules import each other."""
+
+    def _placement(self) -> list[tuple]: ...
+
+    def morphology_key(self) -> tuple: ...
+
+    def derive(self, what: Any, compute: Callable[[Any], Any], key: tuple | None = None) -> Any: ...
 
 
 class GeomSpec(NamedTuple):
@@ -175,7 +184,7 @@ def _frame_boxes(frame_rot: np.ndarray, frame_pos: np.ndarray, pos: np.ndarray):
     return local_pos, frame_pos + np.einsum("gij,gj->gi", frame_rot, local_pos)
 
 
-def layout(body: Body, geometry: ModuleGeometry) -> BodyLayout:
+def layout(body: PlacedBody, geometry: ModuleGeometry) -> BodyLayout:
     """The clusters, boxes, joints and touch sites of ``body`` at rest (core at the origin).
 
     Every value is what the straightforward per-module construction gives, to the bit
@@ -239,14 +248,14 @@ def layout(body: Body, geometry: ModuleGeometry) -> BodyLayout:
     )
 
 
-def cached_layout(body: Body, geometry: ModuleGeometry, key: tuple | None = None) -> BodyLayout:
+def cached_layout(body: PlacedBody, geometry: ModuleGeometry, key: tuple | None = None) -> BodyLayout:
     """`layout`, computed once per morphology and kept with the body (`Body.derive`; ``key``:
     its `morphology_key`, if the caller has it): the layout made while validating a body
     serves its simulation too.  Callers never edit it."""
     return body.derive(("layout", geometry), lambda b: layout(b, geometry), key)
 
 
-def body_overlaps(body: Body, geometry: ModuleGeometry, key: tuple | None = None) -> list[tuple[int, int, float]]:
+def body_overlaps(body: PlacedBody, geometry: ModuleGeometry, key: tuple | None = None) -> list[tuple[int, int, float]]:
     """`rest_overlaps` of the body's `cached_layout`, itself kept with the body: the EA asks
     it of the same body when it prunes a child, tries adds on it, and checks the result."""
     key = body.morphology_key() if key is None else key

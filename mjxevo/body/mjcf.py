@@ -1,7 +1,7 @@
 """MJCF export: a body (or a body placed into an MJX template) on a terrain.
 
 The robot is described as a list of `NodeSpec` (one MuJoCo body per rigid cluster).  A
-plain export has exactly the body's clusters; the MJX template path (mjxevo.sim.template)
+plain export has exactly the body's clusters; the MJX template path (mjxevo.sim.templates.template)
 passes extra *parked* nodes and geoms so that every body of a batch has the same tree.
 Names are derived from node indices only, so two bodies in the same template produce
 identical names (MJX refuses to stack models whose names differ).

@@ -15,6 +15,9 @@ Schedule per body (all bodies move in lockstep, one evaluation per step):
   * otherwise the first ``n_init`` (default max(1, budget // 10)) proposals are the rows of
     a Latin hypercube design drawn per body at ``init`` (``state.initial_design``), handed
     out one per call; the remaining ``budget - n_init`` proposals maximise GP-UCB.
+    They depend on nothing learned: a driver may evaluate them all at once and ``tell``
+    them one by one in their order, which is what ``propose`` would have handed out
+    (`mjxevo.lifetime.chunk_learning` does: one step for the LHS rows).
 
 Randomness: body b's key ``state.key[b]`` is folded with its observation count, so
 ``propose`` needs no key argument and a body's run depends only on its own key and data

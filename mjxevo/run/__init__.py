@@ -50,6 +50,7 @@ from mjxevo.run.generation import (  # noqa: F401
     evaluate_group,
     evaluations_per_body,
     generation_rng,
+    learning_steps,
     plan_generation,
     record_generation,
     row_backends,

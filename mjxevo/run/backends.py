@@ -1,6 +1,14 @@
-"""A run's simulator: which backend it uses (as asked, as its database stores it, or
-calibrated on this machine with the run's own bodies: mjxevo.sim.calibrate), and the
-backend's array state that a checkpoint keeps so that a resumed run reproduces its results.
+"""The room that decides and builds a run's or a study's simulators.
+
+It decides which backend each run uses (`decide_backends`: as asked, as its database stores it
+(`stored_decision`), or calibrated on this machine with the runs' own bodies: ``auto`` and the
+hybrid split, measured by `mjxevo.sim.calibrate`), which runs share one backend and one template
+world (`shared_backends`), and builds them (`build_backends`, each by `mjxevo.sim.make_backend`).
+A lockstep group (`mjxevo.run.group`) and a stream (`mjxevo.stream`) each call `decide_backends`
+once, open their runs' folders with the decided backend, then call `build_backends` once.
+
+It also keeps the backend's array state that a checkpoint stores, so that a resumed run
+reproduces its results (`backend_state`, `restore_backend`).
 """
 
 from __future__ import annotations
@@ -13,9 +21,22 @@ import numpy as np
 
 from mjxevo import config as C
 from mjxevo.body.genotype import Body
+from mjxevo.body.terrain import has_ridges, is_flat, ridge_centres
+from mjxevo.config import TerrainConfig
+from mjxevo.evolve import initial_population
 from mjxevo.run.config import RunConfig, UsageError
 from mjxevo.run.generation import generation_rng
 from mjxevo.run.state import stored_run
+from mjxevo.sim.backends import make_backend
+from mjxevo.sim.calibrate import Decision, Sample, calibrated, settled
+from mjxevo.sim.interface import TEMPLATE_BACKENDS, SimSettings
+from mjxevo.sim.templates.template import Template
+
+# Template backends whose flat runs get a template of their own instead of the box hills'
+# world with parked ridges (`shared_backends`).  None: measured on an H200 (2026-12-21,
+# bench/RESULTS.md), a study whose flat and hills runs are two MuJoCo Warp backends steps in
+# 10.3 s against 5.6 s in one template: the two backends' rollouts ran one after another.
+OWN_FLAT_TEMPLATE: tuple[str, ...] = ()
 
 
 def backend_state(backend, generation: int) -> dict:
@@ -35,8 +56,6 @@ def restore_backend(backend, state: dict | None) -> None:
     sim = getattr(backend, "sim", None)
     if sim is None or state is None or "template_parents" not in state:
         return
-    from mjxevo.sim.template import Template
-
     sim.template = Template(tuple(int(v) for v in state["template_parents"]), tuple(int(v) for v in state["template_slots"]))
     sim._tight = Template(tuple(int(v) for v in state["tight_parents"]), tuple(int(v) for v in state["tight_slots"]))
     sim.template_growths = int(state["template_growths"])
@@ -44,23 +63,16 @@ def restore_backend(backend, state: dict | None) -> None:
 
 def initial_bodies(cfg: RunConfig) -> list[Body]:
     """A run's generation-0 bodies (what `plan_generation` draws for it)."""
-    from mjxevo.evolve import initial_population
-
     return initial_population(generation_rng(cfg.seed, 0), cfg.evolve.population, cfg.body, cfg.control.n_controllers)
 
 
-def sim_settings(cfg: RunConfig):
-    from mjxevo.sim import SimSettings
-
+def sim_settings(cfg: RunConfig) -> SimSettings:
     return SimSettings(cfg.body, cfg.terrain, C.physics_preset(cfg.physics), cfg.control, cfg.fitness)
 
 
 def calibration_sample(configs: list[RunConfig], batch: int, handle_sizes: list[int]):
     """What a calibration times: the runs that would share the largest template backend,
     with their own terrains and initial bodies, at ``batch`` bodies per step."""
-    from mjxevo.sim import shared_backends
-    from mjxevo.sim.calibrate import Sample
-
     members, shared, world = max(shared_backends(["hybrid"] * len(configs), [sim_settings(c) for c in configs]), key=lambda m: len(m[0]))
     return Sample(shared, world, [(configs[i].terrain, initial_bodies(configs[i])) for i in members], batch, handle_sizes)
 
@@ -68,8 +80,6 @@ def calibration_sample(configs: list[RunConfig], batch: int, handle_sizes: list[
 def stored_decision(folders: list[Path]):
     """The backend (and gpu_share) the first of these run folders with a completed generation
     was simulated with, or None."""
-    from mjxevo.sim.calibrate import Decision
-
     for folder in folders:
         if folder is not None and (folder / "run.sqlite").exists():
             st = stored_run(folder)
@@ -83,17 +93,16 @@ def decide_backends(configs: list[RunConfig], folders: list[Path], batch: int, h
     """Each config with its backend resolved (never auto; hybrid with its gpu_share), decided
     once per distinct request: as asked, as the runs' databases store it, or by calibrating
     this machine on the runs' own bodies (cached in ``cache_dir``); says which and why."""
-    from mjxevo.sim.calibrate import decide
-
     out = list(configs)
     requests: dict[tuple, list[int]] = {}
     for i, cfg in enumerate(configs):
         requests.setdefault((cfg.backend, cfg.gpu_share), []).append(i)
     for (request, share), members in requests.items():
         try:
-            d = decide(request, lambda: calibration_sample([configs[i] for i in members], batch, handle_sizes), gpu_share=share,
-                       stored=stored_decision([folders[i] for i in members]), cache_dir=cache_dir, workers=workers,
-                       log=(lambda msg: None) if quiet else None)
+            d = settled(request, share, stored_decision([folders[i] for i in members]))
+            if d is None:  # only then are the runs' bodies made
+                d = calibrated(request, calibration_sample([configs[i] for i in members], batch, handle_sizes), cache_dir=cache_dir,
+                               workers=workers, log=(lambda msg: None) if quiet else None)
         except ValueError as e:
             raise UsageError(str(e)) from None
         if d.reason and not quiet:
@@ -102,3 +111,101 @@ def decide_backends(configs: list[RunConfig], folders: list[Path], batch: int, h
         for i in members:
             out[i] = dataclasses.replace(configs[i], backend=d.backend, gpu_share=d.gpu_share)
     return out
+
+
+# ---- which runs share a backend, and building them ----------------------------------------------
+
+
+def _world_family(resolved: str, terrain: TerrainConfig):
+    """Which terrains one backend can hold: MuJoCo C any (a model per body); a template
+    backend (MJX, MuJoCo Warp) one world structure: flat ground, box hills with a given
+    ridge count, or one heightfield."""
+    if resolved not in TEMPLATE_BACKENDS:
+        return None
+    if is_flat(terrain):
+        return "flat"
+    return ("ridges", len(ridge_centres(terrain))) if has_ridges(terrain) else ("terrain", terrain)
+
+
+def shared_backends(resolved: list[str], settings: list[SimSettings]) -> list[tuple[list[int], SimSettings, TerrainConfig | None]]:
+    """Partition runs into sets that can share one backend, and so every rollout.
+
+    Runs share when they differ at most in terrain and controller count (a body's learned
+    vector is always D_MAX long): MuJoCo C builds each body on its own terrain; MJX (and
+    the hybrid's GPU share) puts flat runs into the template world of box hills (ridges
+    parked, `MjxSimulator.world`) when the study has such hills, since a template costs
+    MJX a compile.  MuJoCo Warp keeps flat runs in a template of their own: parked ridges
+    cost every flat world 8x the broadphase pairs, and the two templates' rollouts run side
+    by side on their own CUDA streams (bench/RESULTS.md, bench_classes).  Returns (run
+    indices, settings of the backend, world).
+    """
+    families: dict[tuple, list[int]] = {}
+    for i, (r, s) in enumerate(zip(resolved, settings)):
+        common = (r, s.body, s.physics, dataclasses.replace(s.control, n_controllers=1), s.fitness)
+        families.setdefault((common, _world_family(r, s.terrain)), []).append(i)
+
+    def ridges(family) -> bool:
+        return isinstance(family, tuple) and family[0] == "ridges"
+
+    merged: dict[tuple, list[int]] = {}
+    for (common, family), members in families.items():
+        if family == "flat" and common[0] not in OWN_FLAT_TEMPLATE:  # flat MJX / hybrid runs join the first box-hills world of the same settings
+            family = next((f for c, f in families if c == common and ridges(f)), family)
+        merged.setdefault((common, family), []).extend(members)
+    out = []
+    for (_, family), members in merged.items():
+        members = sorted(members)
+        hilly = [i for i in members if _world_family(resolved[i], settings[i].terrain) == family]
+        world = settings[hilly[0]].terrain if ridges(family) and len(hilly) < len(members) else None
+        out.append((members, settings[hilly[0] if hilly else members[0]], world))
+    return sorted(out, key=lambda t: t[0][0])
+
+
+def stream_configs(configs: list[RunConfig], folders: list[Path] | None = None, cache_dir: Path | None = None,
+                   workers: int | None = None, quiet: bool = True) -> list[RunConfig]:
+    """`decide_backends` for a stream: ``auto`` and ``hybrid`` are decided for the stream's
+    width (one generation of every run at once: the batch a stream step has) and its handles
+    (each run's offspring), as the runs' databases store it or by a calibration cached in
+    ``cache_dir``; says once which and why."""
+    width = sum(cfg.evolve.offspring for cfg in configs)
+    return decide_backends(configs, folders or [None] * len(configs), width, [cfg.evolve.offspring for cfg in configs],
+                           cache_dir, workers, quiet)
+
+
+def build_backends(configs: list[RunConfig], workers: int | None = None, devices: int | None = None,
+                   quiet: bool = False, cache_dir: Path | None = None) -> list:
+    """One backend per set of runs that can share rollouts (`shared_backends`); returns the
+    backend of each run.  A backend's batch is the sum of its runs' offspring, i.e. one
+    generation of every run at once; its largest rollout holds every run's initial
+    population, so that generation 0's step is one rollout too.  Configs not yet resolved are
+    resolved first (`stream_configs`)."""
+    if any(c.backend == "auto" or (c.backend == "hybrid" and c.gpu_share is None) for c in configs):
+        configs = stream_configs(configs, cache_dir=cache_dir, workers=workers, quiet=quiet)
+    settings = [sim_settings(c) for c in configs]
+    of_run = [None] * len(configs)
+    kinds: dict[tuple, list[int]] = {}  # runs of one backend and share
+    for i, c in enumerate(configs):
+        kinds.setdefault((c.backend, c.gpu_share), []).append(i)
+    for (name, share), runs in kinds.items():
+        for members, shared, world in shared_backends([name] * len(runs), [settings[i] for i in runs]):
+            members = [runs[m] for m in members]
+            capacity = sum(configs[i].evolve.offspring for i in members)
+            largest = sum(max(configs[i].evolve.offspring, configs[i].evolve.population) for i in members)  # generation 0
+            try:
+                backend = make_backend(name, shared, batch_size=capacity, workers=workers, devices=devices, world=world,
+                                       gpu_share=share, handle_sizes=[configs[i].evolve.offspring for i in members],
+                                       largest_step=largest)
+            except ValueError as e:
+                raise UsageError(str(e)) from None
+            for i in members:
+                of_run[i] = backend
+    return of_run
+
+
+def build_group_backend(cfg: RunConfig, batch_size: int, workers: int | None = None, devices: int | None = None):
+    """The one backend of a lockstep group (`mjxevo.run.group`), built for its first run's
+    settings (the group's runs differ at most in seed and controller count)."""
+    try:
+        return make_backend(cfg.backend, sim_settings(cfg), batch_size=batch_size, workers=workers, devices=devices, gpu_share=cfg.gpu_share)
+    except ValueError as e:
+        raise UsageError(str(e)) from None

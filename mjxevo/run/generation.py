@@ -8,6 +8,7 @@ A generation is determined by the run's config and seed: its EA random numbers c
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -24,6 +25,15 @@ def generation_rng(seed: int, generation: int) -> np.random.Generator:
 
 def evaluations_per_body(learn: C.LearnConfig) -> int:
     return 1 if learn.learner == "evosearch" else learn.budget
+
+
+@functools.lru_cache(maxsize=None)
+def learning_steps(learn: C.LearnConfig) -> int:
+    """Sequential steps of a generation's learning (`lifetime.learning_steps`: the LHS rows
+    in one step; B=30 28, B=50 46).  Cached: a stream asks for every run at every commit."""
+    from mjxevo.lifetime import learning_steps as steps  # jax, imported on first use
+
+    return steps(learn)
 
 
 @dataclass

@@ -10,8 +10,8 @@ from pathlib import Path
 
 import numpy as np
 
-from mjxevo.run.backends import backend_state, decide_backends, restore_backend, sim_settings
-from mjxevo.run.config import RunConfig, UsageError
+from mjxevo.run.backends import backend_state, build_group_backend, decide_backends, restore_backend
+from mjxevo.run.config import RunConfig
 from mjxevo.run.generation import commit_generation, evaluate_group, evaluations_per_body, plan_generation, row_backends
 from mjxevo.run.progress import Progress
 from mjxevo.run.state import RunState
@@ -44,8 +44,6 @@ def step_generation(backend, runs: list[RunState], progress: Progress | None) ->
 
 def run_group(runs_cfg: list[RunConfig], out: Path, resume: bool, workers: int | None = None, quiet: bool = False, devices: int | None = None) -> list[RunState]:
     """Run (or resume) several runs that share the same learning budget and terrain."""
-    from mjxevo.sim import make_backend
-
     batch_size = runs_cfg[0].evolve.offspring * len(runs_cfg)
     runs_cfg = decide_backends(runs_cfg, [out / cfg.name for cfg in runs_cfg], batch_size, [batch_size], out, workers, quiet)
     first = runs_cfg[0]
@@ -53,11 +51,7 @@ def run_group(runs_cfg: list[RunConfig], out: Path, resume: bool, workers: int |
     try:
         for cfg in runs_cfg:
             runs.append(RunState(cfg, out / cfg.name, resume, cfg.backend, quiet))
-        settings = sim_settings(first)
-        try:
-            backend = make_backend(first.backend, settings, batch_size=batch_size, workers=workers, devices=devices, gpu_share=first.gpu_share)
-        except ValueError as e:
-            raise UsageError(str(e)) from None
+        backend = build_group_backend(first, batch_size, workers, devices)
     except BaseException:
         for r in runs:
             r.db.close()

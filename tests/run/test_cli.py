@@ -1,5 +1,6 @@
 """The main job on CPU: short runs per budget, kill -9 and resume == uninterrupted, bad input."""
 
+import dataclasses
 import json
 import os
 import signal
@@ -9,6 +10,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from mjxevo.run import main
@@ -50,6 +52,87 @@ def test_short_run_per_budget(tmp_path, budget):
         ).fetchall()
         assert [round(b, 9) for _, b in best] == [round(s["best_fitness"], 9) for s in stats]
 
+
+
+def _one_row_per_step(bodies, keys, cfg, size):
+    """The reference: a chunk's learning as it was before its LHS rows shared one step: every
+    proposal (an LHS row, then GP-UCB) one step of its own, told as it comes back."""
+    import jax.numpy as jnp
+
+    from mjxevo import lifetime
+    from mjxevo.learn import bo
+
+    n = len(bodies)
+    dims = np.array([b.learn_dimension(lifetime.GENES_PER_SET) for b in bodies] + [0] * (size - n))
+    dims[n:] = dims[0]
+    config = lifetime.bo_config(cfg)
+    state = bo.init_from_keys_jit(jnp.asarray(np.concatenate([keys, np.repeat(keys[:1], size - n, axis=0)])),
+                                  jnp.asarray(np.arange(lifetime.D_MAX)[None, :] < dims[:, None]), config)
+    if cfg.lamarckian and config.budget > 1:
+        first = lifetime._inherited_batch(bodies, dims, size)
+        state = dataclasses.replace(state, initial_design=state.initial_design.at[:, 0].set(jnp.asarray(first, state.initial_design.dtype)))
+    nonfinite = np.zeros(size, int)
+    for _ in range(config.budget):
+        x = bo.propose_jit(state, config)
+        f, bad = yield lifetime.Proposal(x, n)
+        nonfinite[:n] += bad
+        full = np.zeros(size)
+        full[:n] = f
+        state = bo.tell_jit(state, x, jnp.asarray(full, state.y.dtype))
+    xs, ys, bx, by = (np.asarray(a, float) for a in (state.X, state.y, state.best_x, state.best_y))
+    return [lifetime.BodyOutcome(float(by[i]) if np.isfinite(by[i]) else 0.0, bx[i, : dims[i]].copy(), xs[i, :, : dims[i]].copy(),
+                                 ys[i].copy(), int(nonfinite[i])) for i in range(n)]
+
+
+def test_lhs_rows_in_one_step_write_the_databases_of_one_row_per_step(tmp_path, monkeypatch):
+    """Budgets 3, 5 and 30 on MuJoCo C: the stream (a study of the three) and the run path
+    (`mjxevo.run`, lockstep) write, row for row, what a run writes whose LHS rows take one
+    step each (the reference above, run by `mjxevo.run`), while a generation of B=30 takes
+    28 steps (the study: 2 generations, 56 steps, 60 before), every step counted by
+    `StreamRun.remaining_steps` and its evaluations (3 per body in the LHS step) by
+    `remaining_evaluations`.  Generation 0 has two chunks, one with a padding row.
+
+    Catches: LHS rows told to the GP in another order or with each other's fitness, a
+    stream that hands a chunk another chunk's (or another row's) results when several
+    chunks' LHS rows share one step, a lockstep path that evaluates one row of the LHS step
+    only, padding rows evaluated, and step or evaluation counts that still count one
+    evaluation per step (remaining_steps 60, flight_evaluations by steps)."""
+    from mjxevo import lifetime, stream, study
+
+    toml = tmp_path / "lhs.toml"
+    toml.write_text('name = "lhs"\nenvs = ["hills"]\nbudgets = [3, 5, 30]\ncontrollers = [1]\nseeds = "0"\ngenerations = 1\n'
+                    'population = 6\noffspring = 4\nduration = 0.2\nbackend = "mujoco"\nworkers = 2\naudit = "off"\n'
+                    '[terrain]\nfirst_ridge = 0.45\n')
+    counts = []  # per step: (stream.steps, rows, [(budget, remaining_steps, remaining_evaluations)] before and after)
+    step = stream.Stream.step
+
+    def counted(self):
+        before = [(r.state.cfg.learn.budget, r.remaining_steps(), r.remaining_evaluations()) for r in self.runs]
+        more = step(self)
+        if more:
+            counts.append((self.steps, self.last_rows, before, [(r.state.cfg.learn.budget, r.remaining_steps(), r.remaining_evaluations()) for r in self.runs]))
+        return more
+
+    monkeypatch.setattr(stream.Stream, "step", counted)
+    assert study.main([str(toml), "--out", str(tmp_path / "stream"), "--quiet"]) == 0
+    assert len(counts) == counts[-1][0] == 2 * 28, (len(counts), counts[-1][:2])
+    assert [b[1] for _, _, before, _ in counts for b in before if b[0] == 30] == list(range(56, 0, -1))
+    assert counts[0][2] == [(3, 6, 30), (5, 10, 50), (30, 56, 300)]
+    assert counts[0][1] == 6 * (1 + 1 + 3)  # the first step: every body's first vector, B=30's three LHS rows
+    for _, rows, before, after in counts:
+        assert sum(b[2] - a[2] for b, a in zip(before, after)) == rows
+    assert all(a[1:] == (0, 0) for a in counts[-1][3])
+    monkeypatch.setattr(lifetime, "chunk_learning", _one_row_per_step)
+    for b in (3, 5, 30):
+        assert main(["--config", str(tmp_path / "stream" / f"hills-b{b}" / "group.toml"), "--audit", "off", "--quiet", "--out", str(tmp_path / "ref" / str(b))]) == 0
+    monkeypatch.undo()
+    assert main(["--config", str(tmp_path / "stream" / "hills-b30" / "group.toml"), "--audit", "off", "--quiet", "--out", str(tmp_path / "run")]) == 0
+    for new, b in [(tmp_path / "stream" / f"hills-b{b}", b) for b in (3, 5, 30)] + [(tmp_path / "run", 30)]:
+        with RunDatabase(new / "c1-s0" / "run.sqlite") as x, RunDatabase(tmp_path / "ref" / str(b) / "c1-s0" / "run.sqlite") as y:
+            dx, dy = x.dump_deterministic(), y.dump_deterministic()
+        assert len(dx["samples"]) == (6 + 4) * b
+        for table in dx:
+            assert dx[table] == dy[table], (new, table)
 
 def test_several_seeds_and_controller_counts_in_one_process(tmp_path):
     assert main(["--env", "flat", "--budget", "3", "--seeds", "0-1", "--controllers", "1,4", "--generations", "1", "--out", str(tmp_path), *SMALL]) == 0

@@ -1,4 +1,4 @@
-"""MJX's collision pairs enumerated with numpy (mjxevo.sim.collision_pairs) against MJX's own
+"""MJX's collision pairs enumerated with numpy (mjxevo.sim.templates.collision_pairs) against MJX's own
 loops: the same pairs in the same order, the same groups, and the same put_model.
 
 The models: the template's on box hills and on flat ground (with and without
@@ -18,8 +18,8 @@ from mujoco.mjx._src import collision_driver
 
 from mjxevo.body import random_body
 from mjxevo.config import BodyConfig, ControlConfig, FitnessConfig, TerrainConfig, physics_preset
-from mjxevo.sim import collision_pairs as cp
-from mjxevo.sim.mjx_backend import MjxSimulator
+from mjxevo.sim.templates import collision_pairs as cp
+from mjxevo.sim.backends.mjx_backend import MjxSimulator
 
 RULES = """
 <mujoco>

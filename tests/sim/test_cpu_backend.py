@@ -8,7 +8,7 @@ from mjxevo.body import random_body
 from mjxevo.body.mjcf import body_to_mjcf
 from mjxevo.config import PHYSICS_PRESETS, BodyConfig, ControlConfig, FitnessConfig, TerrainConfig
 from mjxevo.control import hinge_genes
-from mjxevo.sim.cpu import CpuJob, CpuPool, rollout, score
+from mjxevo.sim.backends.cpu import CpuJob, CpuPool, rollout, score
 
 CONTROL = ControlConfig(duration=1.0)
 FIT = FitnessConfig()
@@ -64,7 +64,7 @@ def test_model_cache_is_bounded_and_keeps_the_recently_used(monkeypatch):
     """Catches a cache that grows without bound, or one cleared when full: a stream step
     holds more bodies than a lockstep group (900 in the paper's study), and every worker
     sees all of them, so a cleared cache recompiles every model every step."""
-    from mjxevo.sim import cpu
+    from mjxevo.sim.backends import cpu
 
     monkeypatch.setattr(cpu, "MODEL_CACHE_SIZE", 3)
     monkeypatch.setattr(cpu, "_MODEL_CACHE", type(cpu._MODEL_CACHE)())

@@ -1,4 +1,4 @@
-"""What mj_setConst derives, derived for an MJX batch on its device (mjxevo.sim.derive).
+"""What mj_setConst derives, derived for an MJX batch on its device (mjxevo.sim.templates.derive).
 
 With ``derive_on_device`` (a GPU's default) the MJX backend's host writes a body's values
 only, and `Derivation` computes the rest for every world of the batch.  Every leaf of such a
@@ -13,9 +13,9 @@ import pytest
 
 from mjxevo.body import random_body
 from mjxevo.config import BodyConfig, ControlConfig, FitnessConfig, TerrainConfig, physics_preset
-from mjxevo.sim import writer as W
-from mjxevo.sim.derive import DERIVED_LEAVES
-from mjxevo.sim.mjx_backend import MjxSimulator
+from mjxevo.sim.templates import writer as W
+from mjxevo.sim.templates.derive import DERIVED_LEAVES
+from mjxevo.sim.backends.mjx_backend import MjxSimulator
 
 BODY = BodyConfig()
 HILLS, FLAT = TerrainConfig(name="hills"), TerrainConfig(name="flat")

@@ -24,7 +24,7 @@ from mjxevo.run import row_backends  # noqa: E402
 from mjxevo.body import random_body  # noqa: E402
 from mjxevo.config import BodyConfig, ControlConfig, FitnessConfig, TerrainConfig, physics_preset  # noqa: E402
 from mjxevo.sim import MujocoBackend, SimSettings, WarpBackend, make_backend  # noqa: E402
-from mjxevo.sim.hybrid import gpu_capacity, gpu_count  # noqa: E402
+from mjxevo.sim.backends.hybrid import gpu_capacity, gpu_count  # noqa: E402
 from mjxevo.store import RunDatabase  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[2]

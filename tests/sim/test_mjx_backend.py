@@ -22,9 +22,9 @@ from mjxevo.body.layout import layout
 from mjxevo.body.mjcf import body_to_mjcf
 from mjxevo.config import BodyConfig, ControlConfig, FitnessConfig, PhysicsConfig, TerrainConfig
 from mjxevo.control import hinge_genes
-from mjxevo.sim import template as tmpl
-from mjxevo.sim.cpu import CpuJob, compiled_model, rollout
-from mjxevo.sim.mjx_backend import MjxSimulator, compile_count
+from mjxevo.sim.templates import template as tmpl
+from mjxevo.sim.backends.cpu import CpuJob, compiled_model, rollout
+from mjxevo.sim.backends.mjx_backend import MjxSimulator, compile_count
 
 CONVERGED = PhysicsConfig("converged", timestep=0.005, integrator="implicitfast", iterations=50, ls_iterations=50, tolerance=1e-10)
 CONTROL = ControlConfig(duration=1.0)
@@ -226,7 +226,7 @@ def _contacts_at_rest(sim, body, sink, physics=CONVERGED):
     """MJX and MuJoCo C contacts of ``body`` (in ``sim``'s template) at rest, lowered by
     ``sink`` below its spawn height: per backend (robot-robot depths, touched terrain geoms),
     and MJX's (geom pairs, dist) with a parked flag."""
-    from mjxevo.sim.mjx_backend import _parked
+    from mjxevo.sim.backends.mjx_backend import _parked
 
     batch = sim.stack([body])
     mx = jax.tree.map(lambda x: x[0], batch.model)

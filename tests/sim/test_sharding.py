@@ -13,7 +13,7 @@ import numpy as np
 import jax
 from mjxevo.body import random_body
 from mjxevo.config import BodyConfig, ControlConfig, FitnessConfig, PHYSICS_PRESETS, TerrainConfig
-from mjxevo.sim.mjx_backend import MjxSimulator
+from mjxevo.sim.backends.mjx_backend import MjxSimulator
 assert len(jax.devices()) == 4, jax.devices()
 rng = np.random.default_rng(0)
 bodies = [random_body(rng, int(rng.integers(4, 8)), 2) for _ in range(8)]

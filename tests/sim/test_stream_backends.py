@@ -2,12 +2,15 @@
 compile) for flat and hilly worlds and every controller count, and which runs share."""
 
 import dataclasses
+from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 
 from mjxevo.body import random_body
 from mjxevo.config import BodyConfig, ControlConfig, FitnessConfig, TerrainConfig, physics_preset
-from mjxevo.sim import MjxBackend, MujocoBackend, SimSettings, bucket_sizes, shared_backends
+from mjxevo.run.backends import shared_backends
+from mjxevo.sim import MjxBackend, MujocoBackend, SimSettings, bucket_sizes
 
 FLAT = TerrainConfig("flat")
 HILLS = TerrainConfig("hills", first_ridge=0.3)  # a ridge under the spawn: the terrain matters at once
@@ -40,7 +43,7 @@ def test_mjx_fallback_bodies_equal_mujoco_c():
     """With no template budget every body goes to the MuJoCo C fallback: evaluate_many
     then equals MuJoCo C exactly (no rollout compiled).  Catches fallback rows scattered
     to the wrong bodies or simulated on the wrong terrain."""
-    from mjxevo.sim.mjx_backend import compile_count
+    from mjxevo.sim.backends.mjx_backend import compile_count
 
     flat, hills, xf, xh = _requests(7)
     mjx = MjxBackend(SETTINGS, batch_size=4, max_templates=0, workers=1)
@@ -61,7 +64,7 @@ def test_mjx_one_template_for_both_terrains_and_controller_counts():
 
     Catches ridge boxes left in a flat world (the spawn stands on the first ridge), rows of
     one request given another's controller vectors, and batch shapes that recompile."""
-    from mjxevo.sim.mjx_backend import compile_count
+    from mjxevo.sim.backends.mjx_backend import compile_count
 
     flat, hills, xf, xh = _requests()
     world = MjxBackend(SETTINGS, batch_size=4, workers=1, world=HILLS)
@@ -86,24 +89,113 @@ def test_bucket_sizes_are_few_and_fit_the_devices():
     assert bucket_sizes(900, 1) == (113, 225, 450, 900)
     assert bucket_sizes(904, 8) == (120, 232, 456, 904)  # multiples of 8 devices
     assert bucket_sizes(1, 1) == (1,)
+    # a stream's generation 0 in one rollout, and the steps between it and the steady ones padded by < 42 %
+    assert bucket_sizes(900, 1, largest=4500) == (113, 225, 450, 900, 1273, 1800, 2546, 3600, 4500)
+    assert bucket_sizes(900, 8, largest=4500) == (120, 232, 456, 904, 1280, 1800, 2552, 3600, 4504)
+    assert bucket_sizes(900, 1, largest=1000) == (113, 225, 450, 900, 1000)
+    assert bucket_sizes(900, 1, largest=900) == bucket_sizes(900, 1)
 
 
-def test_which_runs_share_a_backend():
-    """MuJoCo C: everything that differs only in terrain and controller count shares; MJX:
-    flat joins box hills (parked ridges), a heightfield and other physics do not.  Catches
-    flat runs left in a template of their own (two compiles and two rollouts per step) or a
-    heightfield world put into a box-hills template (different structure)."""
+class _Index(int):
+    """A stand-in body: its index in the step."""
+
+    def morphology_key(self):
+        return (int(self),)
+
+
+class _CountingSim:
+    """A stand-in template simulator: rows are body indices, a rollout's fitness is the row
+    (so results can be checked), and every launch is counted with its size."""
+
+    concurrent_launches = False
+    template_growths = 0
+    overflowed_bodies = 0  # (what the Warp backend reports after a rollout)
+
+    def __init__(self):
+        self.launches = []
+
+    def fit(self, bodies, context=(), keys=None):
+        return []
+
+    class Rows(np.ndarray):
+        growth = 0  # written for the current template
+
+    def host_batch(self, bodies, terrain=None, keys=None):
+        return np.array([b for b in bodies], float).view(self.Rows)
+
+    @staticmethod
+    def host_rows(batch, start, stop):
+        return batch[start:stop]
+
+    def device_batch(self, parts, size):
+        rows = np.concatenate(parts)
+        return np.concatenate([rows, np.zeros(size - len(rows))])
+
+    def launch(self, batch, x):
+        self.launches.append(len(batch))
+        return SimpleNamespace(rows=batch, seconds=0.0)
+
+    def collect(self, job):
+        return job.rows, np.zeros(len(job.rows), bool)
+
+
+def test_a_generation_zero_step_is_one_rollout():
+    """paper.toml's generation 0 (90 runs x 50 initial bodies = 4,500 in chunks of 10) is
+    submitted to the backend the stream builds for it, which launches it in ONE rollout, and
+    every body gets its own result back.  Catches the stream's backends sized
+    for a steady step only (900 bodies a rollout: 5 sequential rollouts of generation 0, the
+    H200's 1 min 25 s first step) and rows handed back to the wrong chunk."""
+    from mjxevo.stream import make_stream_backends
+    from mjxevo.study_plan import load_study, plan_study
+
+    root = Path(__file__).resolve().parents[2]
+    configs = [dataclasses.replace(c, backend="warp") for g in plan_study(load_study(root / "experiments" / "paper.toml")) for c in g.runs]
+    assert len(configs) == 90 and sum(c.evolve.population for c in configs) == 4500  # SPEC 7's study, 50 initial bodies a run
+    backends = make_stream_backends(configs, workers=1, quiet=True)
+    distinct = list({id(b): b for b in backends}.values())
+    assert len(distinct) == 1  # flat and hills in one template
+    rollouts = 0
+    for backend in distinct:
+        runs = [c for c, b in zip(configs, backends) if b is backend]
+        backend.sim = _CountingSim()
+        handles, start = [], 0
+        for _ in runs:
+            for _ in range(5):  # a run's 50 initial bodies in chunks of its 10 offspring
+                handles.append(backend.prepare([_Index(i) for i in range(start, start + 10)]))
+                start += 10
+        requests = [(h, np.zeros((10, 40), np.float32)) for h in handles]
+        out = backend.submit(requests).result()
+        assert backend.sim.launches == [len(runs) * 50] == [4500]
+        rollouts += len(backend.sim.launches)
+        np.testing.assert_array_equal(np.concatenate([f for f, _ in out]), np.arange(start))
+        backend.close()
+    assert rollouts == 1
+
+
+def test_which_runs_share_a_backend(monkeypatch):
+    import mjxevo.run.backends as sim
+
+    """MuJoCo C: everything that differs only in terrain and controller count shares; MJX
+    and MuJoCo Warp: flat joins box hills (parked ridges), a heightfield and other physics
+    do not.  Catches flat runs left in a template of their own (two rollouts per step: on
+    an H200 a study stepped in 10.3 s so against 5.6 s in one template, bench/RESULTS.md),
+    or a heightfield world put into a box-hills template (different structure)."""
     base = SimSettings(BodyConfig(), FLAT, physics_preset("fast"), ControlConfig(), FitnessConfig())
     hills = dataclasses.replace(base, terrain=TerrainConfig("hills"))
     hfield = dataclasses.replace(base, terrain=TerrainConfig("hills", hill_geometry="hfield"))
     c4 = dataclasses.replace(base, control=ControlConfig(n_controllers=4))
     ref = dataclasses.replace(base, physics=physics_preset("reference"))
     runs = [base, hills, hfield, c4, hills, ref]
-    for template_backend in ("mjx", "warp"):  # MuJoCo Warp shares MJX's templates (and their world)
+    for template_backend in ("mjx", "warp", "hybrid"):  # MuJoCo Warp and the hybrid share MJX's templates (and their world)
         mjx = shared_backends([template_backend] * 6, runs)
         assert [m for m, _, _ in mjx] == [[0, 1, 3, 4], [2], [5]]
         assert mjx[0][2] == TerrainConfig("hills") and mjx[0][1].terrain == TerrainConfig("hills")
         assert mjx[1][2] is None and mjx[2][2] is None
+    # a backend listed in OWN_FLAT_TEMPLATE keeps its flat runs in a template of their own
+    monkeypatch.setattr(sim, "OWN_FLAT_TEMPLATE", ("warp",))
+    warp = shared_backends(["warp"] * 6, runs)
+    assert [m for m, _, _ in warp] == [[0, 3], [1, 4], [2], [5]] and all(w is None for _, _, w in warp)
+    assert warp[0][1].terrain == FLAT and warp[1][1].terrain == TerrainConfig("hills")
     c = shared_backends(["mujoco"] * 6, runs)
     assert [m for m, _, _ in c] == [[0, 1, 2, 3, 4], [5]] and all(w is None for _, _, w in c)
     only_flat = shared_backends(["mjx"] * 2, [base, c4])

@@ -6,8 +6,8 @@ from mjxevo.body import random_body
 from mjxevo.body.layout import layout
 from mjxevo.config import BodyConfig, ControlConfig, EvolveConfig, FitnessConfig, PHYSICS_PRESETS, TerrainConfig
 from mjxevo.evolve import initial_population, make_offspring, select_survivors
-from mjxevo.sim import template as tm
-from mjxevo.sim.mjx_backend import MjxSimulator
+from mjxevo.sim.templates import template as tm
+from mjxevo.sim.backends.mjx_backend import MjxSimulator
 
 BODY = BodyConfig()
 GEOM = BODY.geometry

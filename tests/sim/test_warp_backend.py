@@ -20,8 +20,8 @@ from mjxevo.body.mjcf import body_to_mjcf  # noqa: E402
 from mjxevo.config import ControlConfig, TerrainConfig  # noqa: E402
 from mjxevo.control import hinge_genes  # noqa: E402
 from mjxevo.sim import SimSettings, WarpBackend  # noqa: E402
-from mjxevo.sim.cpu import CpuJob, rollout  # noqa: E402
-from mjxevo.sim.warp_backend import WarpSimulator, compile_count, module_loads  # noqa: E402
+from mjxevo.sim.backends.cpu import CpuJob, rollout  # noqa: E402
+from mjxevo.sim.backends.warp_backend import WarpSimulator, compile_count, module_loads  # noqa: E402
 # The converged physics, 1-s control and terrains of the MJX backend's tests (hills with the
 # first ridge under the robots, so that slopes are touched within 1 s).
 # The same bodies too, hence the same templates (MJX-JAX's rollout below has the Euler
@@ -101,7 +101,7 @@ def test_padded_warp_equals_mjx_jax_on_the_same_template(warp_run):
     """Catches: Warp reading the template differently from MJX (per-world rows, masses,
     joint axes, another control law): airborne the two agree to float32 rounding, and the
     dead-actuator run fails that.  With contacts only MJX's own deviation from C is asserted."""
-    from mjxevo.sim.mjx_backend import MjxSimulator
+    from mjxevo.sim.backends.mjx_backend import MjxSimulator
 
     r = warp_run
     env = r["env"]
@@ -226,7 +226,8 @@ def test_what_mj_setconst_derives_is_derived_on_the_device(warp_run, monkeypatch
     body (float32 tolerance), and the host rows never held them.  Catches a load that skips
     set_const (the derived rows stay zero), a set_const that reads another world's values, and
     a host that still runs mj_setConst.  (On Warp's CPU device the host derives them: faster.)"""
-    from mjxevo.sim import warp_program, writer
+    from mjxevo.sim.backends import warp_program
+    from mjxevo.sim.templates import writer
 
     sim, bodies = warp_run["sim"], warp_run["bodies"]
     assert sim.derive_on_device is False  # Warp's CPU device: the host's mj_setConst

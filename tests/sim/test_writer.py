@@ -1,4 +1,4 @@
-"""The template writer against MuJoCo's compiler, its oracle (mjxevo.sim.writer).
+"""The template writer against MuJoCo's compiler, its oracle (mjxevo.sim.templates.writer).
 
 Every per-world field that MuJoCo Warp reads and every per-body MJX leaf, of 200 random
 bodies on flat ground and on box hills (one template world: the flat worlds carry the
@@ -18,8 +18,8 @@ from mjxevo.body import random_body
 from mjxevo.body.genotype import HINGE, Module
 from mjxevo.body.layout import cached_layout, layout
 from mjxevo.config import BodyConfig, ControlConfig, FitnessConfig, TerrainConfig, physics_preset
-from mjxevo.sim import writer as W
-from mjxevo.sim.mjx_backend import MjxSimulator
+from mjxevo.sim.templates import writer as W
+from mjxevo.sim.backends.mjx_backend import MjxSimulator
 
 BODY = BodyConfig()
 HILLS = TerrainConfig(name="hills")
@@ -44,7 +44,7 @@ def mjx_sim():
 @pytest.fixture(scope="module")
 def warp_sim(mjx_sim):
     pytest.importorskip("warp")
-    from mjxevo.sim.warp_backend import WarpSimulator
+    from mjxevo.sim.backends.warp_backend import WarpSimulator
 
     sim = WarpSimulator(BODY, HILLS, physics_preset("euler"), ControlConfig(), FitnessConfig(), 8, world=HILLS, device="cpu")
     sim.template, sim._tight, sim.template_growths = mjx_sim[0].template, mjx_sim[0]._tight, 1
@@ -121,7 +121,7 @@ def test_a_grown_template_rewrites_rows_from_the_kept_layouts():
     first = sim.template
     assert sim.fit(large) == [] and sim.template != first
     sim.host_batch(small[:1])  # the MJX reference of the new template
-    import mjxevo.sim.body_arrays as arrays_module
+    import mjxevo.sim.templates.body_arrays as arrays_module
 
     def recomputed(*args):
         raise AssertionError("a body's template arrays were computed again")

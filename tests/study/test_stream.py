@@ -106,8 +106,8 @@ def test_kill9_resume_progress_and_report_while_running(streamed, tmp_path):
     assert 2 <= done["hills-b3/c2-s0"] < 9, done
     assert reports and all(found == 8 and incomplete >= 1 for found, incomplete in reports), reports
     lines = [l for l in log.read_text().splitlines() if l.startswith("[stream] runs")]
-    pattern = (r"\[stream\] runs (\d+)/8 done, (\d+) in flight \| step [\d,]+ .* \| evals [\d,]+ \([\d,.]+/s\) \| device busy \d+ % "
-               r"\| elapsed \S+ \| ETA \S+( \| now: .*)?")
+    pattern = (r"\[stream\] runs (\d+)/8 done, (\d+) in flight \| step [\d,]+ .* \| evals [\d,]+ \([\d,.]+/s\) \| device busy \d+ % since start"
+               r"(, \d+ % over the last \S+)? \| elapsed \S+ \| ETA \S+( \| now: .*)?")
     assert lines and all(re.fullmatch(pattern, l) for l in lines), lines[-3:]
     assert study.main([str(MIXED), "--out", str(out), "--resume", "--quiet"]) == 0
     for name in RUNS:
@@ -206,7 +206,7 @@ def test_a_mixed_stream_on_mujoco_warp_shares_one_template(tmp_path):
     cannot drive MuJoCo Warp, flat and hills worlds put into one template without parked
     ridges (their rows do not fit: an error), and programs rebuilt per step."""
     pytest.importorskip("warp")
-    from mjxevo.sim.warp_backend import compile_count
+    from mjxevo.sim.backends.warp_backend import compile_count
 
     toml = tmp_path / "mixed-warp.toml"
     toml.write_text(MIXED.read_text().replace('backend = "mujoco"', 'backend = "warp"').replace("generations = 8", "generations = 3"))

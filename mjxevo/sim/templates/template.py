@@ -22,6 +22,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+from mjxevo.body.genotype import BRICK, CHILD_FACES, HINGE
 from mjxevo.body.layout import BodyLayout
 from mjxevo.body.mjcf import NodeSpec, nodes_from_layout, parked_geom
 
@@ -92,8 +93,6 @@ def body_cluster_tree(body) -> ClusterTree:
     and the bricks and hinge frames of a cluster are its geoms, a hinge's moving link (two
     servo boxes) starts a new cluster, clusters numbered as `layout` numbers them (hinges in
     depth-first order).  For growing templates over many bodies at once."""
-    from mjxevo.body.genotype import BRICK, CHILD_FACES, HINGE
-
     parents, geoms = [-1], [1]
     stack = [(body.core, 0)]  # (module, cluster its geoms go into), depth first as Body.placed()
     while stack:

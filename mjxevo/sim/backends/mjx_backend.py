@@ -1,6 +1,6 @@
 """MJX backend: many different bodies, one compiled, vmapped 30-s rollout.
 
-Every body of a batch is written into the same `Template` (mjxevo.sim.template) on the host
+Every body of a batch is written into the same `Template` (mjxevo.sim.templates.template) on the host
 (`TemplateHost`: values written into the template's compiled model, constants recomputed by
 MuJoCo), moved to MJX and stacked with NumPy along a batch axis.  The rollout is jitted once per
 (template, batch size); it takes the stacked model as an *argument*, so a new generation
@@ -24,17 +24,17 @@ from mjxevo.body.genotype import Body
 from mjxevo.config import TerrainConfig
 from mjxevo.control import control_step, decode_genes
 from mjxevo.linalg import plain_cholesky_in_jax_scipy
-from mjxevo.sim import sharding
-from mjxevo.sim.collision_pairs import numpy_collision_pairs
-from mjxevo.sim.derive import Derivation
-from mjxevo.sim.template_host import RowField, TemplateHost, distinct, padded_rows
-from mjxevo.sim.writer import DERIVED_FIELDS, PARKED_MARGIN, STATISTICS, parked as _parked
+from mjxevo.sim.backends import sharding
+from mjxevo.sim.templates.collision_pairs import numpy_collision_pairs
+from mjxevo.sim.templates.derive import Derivation
+from mjxevo.sim.templates.template_host import RowField, TemplateHost, distinct, padded_rows
+from mjxevo.sim.templates.writer import DERIVED_FIELDS, PARKED_MARGIN, STATISTICS, parked as _parked
 
 # Parked geoms (the transparent ones) are switched off in MJX by their per-body values:
 PARKED_CULL_RADIUS = 1e6  # a negative bounding radius ranks its pairs last in max_geom_pairs
 # With `max_contact_points` MJX keeps the deepest contact candidates.  A parked geom is a
 # 2 mm box inside the robot (a lattice point near its node's origin, in servo1 or the core:
-# mjxevo.sim.template), so its terrain candidates are never deeper than a real penetrating
+# mjxevo.sim.templates.template), so its terrain candidates are never deeper than a real penetrating
 # contact, and parked boxes never touch each other.  (Moving parked geoms away does not
 # work: a flipped body would carry them under the ground.)
 
@@ -96,7 +96,7 @@ class MjxSimulator(TemplateHost):
 
     ``derive_on_device``: what mj_setConst derives from a body's values (subtree masses,
     invweight0, actuator_acc0, geom bounds, the statistics) is computed for every world of a
-    batch on the device (`mjxevo.sim.derive`) when the batch is built, and the host writes the
+    batch on the device (`mjxevo.sim.templates.derive`) when the batch is built, and the host writes the
     values only; False: the host's mj_setConst, body by body.  None: on a GPU, the device."""
 
     def __init__(self, *args, unroll: int = 1, devices: int | None = None, derive_on_device: bool | None = None, **kwargs):
@@ -194,7 +194,7 @@ class MjxSimulator(TemplateHost):
         return Batch(model, *arrays, n_bodies=n)
 
     def _put(self, m: mujoco.MjModel) -> mjx.Model:
-        with numpy_collision_pairs(put_model=True):  # MJX's own pair loops: seconds a template (mjxevo.sim.collision_pairs)
+        with numpy_collision_pairs(put_model=True):  # MJX's own pair loops: seconds a template (mjxevo.sim.templates.collision_pairs)
             mx = mjx.put_model(m)
         rb = np.asarray(mx._impl.geom_rbound_hfield).copy()
         # Robot geoms follow the terrain's: the core box is the first (the root cluster's

@@ -13,6 +13,7 @@ from __future__ import annotations
 import ctypes
 import hashlib
 import multiprocessing as mp
+from multiprocessing import resource_tracker
 import os
 import signal
 import sys
@@ -24,8 +25,11 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
-from mjxevo.config import ControlConfig, FitnessConfig
-from mjxevo.control import control_step, decode_genes
+from mjxevo.body.genotype import Body
+from mjxevo.body.mjcf import body_to_mjcf
+from mjxevo.config import ControlConfig, FitnessConfig, TerrainConfig
+from mjxevo.control import control_step, decode_genes, hinge_genes
+from mjxevo.sim.interface import Backend, SimSettings, Submitted, split_results
 
 
 @dataclass(frozen=True)
@@ -162,8 +166,6 @@ def _quiet_resource_tracker() -> None:
     After a kill -9 of the main process the tracker unlinks the pool's semaphores (what it
     is for) and warns that it did, on the user's terminal; the cleanup is kept, the warning
     is not (the tracker takes its warning filters from sys.warnoptions when it starts)."""
-    from multiprocessing import resource_tracker
-
     option = "ignore:resource_tracker:UserWarning"
     added = option not in sys.warnoptions
     if added:
@@ -267,3 +269,44 @@ class PoolRun:
             raise self._error
         return (np.array([o[0] for o in self._out], dtype=float).reshape(-1),
                 np.array([o[1] for o in self._out], dtype=bool).reshape(-1))
+
+
+class MujocoBackend(Backend):
+    name = "mujoco"
+
+    def __init__(self, settings: SimSettings, batch_size: int, workers: int | None = None, processes: bool = False):
+        self.s = settings
+        self.batch_size = batch_size
+        self.pool = CpuPool(settings.control, settings.fitness, settings.body.geometry.joint_range, workers, processes)
+
+    def prepare(self, bodies: list[Body], context: list[Body] = (), terrain: TerrainConfig | None = None):
+        s = self.s
+        terrain = s.terrain if terrain is None else terrain
+        return [(b, body_to_mjcf(b, s.body, terrain, s.physics, s.fitness.spawn_clearance), b.neighbour_matrix(s.control.neighbour_distance)) for b in bodies]
+
+    def _jobs(self, handle, learned: np.ndarray) -> list[CpuJob]:
+        genes_per_set = self.s.control.genes_per_set
+        return [CpuJob(xml, hinge_genes(b, learned[i], genes_per_set), nb) for i, (b, xml, nb) in enumerate(handle)]
+
+    def evaluate(self, handle, learned: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        return self.pool.map(self._jobs(handle, learned))
+
+    def evaluate_many(self, requests):
+        """Every body of every request in one map over the pool (load-balanced)."""
+        return self.submit(requests).result()
+
+    def submit(self, requests):
+        jobs = [job for handle, learned in requests for job in self._jobs(handle, learned)]
+        run = self.pool.submit(jobs)
+        sizes = [len(handle) for handle, _ in requests]
+
+        def finish():
+            out = split_results(*run.result(), sizes)
+            submitted.device_seconds = run.seconds
+            return out
+
+        submitted = Submitted(finish, len(jobs), lambda: run.evaluated)
+        return submitted
+
+    def close(self) -> None:
+        self.pool.close()

@@ -28,7 +28,9 @@ import numpy as np
 
 from mjxevo.body.genotype import Body
 from mjxevo.config import TerrainConfig
-from mjxevo.sim import Backend, MujocoBackend, SimSettings, Submitted
+from mjxevo.sim.backends.cpu import MujocoBackend
+from mjxevo.sim.backends.template_backend import MjxBackend, WarpBackend
+from mjxevo.sim.interface import Backend, SimSettings, Submitted
 
 GPU_BACKENDS = ("warp", "mjx")
 
@@ -61,6 +63,13 @@ def default_cpu_workers() -> int:
     return max(1, len(os.sched_getaffinity(0)) - 1)
 
 
+def hybrid_cpu_workers(workers: int | None = None) -> int:
+    """The C share's processes beside a GPU share: ``workers`` (``--workers``, default every
+    core but one) but never every core, so the GPU's host thread keeps one: with a C worker
+    on each core the GPU's launches wait for a core, and the step for them."""
+    return max(1, min(workers or default_cpu_workers(), default_cpu_workers()))
+
+
 class HybridHandle:
     """A handle's first ``n_gpu`` bodies prepared for the GPU backend, the rest for MuJoCo C."""
 
@@ -76,7 +85,7 @@ class HybridHandle:
 
 class HybridBackend(Backend):
     """``gpu_share`` of every handle on ``gpu`` (a template backend), the rest on MuJoCo C
-    over ``workers`` processes (default: every core but one), both at once.
+    over ``workers`` processes (`hybrid_cpu_workers`: never every core), both at once.
 
     ``handle_sizes``: the sizes of one step's handles (a stream: each run's offspring), so
     that the GPU backend's batch holds a step's GPU share in one rollout.  A share of 0 or
@@ -86,8 +95,6 @@ class HybridBackend(Backend):
 
     def __init__(self, settings: SimSettings, batch_size: int, gpu_share: float, gpu: str = "warp", workers: int | None = None,
                  devices: int | None = None, world: TerrainConfig | None = None, handle_sizes: list[int] | None = None):
-        from mjxevo.sim import MjxBackend, WarpBackend
-
         if not 0 <= gpu_share <= 1:
             raise ValueError(f"gpu_share {gpu_share}: allowed [0, 1]")
         if gpu not in GPU_BACKENDS:
@@ -96,7 +103,7 @@ class HybridBackend(Backend):
         self.batch_size = batch_size
         self.share = float(gpu_share)
         self.gpu_name = gpu
-        self.cpu_workers = workers or default_cpu_workers()
+        self.cpu_workers = hybrid_cpu_workers(workers)
         self.gpu = self.cpu = None
         if self.share > 0:
             capacity = max(1, gpu_capacity(handle_sizes or [batch_size], self.share))

@@ -2,19 +2,22 @@
 (`WarpBackend`) share, with its handles (`_TemplateHandle`) and the rollout sizes it pads a step
 to (`bucket_sizes`).
 
-They stand on the contract in `mjxevo.sim` (`Backend`, `Submitted`) and on `MujocoBackend`, the
-fallback for the rare body that does not fit a template.  `mjxevo.sim` imports this module once
-those exist and re-exports its names, so ``from mjxevo.sim import MjxBackend`` keeps working.
-The simulators themselves are `mjxevo.sim.mjx_backend` and `mjxevo.sim.warp_backend`.
+They stand on the contract in `mjxevo.sim.interface` (`Backend`, `Submitted`) and on
+`MujocoBackend`, the fallback for the rare body that does not fit a template.  The simulators
+themselves are `mjxevo.sim.backends.mjx_backend` (JAX) and `mjxevo.sim.backends.warp_backend`
+(Warp), loaded only when a backend of theirs is built.
 """
 
 from __future__ import annotations
+
+import warnings
 
 import numpy as np
 
 from mjxevo.body.genotype import Body
 from mjxevo.config import TerrainConfig
-from mjxevo.sim import Backend, MujocoBackend, SimSettings, Submitted
+from mjxevo.sim.backends.cpu import MujocoBackend
+from mjxevo.sim.interface import Backend, SimSettings, Submitted
 
 
 class _TemplateHandle:
@@ -32,15 +35,28 @@ class _TemplateHandle:
         return len(self.bodies)
 
 
-def bucket_sizes(capacity: int, n_devices: int, count: int = 4) -> tuple[int, ...]:
+def bucket_sizes(capacity: int, n_devices: int, count: int = 4, largest: int | None = None) -> tuple[int, ...]:
     """Batch sizes of `MjxBackend.evaluate_many`'s rollouts: ``capacity`` and up to
-    ``count - 1`` halvings, each a multiple of the devices.  A step is padded up to the
-    smallest that holds it, so compiles stay bounded (at most ``count`` per template)."""
-    return tuple(sorted({-(-max(1, -(-capacity // 2**k)) // n_devices) * n_devices for k in range(count)}))
+    ``count - 1`` halvings, each a multiple of the devices, and, where ``largest`` (the
+    biggest step the caller will submit: a stream's generation 0, every run's whole initial
+    population) exceeds ``capacity``, sizes up to it a factor sqrt(2) apart (at most 4, and
+    ``largest`` itself), so that a step of any size goes out as ONE rollout padded by at
+    most ~41 %: above ~1,000 worlds a MuJoCo Warp rollout costs in proportion to its worlds
+    (H200: 12.7 s at 4,500 against 5.2 s at 900).  A step is padded up to the smallest size
+    that holds it, so compiles stay bounded (at most ``count + 5`` per template)."""
+    def fit(n: float) -> int:
+        return -(-max(1, int(np.ceil(n))) // n_devices) * n_devices
+
+    sizes = {fit(-(-capacity // 2**k)) for k in range(count)}
+    if largest is not None and largest > capacity:
+        between = [capacity * 2 ** (k / 2) for k in range(1, 64) if capacity * 2 ** (k / 2) < largest]
+        sizes.update(fit(n) for n in between[-4:])
+        sizes.add(fit(largest))
+    return tuple(sorted(sizes))
 
 
 class TemplateBackend(Backend):
-    """What MJX and MuJoCo Warp share (`mjxevo.sim.template_host.TemplateHost` on the host):
+    """What MJX and MuJoCo Warp share (`mjxevo.sim.templates.template_host.TemplateHost` on the host):
     every body that fits the template goes into the simulator's rollouts; once the template
     budget is spent, the rare body that does not fit is simulated by MuJoCo C on the host
     (counted).  A subclass makes ``self.sim`` (its simulator) and ``self.buckets``.
@@ -160,6 +176,7 @@ class TemplateBackend(Backend):
                     handle = requests[k][0]
                     out[k][0][handle.on_cpu], out[k][1][handle.on_cpu] = f, nf
             device = sum(job.seconds or 0.0 for _, job in launched)
+            submitted.load_seconds = sum(getattr(job, "load_seconds", 0.0) for _, job in launched)
             submitted.device_seconds = max(device, cpu_run.device_seconds) if cpu_run is not None else device
             self._finished(before)
             return out
@@ -179,15 +196,16 @@ class TemplateBackend(Backend):
 
 
 class MjxBackend(TemplateBackend):
-    """MJX-JAX (`mjxevo.sim.mjx_backend`): the template's rollout vmapped over the batch,
+    """MJX-JAX (`mjxevo.sim.backends.mjx_backend`): the template's rollout vmapped over the batch,
     sharded over ``devices``."""
 
     name = "mjx"
 
     def __init__(self, settings: SimSettings, batch_size: int, max_templates: int = 8, workers: int | None = None,
-                 devices: int | None = None, world: TerrainConfig | None = None):
-        from mjxevo.sim import sharding
-        from mjxevo.sim.mjx_backend import MjxSimulator
+                 devices: int | None = None, world: TerrainConfig | None = None, largest_step: int | None = None):
+        # JAX, loaded late on purpose: only an MJX backend needs it (not MuJoCo C's workers, not --help)
+        from mjxevo.sim.backends import sharding
+        from mjxevo.sim.backends.mjx_backend import MjxSimulator
 
         s = settings
         # Every device gets an equal share of the batch (padding repeats body 0).
@@ -195,33 +213,33 @@ class MjxBackend(TemplateBackend):
         batch_size = sharding.round_up_batch(batch_size, local)
         sim = MjxSimulator(s.body, s.terrain, s.physics, s.control, s.fitness, batch_size, max_templates=max_templates,
                            devices=devices, world=world)
-        super().__init__(settings, batch_size, sim, bucket_sizes(batch_size, len(local)), workers)
+        super().__init__(settings, batch_size, sim, bucket_sizes(batch_size, len(local), largest=largest_step), workers)
 
     @property
     def compiles(self) -> int:
-        from mjxevo.sim.mjx_backend import compile_count
+        from mjxevo.sim.backends.mjx_backend import compile_count  # JAX: loaded late on purpose (see __init__)
 
         return compile_count()
 
 
 class WarpBackend(TemplateBackend):
-    """MuJoCo Warp (`mjxevo.sim.warp_backend`): one device, no sharding.  Contact/constraint
+    """MuJoCo Warp (`mjxevo.sim.backends.warp_backend`): one device, no sharding.  Contact/constraint
     buffer overflows (MuJoCo Warp flags them per world) are counted and warned about once."""
 
     name = "warp"
 
     def __init__(self, settings: SimSettings, batch_size: int, max_templates: int = 8, workers: int | None = None,
-                 device: str | None = None, world: TerrainConfig | None = None):
-        from mjxevo.sim.warp_backend import WarpSimulator
+                 device: str | None = None, world: TerrainConfig | None = None, largest_step: int | None = None):
+        from mjxevo.sim.backends.warp_backend import WarpSimulator  # Warp and MuJoCo Warp, loaded late on purpose: only this backend needs them
 
         s = settings
         sim = WarpSimulator(s.body, s.terrain, s.physics, s.control, s.fitness, batch_size, max_templates=max_templates,
                             device=device, world=world)
-        super().__init__(settings, batch_size, sim, bucket_sizes(batch_size, 1), workers)
+        super().__init__(settings, batch_size, sim, bucket_sizes(batch_size, 1, largest=largest_step), workers)
 
     @property
     def compiles(self) -> int:
-        from mjxevo.sim.warp_backend import compile_count
+        from mjxevo.sim.backends.warp_backend import compile_count  # Warp: loaded late on purpose (see __init__)
 
         return compile_count()
 
@@ -245,8 +263,6 @@ class WarpBackend(TemplateBackend):
     def _report_overflow(self, before: int) -> None:
         n = self.overflow_evaluations - before
         if n and not before:
-            import warnings
-
             warnings.warn(
                 f"warp backend: the contact/constraint buffers overflowed for {n} bodies (MuJoCo Warp flags "
                 f"{sorted(set(int(f) for f in self.sim.last_overflow if f))}); contacts beyond physics.max_contacts = "

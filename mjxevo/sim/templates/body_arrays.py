@@ -3,7 +3,7 @@
 Owns `BodyArrays`: a body's clusters and geoms as arrays (frames, box sizes and poses, each
 cluster's summed mass, moment and inertia about its origin, the resting bounding box), read
 off its kept layout and kept with the body (`Body.derive`), and the body's hinge neighbour
-matrix kept the same way.  Independent of any template: `mjxevo.sim.writer` places these
+matrix kept the same way.  Independent of any template: `mjxevo.sim.templates.writer` places these
 arrays into a template's slots.
 """
 
@@ -16,7 +16,7 @@ import numpy as np
 from mjxevo.body.genotype import Body
 from mjxevo.body.layout import cached_layout, rot_to_quat
 from mjxevo.config import ModuleGeometry
-from mjxevo.sim import template as tmpl
+from mjxevo.sim.templates import template as tmpl
 
 
 @dataclass(frozen=True, eq=False)

@@ -1,6 +1,6 @@
 """MuJoCo Warp on the device: the kernels of an evaluation and the captured graphs that run it.
 
-Owns what runs on the Warp device for the warp backend (mjxevo.sim.warp_backend owns the
+Owns what runs on the Warp device for the warp backend (mjxevo.sim.backends.warp_backend owns the
 host side: which fields a body sets, the rows, the simulator).  A `Program` is one template
 at one number of worlds: its MuJoCo Warp model (per-body fields with a world axis) and
 data, its buffers, and three graphs captured once and replayed for every batch: reset (MuJoCo
@@ -14,7 +14,6 @@ recompile, no re-capture (`compile_count`).
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
 
 import mujoco
 import numpy as np
@@ -24,8 +23,9 @@ wp.config.log_level = max(wp.config.log_level, wp.LOG_WARNING)  # no line per lo
 
 import mujoco.mjx.third_party.mujoco_warp as mjw  # noqa: E402  (after the log level)
 
-if TYPE_CHECKING:  # annotations only: the host side (warp_backend) imports this module
-    from mjxevo.sim.warp_backend import WarpBatch, WarpSimulator, _Layout
+from warp._src.context import user_modules  # noqa: E402  (Warp's loaded kernel modules, `module_loads`)
+
+from mjxevo.sim.backends.warp_types import ProgramHost, WarpBatch, _Layout  # noqa: E402
 
 # Overflows of a fixed-size buffer (contacts, constraint rows, ...), not of iteration counts.
 BUFFER_OVERFLOWS = int(
@@ -43,8 +43,6 @@ def compile_count() -> int:
 
 def module_loads() -> int:
     """Warp kernel modules loaded (compiled or read from the kernel cache) in this process."""
-    from warp._src.context import user_modules
-
     return sum(len(m.execs) for m in list(user_modules.values()))
 
 
@@ -170,11 +168,14 @@ def _next_tick(tick: wp.array(dtype=wp.int32)):
 class Program:
     """Model, data and captured graphs of one template at ``nworld`` worlds."""
 
-    def __init__(self, layout: _Layout, n_hinges: int, nworld: int, sim: WarpSimulator, record: bool):
+    def __init__(self, layout: _Layout, n_hinges: int, nworld: int, sim: ProgramHost, record: bool):
         ref = layout.reference
         if ref.actuator_damping.any():  # MuJoCo Warp folds it into dof_damping: not read per body here
             raise NotImplementedError("actuator damping is not supported by the warp backend")
         self.layout, self.nworld, self.record, self.device = layout, nworld, record, sim.device
+        # Its own CUDA stream: the programs of a step's template classes run side by side
+        # (`launch_together`), each while-loop of the solver ending with its own worlds.
+        self.stream = wp.Stream(self.device) if self.device.is_cuda else None
         physics, control = sim.physics, sim.control
         self.n_hinges = n_hinges
         self.substeps = physics.substeps(control.control_dt)
@@ -182,7 +183,7 @@ class Program:
         if control.control_steps % ticks:
             raise ValueError(f"ticks_per_graph {ticks} must divide the {control.control_steps} control steps")
         self.launches = control.control_steps // ticks
-        with wp.ScopedDevice(self.device):
+        with self.scope():
             self.model = mjw.put_model(ref, batch_sizes={f: nworld for f in layout.fields})
             self.model.opt.warn_overflow = 0  # overflows are read from data.overflow, not printed per step
             # Box-box pairs (robot boxes on the hills' ridge boxes) by MuJoCo Warp's box-box
@@ -207,7 +208,7 @@ class Program:
             self.phase = wp.zeros((nworld, h), dtype=wp.float32)
             self.bad = wp.zeros(nworld, dtype=wp.int32)
             self.every_world = wp.ones(nworld, dtype=wp.bool)  # reset mask, allocated outside any capture
-            self.tick = wp.zeros(1, dtype=wp.int32)
+            self.tick_count = wp.zeros(1, dtype=wp.int32)
             self.fitness = wp.zeros(nworld, dtype=wp.float32)
             self.nonfinite = wp.zeros(nworld, dtype=wp.int32)
             if record:
@@ -220,10 +221,15 @@ class Program:
         self.graphs = None
         self._build(sim.capture, ticks)
 
+    def scope(self):
+        """The program's device and stream: every copy, launch and capture of it goes there."""
+        # No wait on the device's default stream: a program's work is ordered on its own stream alone.
+        return wp.ScopedStream(self.stream, sync_enter=False) if self.stream is not None else wp.ScopedDevice(self.device)
+
     # The three pieces of an evaluation, as plain launches (captured by _build).
     def _reset(self):
         mjw.reset_data(self.model, self.data, reset=self.every_world)
-        wp.launch(_start, dim=(self.nworld, self.phase.shape[1]), inputs=[self.phase, self.bad, self.tick])
+        wp.launch(_start, dim=(self.nworld, self.phase.shape[1]), inputs=[self.phase, self.bad, self.tick_count])
         if self.record:
             self.contacts.zero_()
 
@@ -239,10 +245,10 @@ class Program:
             for _ in range(self.substeps):
                 mjw.step(m, d)
             if self.record:
-                wp.launch(_record, dim=(self.nworld, 3), inputs=[d.qpos, self.tick], outputs=[self.trajectory])
+                wp.launch(_record, dim=(self.nworld, 3), inputs=[d.qpos, self.tick_count], outputs=[self.trajectory])
                 c = d.contact
-                wp.launch(_count_contacts, dim=self.naconmax, inputs=[d.nacon, c.dist, c.includemargin, c.worldid, self.tick], outputs=[self.contacts])
-                wp.launch(_next_tick, dim=1, inputs=[self.tick])
+                wp.launch(_count_contacts, dim=self.naconmax, inputs=[d.nacon, c.dist, c.includemargin, c.worldid, self.tick_count], outputs=[self.contacts])
+                wp.launch(_next_tick, dim=1, inputs=[self.tick_count])
 
     def _score(self):
         wp.launch(_score, dim=self.nworld, inputs=[self.data.qpos, self.model.qpos0, self.bad, self._fall_z], outputs=[self.fitness, self.nonfinite])
@@ -250,7 +256,7 @@ class Program:
     def _build(self, capture: bool, ticks: int):
         _COMPILES["count"] += 1
         self._ticks_per_launch = ticks
-        with wp.ScopedDevice(self.device):
+        with self.scope():
             # One uncaptured pass loads (compiles) every kernel before anything is captured.
             self._reset()
             self._ticks(1)
@@ -272,7 +278,7 @@ class Program:
             return
         if sum(len(b.set_slot) for b in batches) != self.nworld:
             raise ValueError(f"batches hold {sum(len(b.set_slot) for b in batches)} worlds, the program {self.nworld}")
-        with wp.ScopedDevice(self.device):
+        with self.scope():
             for name in self.layout.fields:
                 getattr(self.model, name).assign(np.concatenate([b.rows[name] for b in batches]))
             if self.derive_on_device:
@@ -290,7 +296,15 @@ class Program:
 
     def run(self, learned) -> None:
         """One evaluation of every world (results stay on the device until read)."""
-        with wp.ScopedDevice(self.device):
+        self.begin(learned)
+        for _ in range(self.launches):
+            self.tick()
+        self.finish()
+
+    # `run` in pieces, so that several programs' launches interleave (`launch_together`).
+    def begin(self, learned) -> None:
+        """The controllers written in, every world reset."""
+        with self.scope():
             if isinstance(learned, np.ndarray):
                 x = np.zeros(self.learned.shape, np.float32)
                 x[:, : learned.shape[1]] = learned
@@ -299,18 +313,32 @@ class Program:
                 wp.copy(self.learned, wp.from_jax(learned))
             if self.graphs is None:
                 self._reset()
-                for _ in range(self.launches):
-                    self._ticks(self._ticks_per_launch)
-                self._score()
             else:
-                start, tick, score = self.graphs
-                wp.capture_launch(start)
-                for _ in range(self.launches):
-                    wp.capture_launch(tick)
-                wp.capture_launch(score)
+                wp.capture_launch(self.graphs[0], stream=self.stream)
+
+    def tick(self) -> None:
+        """``ticks_per_graph`` control ticks (one of the rollout's ``launches``)."""
+        if self.graphs is None:
+            with self.scope():
+                self._ticks(self._ticks_per_launch)
+        else:
+            wp.capture_launch(self.graphs[1], stream=self.stream)
+
+    def finish(self) -> None:
+        """The score of every world."""
+        if self.graphs is None:
+            with self.scope():
+                self._score()
+        else:
+            wp.capture_launch(self.graphs[2], stream=self.stream)
+
+    def read(self, a: wp.array) -> np.ndarray:
+        """A result array on the host, copied on the program's stream (after its rollout)."""
+        with self.scope():
+            return host_copy(a)
 
     def overflow(self) -> np.ndarray:
-        return host_copy(self.data.overflow) & BUFFER_OVERFLOWS
+        return self.read(self.data.overflow) & BUFFER_OVERFLOWS
 
 
 @dataclass(eq=False)
@@ -324,6 +352,8 @@ class Launched:
     start: object
     end: object
     seconds: float | None
+    loading: object = None  # an event before its rows were loaded (`launch_together`)
+    load_seconds: float = 0.0  # device time of loading its rows (set_const included), once collected
 
 
 def host_copy(a: wp.array) -> np.ndarray:

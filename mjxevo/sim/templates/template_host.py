@@ -4,7 +4,7 @@ and bodies written into it as rows (one per body) of the fields a body may chang
 `TemplateHost` owns the template (`fit` grows it for the populations ahead, within a budget
 of growths), where each body sits in it (a memo of embeddings per template), and the
 `TemplateWriter` that writes a body's values into the template's compiled model without
-compiling the body (mjxevo.sim.writer).  A backend's simulator subclasses it and says how to
+compiling the body (mjxevo.sim.templates.writer).  A backend's simulator subclasses it and says how to
 read its rows off a written model (`_read_rows`) and how to move rows to its device.
 `compiled_model` is the oracle: the same body written through MJCF and compiled by MuJoCo.
 """
@@ -22,8 +22,8 @@ from mjxevo.body.layout import layout
 from mjxevo.body.mjcf import build_xml, spawn_height
 from mjxevo.body.terrain import has_ridges, is_flat, ridge_centres
 from mjxevo.config import BodyConfig, ControlConfig, FitnessConfig, PhysicsConfig, TerrainConfig
-from mjxevo.sim import template as tmpl
-from mjxevo.sim import writer as W
+from mjxevo.sim.templates import template as tmpl
+from mjxevo.sim.templates import writer as W
 
 
 def padded_rows(arrays: list[np.ndarray], size: int) -> np.ndarray:

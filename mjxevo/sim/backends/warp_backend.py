@@ -21,21 +21,20 @@ from __future__ import annotations
 import copy
 import dataclasses
 import functools
-import itertools
 import time
-from dataclasses import dataclass
 
 import mujoco
 import numpy as np
 import warp as wp
 
 from mjxevo.body.genotype import Body
-from mjxevo.sim.template import Template
-from mjxevo.sim.template_host import RowField, TemplateHost, distinct, padded_rows
-from mjxevo.sim.writer import PARKED_MARGIN
-from mjxevo.sim.writer import DERIVED_FIELDS
-from mjxevo.sim.writer import parked as _parked
-from mjxevo.sim.warp_program import BUFFER_OVERFLOWS, Launched, Program, compile_count, contact_capacity, host_copy, module_loads  # noqa: F401  (re-exported)
+from mjxevo.sim.templates.template import Template
+from mjxevo.sim.templates.template_host import RowField, TemplateHost, distinct, padded_rows
+from mjxevo.sim.templates.writer import PARKED_MARGIN
+from mjxevo.sim.templates.writer import DERIVED_FIELDS
+from mjxevo.sim.templates.writer import parked as _parked
+from mjxevo.sim.backends.warp_types import _TOKENS, WarpBatch, _Layout  # noqa: F401  (WarpBatch re-exported)
+from mjxevo.sim.backends.warp_program import BUFFER_OVERFLOWS, Launched, Program, compile_count, contact_capacity, host_copy, module_loads  # noqa: F401  (re-exported)
 
 wp.config.log_level = max(wp.config.log_level, wp.LOG_WARNING)  # no line per loaded kernel module
 
@@ -86,59 +85,27 @@ def body_value(m: mujoco.MjModel, name: str, shape: tuple[int, ...]) -> np.ndarr
     return value.reshape(shape)
 
 
-@dataclass(frozen=True)
-class _Layout:
-    """What every model of one template shares: the MuJoCo reference and per-world shapes."""
-
-    reference: mujoco.MjModel  # the first body's model: structure and shared fields
-    fields: tuple[str, ...]
-    shapes: dict  # field -> shape of one world's row (vector components included)
-    row_fields: list  # how `TemplateHost.body_rows` reads each field
-    shared: list = dataclasses.field(default_factory=list)  # [mjw.Model of the reference on the CPU], built for `verify` only
-
-
 # A per-body field's element shape in MuJoCo Warp's layout (its row's shape after the model
 # dimension, e.g. geom_aabb: (2, 3) against MuJoCo's 6), learnt from the first template's
 # MuJoCo Warp model: a later template (a growth) needs no conversion of its own (~0.1-0.2 s).
 _ELEMENT_SHAPES: dict[str, tuple[int, ...]] = {}
 
 
-@dataclass(frozen=True, eq=False)
-class WarpBatch:
-    """One batch of bodies in one template, on the host, ready to be written into a program."""
-
-    template: Template
-    rows: dict  # field -> [batch_size, ...] float32, one row per world
-    set_slot: np.ndarray  # [B, H] int32
-    hinge_active: np.ndarray  # [B, H] float32
-    neighbours: np.ndarray  # [B, H, H] int32
-    n_bodies: int  # real bodies; the rest of the batch repeats body 0
-    token: int  # identifies the batch in a program's cache of what is loaded
-    growth: int = 0  # the template (`template_growths`) the rows were written for
-
-    def __len__(self) -> int:
-        return len(self.set_slot)
-
-    def with_rows(self, **rows: np.ndarray) -> "WarpBatch":
-        """The same bodies with some per-body fields replaced (e.g. actuators switched off)."""
-        unknown = set(rows) - set(self.rows)
-        if unknown:
-            raise ValueError(f"not per-body fields: {', '.join(sorted(unknown))}")
-        return dataclasses.replace(self, rows={**self.rows, **rows}, token=next(_TOKENS))
-
-
-_TOKENS = itertools.count()
+TICKS_PER_GRAPH = 1  # control ticks captured in one graph, at most (20: a 30-s rollout in 30 launches; the same device time, bench_classes --ticks)
 
 
 class WarpSimulator(TemplateHost):
     """The template backend on MuJoCo Warp (see the module docstring).
 
-    ``ticks_per_graph`` control ticks are captured in one graph (1: a graph per tick);
+    ``ticks_per_graph`` control ticks are captured in one graph (default: the largest
+    divisor of the control ticks up to `TICKS_PER_GRAPH`, so that a 30-s rollout is ~30
+    graph launches: the host's launches never fill CUDA's launch queue and block it, so
+    that it goes on, and other programs' launches go out, while the device runs);
     ``capture=False`` launches every kernel from Python instead, and ``broadphase``
     (``nxn``, ``sap_tile``, ``sap_segmented``) overrides MuJoCo Warp's choice (for measuring).
     """
 
-    def __init__(self, *args, device: str | None = None, ticks_per_graph: int = 1, capture: bool = True, broadphase: str | None = None,
+    def __init__(self, *args, device: str | None = None, ticks_per_graph: int | None = None, capture: bool = True, broadphase: str | None = None,
                  derive_on_device: bool | None = None, **kwargs):
         super().__init__(*args, **kwargs)  # the template parameters: see TemplateHost
         wp.init()
@@ -151,7 +118,8 @@ class WarpSimulator(TemplateHost):
         # mj_setConst (4.4 s for 900 worlds against ~0.3 s: bench/RESULTS.md), so there the
         # host derives them, as the MJX backend does.  None: by the device.
         self.derive_on_device = self.device.is_cuda if derive_on_device is None else derive_on_device
-        self.ticks_per_graph = ticks_per_graph
+        steps = self.control.control_steps
+        self.ticks_per_graph = ticks_per_graph or max(k for k in range(1, min(TICKS_PER_GRAPH, steps) + 1) if steps % k == 0)
         self.capture = capture
         if broadphase is not None and broadphase.upper() not in mjw.BroadphaseType.__members__:
             raise ValueError(f"broadphase {broadphase!r}: allowed {', '.join(n.lower() for n in mjw.BroadphaseType.__members__)}")
@@ -250,31 +218,53 @@ class WarpSimulator(TemplateHost):
     def launch(self, batch: WarpBatch, learned, record: bool = False) -> "Launched":
         """Start a rollout (on a GPU the graphs run while the host goes on); `collect` waits
         for it.  The next launch of the same program overwrites its results: collect first."""
-        program = self.program(batch.template, len(batch.set_slot), record)
-        program.load([batch])
-        timed = program.device.is_cuda
-        start = end = None
-        if timed:  # events on the program's stream, around its graphs
-            start, end = wp.Event(program.device, enable_timing=True), wp.Event(program.device, enable_timing=True)
-            wp.get_stream(program.device).record_event(start)
-        t0 = time.perf_counter()
-        program.run(learned)
-        if timed:
-            wp.get_stream(program.device).record_event(end)
-        return Launched(program, batch.n_bodies, record, start, end, None if timed else time.perf_counter() - t0)
+        return launch_together([(self, batch, learned)], record)[0]
 
     def collect(self, launched: "Launched"):
         """The results of a `launch` as NumPy (see `rollout`); ``launched.seconds`` then holds
-        the device time it took."""
+        the device time it took (``launched.load_seconds``: loading its rows before)."""
         program = launched.program
         self.last_overflow = program.overflow()
         self.overflowed_bodies += int(np.count_nonzero(self.last_overflow[: launched.n_bodies]))
-        out = (host_copy(program.fitness).astype(float), host_copy(program.nonfinite).astype(bool))
+        out = (program.read(program.fitness).astype(float), program.read(program.nonfinite).astype(bool))
         if launched.start is not None:
             launched.seconds = wp.get_event_elapsed_time(launched.start, launched.end) / 1e3
+            launched.load_seconds = wp.get_event_elapsed_time(launched.loading, launched.start) / 1e3
         if launched.record:
-            return (*out, host_copy(program.trajectory), host_copy(program.contacts))
+            return (*out, program.read(program.trajectory), program.read(program.contacts))
         return out
+
+
+def launch_together(jobs: list[tuple[WarpSimulator, WarpBatch, object]], record: bool = False) -> list[Launched]:
+    """Start the rollouts of several (simulator, batch, learned) at once: each program's rows
+    are loaded on its own stream, then their graphs are launched tick by tick in turn, so
+    that on a GPU the programs run side by side (each waits for its own slowest world in
+    the solver only).  One program's launch is `WarpSimulator.launch`."""
+    programs = []
+    for sim, batch, learned in jobs:
+        program = sim.program(batch.template, len(batch.set_slot), record)
+        timed = program.device.is_cuda
+        events = [wp.Event(program.device, enable_timing=True) for _ in range(3)] if timed else [None] * 3
+        if timed:  # events on the program's stream: before its rows, before and after its graphs
+            program.stream.record_event(events[0])
+        program.load([batch])
+        if timed:
+            program.stream.record_event(events[1])
+        programs.append((program, batch, learned, events, time.perf_counter()))
+    for program, _, learned, _, _ in programs:
+        program.begin(learned)
+    for _ in range(programs[0][0].launches if programs else 0):  # the same control ticks in every program
+        for program, *_ in programs:
+            program.tick()
+    launched = []
+    for program, batch, _, events, t0 in programs:
+        program.finish()
+        if events[2] is not None:
+            program.stream.record_event(events[2])
+        # On Warp's CPU device the launches ran the rollout: its host time after the load is its device time.
+        seconds = None if events[2] is not None else time.perf_counter() - t0
+        launched.append(Launched(program, batch.n_bodies, record, events[1], events[2], seconds, loading=events[0]))
+    return launched
 
 
 def _verify(layout: _Layout, m: mujoco.MjModel, index: int) -> None:

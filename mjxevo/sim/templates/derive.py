@@ -1,7 +1,7 @@
 """What `mj_setConst` derives from a body's values, in JAX, for every world of an MJX batch
 on its device.
 
-A template backend's host writes a body's values into the template (mjxevo.sim.writer);
+A template backend's host writes a body's values into the template (mjxevo.sim.templates.writer);
 what MuJoCo derives from them at the reference pose qpos0 (subtree masses, body and dof
 invweight0, dof_M0, actuator_acc0, geom bounds, the lights' offsets from the centre of mass,
 the model statistics) used to follow on the host, by `mj_setConst` body by body (0.3 ms a

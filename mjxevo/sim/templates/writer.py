@@ -1,6 +1,6 @@
 """The template writer: a body's values written straight into its template's compiled model.
 
-A `Template` (mjxevo.sim.template) fixes the structure that MJX and MuJoCo Warp treat as
+A `Template` (mjxevo.sim.templates.template) fixes the structure that MJX and MuJoCo Warp treat as
 static; a body only sets values in it: body positions and orientations, geom sizes and
 positions, masses and inertias, which slots are live or parked, the touch sites, the
 actuator gains, the spawn pose, and what MuJoCo derives from those.  Writing a body used to
@@ -31,8 +31,8 @@ import numpy as np
 from mjxevo.body.mjcf import PARKED_HALF_SIZE, PARKED_MASS, NodeSpec, build_xml, parked_geom
 from mjxevo.body.terrain import max_heights_between
 from mjxevo.config import BodyConfig, PhysicsConfig, TerrainConfig
-from mjxevo.sim import template as tmpl
-from mjxevo.sim.body_arrays import BodyArrays, body_arrays, body_arrays_many, box_inertia, neighbours, origin_inertia  # noqa: F401  (re-exported)
+from mjxevo.sim.templates import template as tmpl
+from mjxevo.sim.templates.body_arrays import BodyArrays, body_arrays, body_arrays_many, box_inertia, neighbours, origin_inertia  # noqa: F401  (re-exported)
 
 IDENTITY_QUAT = np.array([1.0, 0.0, 0.0, 0.0])
 # build_xml's colours: the written model carries them too (a parked geom is the transparent one).

@@ -1,0 +1,253 @@
+"""What template classes cost (issue 29 item 3): a study's real bodies in one template
+against several tight ones run side by side, against the same bodies raw.
+
+Bodies: the first --worlds initial bodies of a study (default paper.toml: 750 flat, 150
+hills for 900), each with its own random controller.  Schemes:
+
+  one       today's template: every body in one template, flat worlds carrying the hills'
+            ridges parked (headroom and look-ahead as the backend grows it);
+  terrain   one template per terrain (no parked ridges);
+  classes   one tight template per `class_key` (terrain x size bins);
+  nodes     one tight template per terrain x cluster count only.
+
+Per scheme: geoms, dofs and NXN broadphase pairs per world, summed over the worlds, against
+the bodies' own compiled models (raw); with --rollout, the whole --duration rollout of
+every class launched together (`warp_backend.launch_together`: one stream per program)
+and, with --sequential, one class after another; wall and device time (CUDA events).
+``raw-median``: the median body in every world, its own model (the raw-body baseline the
+issue compares a step with).
+
+    python bench/bench_classes.py --worlds 900 --out bench/classes-cpu.json              # sizes only (CPU)
+    python bench/bench_classes.py --worlds 900 --rollout --sequential --out classes.json  # on a GPU
+
+Prints a table and writes JSON.
+"""
+
+from __future__ import annotations
+
+import argparse
+import platform
+import sys
+import bisect
+import time
+from datetime import date
+from pathlib import Path
+
+import mujoco
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "bench"))
+from harness import Table, write_json  # noqa: E402
+
+SCHEMES = ("one", "terrain", "nodes", "classes")
+
+# A template class holds the bodies of one terrain and one size, in a template of its own; a
+# body's class is a function of its tree and terrain alone (measured here, not shipped: one
+# template stays the backends' choice, bench/RESULTS.md).  Upper bounds (inclusive) of the size bins: clusters in a body's tree (core + hinges) and
+# geoms of its robot.  Bodies above the last bound share the last class.  Measured on
+# paper.toml's first 900 initial bodies: see bench/RESULTS.md.
+NODE_BINS = (2, 3, 4, 5, 6, 7, 8, 10, 12, 16, 22)
+GEOM_BINS = (8, 11, 14, 18, 24, 32, 48)
+
+
+def class_key(tree, terrain, node_bins=NODE_BINS, geom_bins=GEOM_BINS) -> tuple:
+    """The class of a body with this cluster tree on ``terrain``: (terrain, size bins)."""
+    nodes, geoms = len(tree.parents), int(sum(tree.geoms))
+    return (terrain, bisect.bisect_left(node_bins, nodes), bisect.bisect_left(geom_bins, geoms) if geom_bins else 0)
+
+
+def nxn_pairs(m) -> int:
+    """Geom pairs MuJoCo Warp's NXN broadphase tests in every world of an MjModel (its
+    `nxn_geom_pair_filtered`: contype/conaffinity, same weld body, welded parent and child,
+    two dof-less bodies and excluded body pairs are dropped), from the MjModel alone."""
+    g1, g2 = np.triu_indices(m.ngeom, k=1)
+    weld = m.body_weldid
+    w1, w2 = weld[m.geom_bodyid[g1]], weld[m.geom_bodyid[g2]]
+    wp1, wp2 = weld[m.body_parentid[w1]], weld[m.body_parentid[w2]]
+    filterparent = not (m.opt.disableflags & mujoco.mjtDisableBit.mjDSBL_FILTERPARENT)
+    mask = ((m.geom_contype[g1] & m.geom_conaffinity[g2]) | (m.geom_contype[g2] & m.geom_conaffinity[g1])) != 0
+    same = w1 == w2
+    no_dofs = (m.body_dofnum[w1] == 0) & (m.body_dofnum[w2] == 0)
+    parent_child = filterparent & (w1 != 0) & (w2 != 0) & ((w1 == wp2) | (w2 == wp1))
+    exclude = np.isin((m.geom_bodyid[g1].astype(np.int64) << 16) + m.geom_bodyid[g2], m.exclude_signature)
+    if m.npair:  # explicit <pair>s join the list whatever the filter says; no body of ours has any
+        raise NotImplementedError("nxn_pairs: a model with explicit contact pairs")
+    return int(np.count_nonzero(mask & ~same & ~no_dofs & ~parent_child & ~exclude))
+
+
+def study_bodies(study: Path, n: int):
+    import bench_stream as BS
+
+    configs = BS.plan(study, None, 30.0, "mujoco")
+    pairs = [(c, b) for c in configs for b in BS.initial_bodies(c)]
+    return pairs[:n]
+
+
+def partition(scheme: str, pairs) -> dict:
+    from mjxevo.body.terrain import is_flat
+    from mjxevo.sim.templates import template as tmpl
+
+    out: dict = {}
+    for i, (cfg, body) in enumerate(pairs):
+        tree = tmpl.body_cluster_tree(body)
+        if scheme == "one":
+            key = ("all",)
+        elif scheme == "terrain":
+            key = (cfg.terrain,)
+        elif scheme == "nodes":
+            key = class_key(tree, cfg.terrain, geom_bins=())
+        else:
+            key = class_key(tree, cfg.terrain)
+        out.setdefault(key, []).append(i)
+    return out
+
+
+def make_sims(scheme: str, pairs, classes: dict, device, ticks: int | None = None):
+    """One WarpSimulator per class, fitted to its bodies, with its batch written."""
+    from mjxevo.body.terrain import has_ridges
+    from mjxevo.run.backends import sim_settings
+    from mjxevo.sim.backends.warp_backend import WarpSimulator
+
+    hills = next((c.terrain for c, _ in pairs if has_ridges(c.terrain)), None)
+    sims = []
+    for key, members in classes.items():
+        cfg = pairs[members[0]][0]
+        s = sim_settings(cfg)
+        if scheme == "one":
+            kwargs = dict(world=hills) if hills is not None else {}
+            terrain = hills if hills is not None else cfg.terrain
+        else:
+            kwargs = dict(geom_headroom=0, lookahead_adds=0)
+            terrain = cfg.terrain
+        sim = WarpSimulator(s.body, terrain, s.physics, s.control, s.fitness, len(members), device=device, ticks_per_graph=ticks, **kwargs)
+        bodies = [pairs[i][1] for i in members]
+        sim.fit(bodies, bodies if scheme == "one" else ())
+        by_terrain: dict = {}
+        for i in members:
+            by_terrain.setdefault(pairs[i][0].terrain, []).append(i)
+        order = [i for t in by_terrain for i in by_terrain[t]]
+        parts = [sim.host_batch([pairs[i][1] for i in by_terrain[t]], t) for t in by_terrain]
+        sims.append((key, sim, sim.device_batch(parts, len(members)), order))
+    return sims
+
+
+def sizes(sims, pairs, raw_models) -> dict:
+    tot = np.zeros(3)
+    for key, sim, batch, order in sims:
+        m = sim.written_model(pairs[order[0]][1], pairs[order[0]][0].terrain)[0]
+        tot += len(order) * np.array([m.ngeom, m.nv, nxn_pairs(m)])
+    raw = np.array([[m.ngeom, m.nv, nxn_pairs(m)] for m in raw_models], float).sum(0)
+    return dict(classes=len(sims), geoms=tot[0] / len(raw_models), dofs=tot[1] / len(raw_models), pairs=tot[2] / len(raw_models),
+                ratio_geoms=tot[0] / raw[0], ratio_dofs=tot[1] / raw[1], ratio_pairs=tot[2] / raw[2])
+
+
+def rollout(sims, learned, reps: int, sequential: bool) -> dict:
+    from mjxevo.sim.backends.warp_backend import launch_together
+
+    jobs = [(sim, batch, learned[order]) for _, sim, batch, order in sims]
+
+    def together():
+        t0 = time.perf_counter()
+        launched = launch_together(jobs)
+        t1 = time.perf_counter()
+        for (sim, _, _), job in zip(jobs, launched):
+            sim.collect(job)
+        return time.perf_counter() - t0, t1 - t0, max(j.seconds or 0 for j in launched), sum(j.load_seconds for j in launched)
+
+    t0 = time.perf_counter()
+    together()  # builds every program (captures)
+    first = time.perf_counter() - t0
+    runs = [together() for _ in range(reps)]
+    best = min(runs)
+    out = dict(first_s=first, wall_s=best[0], launch_host_s=best[1], device_max_s=best[2], load_s=best[3])
+    if sequential:  # one class after another, each alone: which class holds a step that runs them together
+        walls, alone = [], [np.inf] * len(jobs)
+        for _ in range(reps):
+            t0 = time.perf_counter()
+            for k, (sim, batch, x) in enumerate(jobs):
+                t1 = time.perf_counter()
+                sim.rollout(batch, x)
+                alone[k] = min(alone[k], time.perf_counter() - t1)
+            walls.append(time.perf_counter() - t0)
+        out["sequential_s"] = min(walls)
+        out["alone"] = [dict(key=str(key)[:80], worlds=len(order), wall_s=t) for (key, _, _, order), t in zip(sims, alone)]
+    return out
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--study", type=Path, default=ROOT / "experiments" / "paper.toml")
+    p.add_argument("--worlds", type=int, default=900)
+    p.add_argument("--schemes", default=",".join(SCHEMES))
+    p.add_argument("--rollout", action="store_true", help="time the rollouts (a GPU)")
+    p.add_argument("--sequential", action="store_true", help="also the classes one after another")
+    p.add_argument("--duration", type=float, default=30.0)
+    p.add_argument("--reps", type=int, default=2)
+    p.add_argument("--ticks", default="", help="control ticks per captured graph, a list to compare (default: the simulator's)")
+    p.add_argument("--device", default=None)
+    p.add_argument("--kernel-cache", default=None)
+    p.add_argument("--out", type=Path, default=ROOT / "bench" / "classes-cpu.json")
+    a = p.parse_args()
+    import dataclasses
+
+    import warp as wp
+
+    if a.kernel_cache:
+        wp.config.kernel_cache_dir = a.kernel_cache
+    from mjxevo.sim.templates.template_host import TemplateHost  # noqa: F401  (mujoco before warp's device pick)
+    from mjxevo.body.mjcf import body_to_mjcf
+    from mjxevo.run.backends import sim_settings
+
+    pairs = study_bodies(a.study, a.worlds)
+    pairs = [(dataclasses.replace(c, control=dataclasses.replace(c.control, duration=a.duration)), b) for c, b in pairs]
+    raw_models = []
+    for c, b in pairs:
+        s = sim_settings(c)
+        raw_models.append(mujoco.MjModel.from_xml_string(body_to_mjcf(b, s.body, s.terrain, s.physics, s.fitness.spawn_clearance)))
+    learned = np.random.default_rng(0).random((len(pairs), 40)).astype(np.float32)
+    res = dict(bench="classes", date=str(date.today()), machine=platform.node(), argv=sys.argv[1:], worlds=len(pairs), rows=[])
+    table = Table([("scheme", 10, "s"), ("classes", 7, "d"), ("geoms", 7, ".1f"), ("dofs", 6, ".1f"), ("pairs", 7, ".0f"),
+                   ("x geoms", 7, ".2f"), ("x dofs", 7, ".2f"), ("x pairs", 7, ".2f"), ("wall s", 8, ".3f"), ("device s", 8, ".3f"),
+                   ("seq s", 8, ".3f")])
+    table.print_header()
+    for scheme, ticks in [(s, t) for s in a.schemes.split(",") for t in ([int(t) for t in a.ticks.split(",")] if a.ticks else [None])]:
+        classes = partition(scheme, pairs)
+        t0 = time.perf_counter()
+        sims = make_sims(scheme, pairs, classes, a.device, ticks)
+        row = dict(scheme=scheme, ticks_per_graph=sims[0][1].ticks_per_graph, prepare_s=time.perf_counter() - t0, **sizes(sims, pairs, raw_models),
+                   class_sizes=sorted((len(m) for m in classes.values()), reverse=True))
+        if a.rollout:
+            row.update(rollout(sims, learned, a.reps, a.sequential))
+        res["rows"].append(row)
+        table.print_row(scheme, row["classes"], row["geoms"], row["dofs"], row["pairs"], row["ratio_geoms"], row["ratio_dofs"],
+                        row["ratio_pairs"], row.get("wall_s", float("nan")), row.get("device_max_s", float("nan")), row.get("sequential_s", float("nan")))
+        write_json(a.out, res, default=str)
+    if a.rollout:  # the raw-body baseline: the median body (by geoms) in every world, its own model
+        from mjxevo.sim.backends.warp_backend import WarpSimulator
+
+        k = int(np.argsort([m.ngeom for m in raw_models])[len(raw_models) // 2])
+        c, b = pairs[k]
+        s = sim_settings(c)
+        sim = WarpSimulator(s.body, s.terrain, s.physics, s.control, s.fitness, len(pairs), device=a.device, geom_headroom=0, lookahead_adds=0)
+        sim.fit([b])
+        batch = sim.stack([b] * len(pairs))
+        x = np.repeat(learned[k : k + 1], len(pairs), axis=0)
+        t0 = time.perf_counter()
+        sim.rollout(batch, x)
+        first = time.perf_counter() - t0
+        walls = []
+        for _ in range(a.reps):
+            t0 = time.perf_counter()
+            sim.rollout(batch, x)
+            walls.append(time.perf_counter() - t0)
+        row = dict(scheme="raw-median", env=c.terrain.name, first_s=first, wall_s=min(walls))
+        res["rows"].append(row)
+        print(f"raw-median ({c.terrain.name}, {raw_models[k].ngeom} geoms): {min(walls):.3f} s per rollout of {len(pairs)} worlds", flush=True)
+        write_json(a.out, res, default=str)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
