@@ -114,9 +114,9 @@ def plan(study: Path, seeds: str | None, duration: float, backend: str, workers:
     data["backend"] = backend
     configs = [cfg for g in S.plan_study(data, str(study)) for cfg in g.runs]
     if backend == "hybrid":  # the split the stream would calibrate for its width (groups get the same)
-        from mjxevo.stream import resolve_stream_backends
+        from mjxevo.run.backends import stream_configs
 
-        configs = resolve_stream_backends(configs, workers=workers, quiet=False)
+        configs = stream_configs(configs, workers=workers, quiet=False)
     return configs
 
 

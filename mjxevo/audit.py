@@ -27,8 +27,8 @@ evaluation of an evolved 30-s gait costs 9-17 times an `euler` one; 25-40 CPU s 
 495-generation run of budget 30 makes 150,000 evaluations, budget 1 100,000: the audit is
 0.1-0.2 % of a run.
 
-This module imports neither JAX nor the simulators at import time: `_timed_job` runs in the
-MuJoCo C pool's worker processes.
+This module never imports JAX, only MuJoCo C's simulator: `_timed_job` runs in the MuJoCo C
+pool's worker processes.
 """
 
 from __future__ import annotations
@@ -44,6 +44,11 @@ from dataclasses import dataclass
 import numpy as np
 
 from mjxevo import config as C
+from mjxevo.body.genotype import Body
+from mjxevo.body.mjcf import body_to_mjcf
+from mjxevo.control import hinge_genes
+from mjxevo.sim.backends import cpu
+from mjxevo.sim.backends.cpu import CpuJob, CpuPool
 
 TOP = 10  # elites audited per run
 PERTURBATION = 1e-6  # m added to the spawn clearance
@@ -113,11 +118,6 @@ def final_elites(conn: sqlite3.Connection, top: int = TOP) -> tuple[int | None, 
 
 def jobs(phys: RunPhysics, elites: list[Elite]) -> dict[str, list]:
     """MuJoCo C jobs per check (`CHECKS`), one per elite, in elite order."""
-    from mjxevo.body.genotype import Body
-    from mjxevo.body.mjcf import body_to_mjcf
-    from mjxevo.control import hinge_genes
-    from mjxevo.sim.backends.cpu import CpuJob
-
     clearance = phys.fitness.spawn_clearance
     setups = {"replay": (phys.own, clearance), "own_perturbed": (phys.own, clearance + PERTURBATION), "reference": (phys.reference, clearance)}
     out: dict[str, list] = {c: [] for c in CHECKS}
@@ -135,8 +135,6 @@ def jobs(phys: RunPhysics, elites: list[Elite]) -> dict[str, list]:
 
 def _timed_job(job) -> tuple[float, bool, float]:
     """One rollout in a pool worker (`mjxevo.sim.backends.cpu`'s settings): fitness, non-finite, CPU s."""
-    from mjxevo.sim.backends import cpu
-
     control, fitness_cfg, joint_range = cpu._WORKER_SETTINGS
     t0 = time.process_time()
     r = cpu.rollout(job, control, fitness_cfg, joint_range)
@@ -161,8 +159,6 @@ def pool_of(backend):
 def run_jobs(pool, joblist: list) -> tuple[np.ndarray, np.ndarray]:
     """(fitness, CPU s) of every job, over ``pool`` (a `mjxevo.sim.backends.cpu.CpuPool`), one job at a time
     per worker (the reference's jobs are long: no chunks)."""
-    from mjxevo.sim.backends import cpu
-
     if not joblist:
         return np.zeros(0), np.zeros(0)
     workers = pool._ensure()
@@ -203,8 +199,6 @@ def run_audits(items: list[tuple[dict, sqlite3.Connection]], pools: list | None 
     run has no generation.  ``pools[i]``: a MuJoCo C pool to use for item i (None: one made
     here, ``workers`` processes, shared by the items of the same settings and closed after).
     All jobs of one pool go in one map, the reference's (longest) first."""
-    from mjxevo.sim.backends.cpu import CpuPool
-
     pools = list(pools) if pools is not None else [None] * len(items)
     plans, out = [], [None] * len(items)
     for i, (config, conn) in enumerate(items):
@@ -253,7 +247,7 @@ def run_audits(items: list[tuple[dict, sqlite3.Connection]], pools: list | None 
 
 def spearman(a, b) -> float:
     """Spearman's rho (average ranks for ties); NaN for fewer than 2 values or a constant side."""
-    from scipy.stats import rankdata
+    from scipy.stats import rankdata  # heavy (SciPy, ~1 s): loaded late on purpose, only when a report ranks audits
 
     a, b = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
     if len(a) < 2 or not (np.isfinite(a).all() and np.isfinite(b).all()):
@@ -385,8 +379,6 @@ class Auditor:
         key = _settings_key(phys.control, phys.fitness, phys.body.geometry.joint_range)
         pool = pool_of(backend)
         if pool is None or _settings_key(*pool.settings) != key:
-            from mjxevo.sim.backends.cpu import CpuPool
-
             pool = self.own_pools.get(key) or self.own_pools.setdefault(
                 key, CpuPool(phys.control, phys.fitness, phys.body.geometry.joint_range, self.workers))
         per_check = jobs(phys, elites)
@@ -395,8 +387,6 @@ class Auditor:
         t0 = time.perf_counter()
         workers = pool._ensure()
         if workers is None:  # one worker: in this process, now
-            from mjxevo.sim.backends import cpu
-
             cpu._init_worker(pool.settings)
             handle = [_timed_job(j) for j in joblist]
         else:

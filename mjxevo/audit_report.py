@@ -15,6 +15,8 @@ from pathlib import Path
 
 import numpy as np
 
+from mjxevo.analysis.data import connect_ro
+
 from mjxevo.audit import (
     PERTURBATION,
     REPRODUCE_ABS,
@@ -49,8 +51,6 @@ def study_audit(runs: list, mode: str = "on", workers: int | None = None, cache:
     Returns {"enabled", "runs": [per run: name, experiment, source, generation, metrics,
     settings], "experiments": [per (env, budget, controllers): means over its runs],
     "computed_cpu_s": CPU s the report spent simulating}."""
-    from mjxevo.analysis.data import connect_ro
-
     cached = {}
     if cache is not None and Path(cache).exists():
         try:

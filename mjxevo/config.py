@@ -193,9 +193,12 @@ class ControlConfig:
         return int(round(self.duration / self.control_dt))
 
 
+LEARNERS = ("bo", "evosearch")  # `mjxevo.lifetime` runs them; named here so that --help needs no JAX
+
+
 @dataclass(frozen=True)
 class LearnConfig:
-    learner: str = "bo"  # bo | random | evosearch
+    learner: str = "bo"  # one of LEARNERS
     budget: int = 30
     kappa: float = 3.0
     length_scale: float = 0.2

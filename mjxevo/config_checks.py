@@ -12,6 +12,10 @@ rules need the class itself registers them where it is defined (``RULES["ModuleG
 from __future__ import annotations
 
 import dataclasses
+import importlib
+import math
+import types
+import typing
 from dataclasses import dataclass
 from typing import Any
 
@@ -46,8 +50,6 @@ class Check:
 
     def choices(self) -> tuple:
         if isinstance(self.allowed, str):
-            import importlib
-
             module, attr = self.allowed.split(":")
             return tuple(getattr(importlib.import_module(module), attr))
         return tuple(self.allowed)
@@ -126,7 +128,7 @@ RULES: dict[str, dict[str, Check]] = {
         "neighbour_distance": Check(0, 100),
     },
     "LearnConfig": {
-        "learner": Check(allowed="mjxevo.lifetime:LEARNERS"),
+        "learner": Check(allowed="mjxevo.config:LEARNERS"),
         "budget": Check(lo=1),
         "kappa": Check(0, 1000),
         "length_scale": Check(0, 1000, lo_open=True),
@@ -173,9 +175,6 @@ def _consistency(obj: Any) -> ConfigValueError | None:
 
 def _kind(annotation) -> tuple[str, Any]:
     """('dataclass', cls) | ('optional', inner) | ('tuple', n) | ('int'|'float'|'bool'|'str', None)."""
-    import types
-    import typing
-
     if dataclasses.is_dataclass(annotation):
         return "dataclass", annotation
     args = typing.get_args(annotation)
@@ -193,9 +192,6 @@ _EXPECTED = {"int": "an integer", "float": "a number", "bool": "true or false", 
 def check_value(cls: type, name: str, value: Any) -> Any:
     """``value`` for field ``name`` of ``cls``, type-checked (ints are accepted for floats) and
     range-checked; raises ConfigValueError((name,), reason).  Nested dataclasses: a dict."""
-    import math
-    import typing
-
     hints = typing.get_type_hints(cls)
     if name not in hints:
         raise ConfigValueError((), f"unknown config key {name!r} for {cls.__name__}: allowed {', '.join(f.name for f in dataclasses.fields(cls))}")

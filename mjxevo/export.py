@@ -63,7 +63,7 @@ def write_table(path: Path, header: list[str], rows: list[list], parquet: bool) 
     path.parent.mkdir(parents=True, exist_ok=True)
     if parquet:
         try:
-            import pyarrow as pa
+            import pyarrow as pa  # optional, heavy: loaded late on purpose, only for --parquet
             import pyarrow.parquet as pq
         except ImportError:
             raise UsageError("--parquet: pyarrow is not installed; pip install 'mjxevo[parquet]' (or write CSV)") from None

@@ -22,11 +22,10 @@ import jax.numpy as jnp
 import numpy as np
 
 from mjxevo.body.genotype import Body
-from mjxevo.config import LearnConfig
+from mjxevo.config import LEARNERS, LearnConfig  # noqa: F401  (LEARNERS: re-exported, the learners run here)
 from mjxevo.learn import bo
 from mjxevo.learn.acquisition import MaximiserConfig
 
-LEARNERS = ("bo", "evosearch")
 MAX_SETS = 8
 GENES_PER_SET = 5
 D_MAX = MAX_SETS * GENES_PER_SET

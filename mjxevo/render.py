@@ -47,13 +47,20 @@ if "mujoco" not in sys.modules:
         os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 
 import argparse  # noqa: E402
+import dataclasses  # noqa: E402
 import json  # noqa: E402
 import sqlite3  # noqa: E402
 import zlib  # noqa: E402
 
+import mujoco  # noqa: E402  (after MUJOCO_GL is chosen above)
 import numpy as np  # noqa: E402
 
+from mjxevo import config as C  # noqa: E402
+from mjxevo.body.genotype import Body  # noqa: E402
+from mjxevo.body.mjcf import body_to_mjcf  # noqa: E402
+from mjxevo.control import hinge_genes  # noqa: E402
 from mjxevo.run import UsageError, check_output_file  # noqa: E402  (one kind of bad-input error for every command)
+from mjxevo.sim.backends.cpu import CpuJob, rollout  # noqa: E402
 
 EXIT_USAGE = 2
 
@@ -86,11 +93,6 @@ def load_individual(run_dir: Path, individual_id: int | None = None) -> tuple[di
 
 def build_scene(config: dict, row: dict):
     """(MJCF xml, per-hinge genes [h, 5], neighbours [h, h], ControlConfig, FitnessConfig, joint range)."""
-    from mjxevo import config as C
-    from mjxevo.body.genotype import Body
-    from mjxevo.body.mjcf import body_to_mjcf
-    from mjxevo.control import hinge_genes
-
     body_cfg = C.from_dict(C.BodyConfig, config["body"])
     terrain = C.from_dict(C.TerrainConfig, config["terrain"])
     control = C.from_dict(C.ControlConfig, config["control"])
@@ -114,8 +116,6 @@ def scenic_model(xml: str):
     """The body's MjModel with a checker ground (squares of CHECKER_SQUARE m on the plane, the
     ridges and the heightfield) instead of a uniform one, so that scale and motion show.
     Only the looks of the world's geoms change: the physics is that of ``xml``."""
-    import mujoco
-
     spec = mujoco.MjSpec.from_string(xml)
     tex = spec.add_texture(name="mjxevo_checker", type=mujoco.mjtTexture.mjTEXTURE_2D, builtin=mujoco.mjtBuiltin.mjBUILTIN_CHECKER,
                            width=64, height=64, rgb1=list(_CHECKER_RGB[0]), rgb2=list(_CHECKER_RGB[1]))
@@ -136,7 +136,7 @@ def caption(t: float, walked: float) -> str:
 def draw_caption(frame: np.ndarray, text: str) -> np.ndarray:
     """``frame`` with ``text`` on a dark band at the top (Pillow; unchanged without it)."""
     try:
-        from PIL import Image, ImageDraw, ImageFont
+        from PIL import Image, ImageDraw, ImageFont  # optional (mjxevo[render]): loaded late on purpose, only for captions
     except ImportError:
         return frame
     h = frame.shape[0]
@@ -160,12 +160,6 @@ def simulate_frames(xml: str, genes, neighbours, control, fitness_cfg, joint_ran
 
     The camera tracks the core (body b0); the ground is a checker of CHECKER_SQUARE m; each
     frame carries `caption` (time, distance walked) unless ``captions`` is off."""
-    import dataclasses
-
-    import mujoco
-
-    from mjxevo.sim.backends.cpu import CpuJob, rollout
-
     if duration is not None:
         control = dataclasses.replace(control, duration=float(duration))
     m = scenic_model(xml)
@@ -225,7 +219,7 @@ def write_video(path: Path, frames: np.ndarray, fps: float) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
     if path.suffix.lower() != ".gif":
         try:
-            import imageio.v2 as iio
+            import imageio.v2 as iio  # optional (mjxevo[render]): loaded late on purpose, only for a video
             import imageio_ffmpeg  # noqa: F401  (the writer below needs its ffmpeg binary)
 
             with iio.get_writer(path, fps=fps, codec="libx264", quality=7, macro_block_size=8, pixelformat="yuv420p") as w:
@@ -236,7 +230,7 @@ def write_video(path: Path, frames: np.ndarray, fps: float) -> Path:
             print(f"warning: imageio / imageio-ffmpeg not installed (pip install 'mjxevo[render]'): writing a GIF instead of {path.name}", file=sys.stderr)
             path = path.with_suffix(".gif")
     try:
-        from PIL import Image
+        from PIL import Image  # optional (mjxevo[render]): loaded late on purpose, only for a GIF
 
         images = [Image.fromarray(f) for f in frames]
         images[0].save(path, save_all=True, append_images=images[1:], duration=int(round(1000 / fps)), loop=0)

@@ -35,6 +35,10 @@ from pathlib import Path
 import numpy as np
 
 from mjxevo import analysis as A
+from mjxevo import study as S
+from mjxevo.audit import REPORT_MODES
+from mjxevo.audit_report import markdown as audit_markdown
+from mjxevo.audit_report import study_audit
 from mjxevo.run import UsageError, check_folder, make_folder  # one kind of bad-input error for every command
 
 EXIT_USAGE = 2
@@ -51,7 +55,6 @@ def expected_runs(study_dir: Path) -> list[str] | None:
     path = study_dir / "study.toml"
     if not path.exists():
         return None
-    from mjxevo import study as S
 
     try:
         groups = S.plan_study(S.load_study(path), str(path))
@@ -85,7 +88,6 @@ def compute(study_dir: Path, target: float = A.PAPER_EVALUATIONS, audit: str = "
         "best_per_experiment": A.best_per_experiment(with_data),
         "physics": physics_of(runs),
     }
-    from mjxevo.audit_report import study_audit
 
     result["audit"] = study_audit(with_data, audit, workers, audit_cache, quiet=False)
     return result, with_data
@@ -117,10 +119,10 @@ def describe_physics(p: dict) -> str:
 
 
 def _plt():
-    import matplotlib
+    import matplotlib  # heavy, optional (mjxevo[report]): loaded late on purpose, only when figures are drawn
 
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    import matplotlib.pyplot as plt  # after the Agg backend is chosen (late, as above)
 
     return plt
 
@@ -244,8 +246,6 @@ def markdown(res: dict) -> str:
         L.append(f"| {r['run']} | {r['env']} | {r['budget']} | {r['controllers']} | {r['seed']} | {r['generations_done']}/{r['generations_expected']} | "
                  f"{f.get('evaluations', 0):,} | {_f(f.get('mean_fitness'))} | {_f(f.get('best_fitness'))} |")
     if "audit" in res:
-        from mjxevo.audit_report import markdown as audit_markdown
-
         L += audit_markdown(res["audit"])
     return "\n".join(L) + "\n"
 
@@ -255,7 +255,6 @@ def write_report(study_dir: Path, out: Path, target: float = A.PAPER_EVALUATIONS
     if not study_dir.is_dir():
         raise UsageError(f"{study_dir}: no such study folder")
     check_folder(out, "--out")
-    from mjxevo.audit import REPORT_MODES
 
     if audit not in REPORT_MODES:
         raise UsageError(f"--audit {audit!r}: allowed {', '.join(REPORT_MODES)}")

@@ -40,11 +40,13 @@ from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
-from mjxevo.run.backends import backend_state, build_backends, restore_backend, stream_configs
+from mjxevo.audit import Auditor  # each finished run's physics audit, in the background on its backend's MuJoCo C pool
+from mjxevo.run.backends import backend_state, build_backends, restore_backend, stream_backends
 from mjxevo.run.config import RunConfig
 from mjxevo.run.generation import GenerationPlan, GenerationRecord, commit_generation, evaluations_per_body, learning_steps, plan_generation, record_generation, row_backends, write_generation
 from mjxevo.run.progress import hms
 from mjxevo.run.state import RunState
+from mjxevo.store import RunDatabase
 from mjxevo.stream_progress import PROGRESS_INTERVAL, StreamProgress  # run_stream reads PROGRESS_INTERVAL here (tests set it)
 
 
@@ -148,8 +150,6 @@ class Writer:
         self._pending.append(self._pool.submit(self._write, run.db_path, run.checkpoint_dir, record, timing, checkpoint_state))
 
     def _write(self, db_path: Path, checkpoint_dir: Path, record: GenerationRecord, timing: dict, state: dict) -> None:
-        from mjxevo.store import RunDatabase
-
         t0 = time.perf_counter()
         db = self._dbs.get(db_path)
         if db is None:
@@ -218,7 +218,7 @@ class Stream:
     def step(self) -> bool:
         """Start what must start, evaluate everything pending once (starting the runs with
         slack meanwhile), commit what finished.  Returns False when every run is done."""
-        from mjxevo.lifetime import joined
+        from mjxevo.lifetime import joined  # JAX (via mjxevo.lifetime, ~2 s): loaded late on purpose, so that a study's --help and its Ray driver never import it
 
         t_step = time.perf_counter()
         self._start_generations([r for r in self.runs if r.flight is None and not r.state.done and not r.deferred])
@@ -298,7 +298,7 @@ class Stream:
 
     # ---- pieces -----------------------------------------------------------------------------
     def _start_generations(self, starting: list[StreamRun]) -> None:
-        from mjxevo.lifetime import chunk_learning, chunk_slices
+        from mjxevo.lifetime import chunk_learning, chunk_slices  # JAX (via mjxevo.lifetime, ~2 s): loaded late on purpose, so that a study's --help and its Ray driver never import it
 
         if not starting:
             return
@@ -381,15 +381,10 @@ def _distinct(backends: list) -> list:
 # ---- building a stream from run configs: decided and built in `mjxevo.run.backends` ---------------
 
 
-def resolve_stream_backends(configs: list[RunConfig], folders: list[Path] | None = None, cache_dir: Path | None = None,
-                            workers: int | None = None, quiet: bool = True) -> list[RunConfig]:
-    """Each run's config with its backend resolved for a stream (`run.backends.stream_configs`)."""
-    return stream_configs(configs, folders, cache_dir, workers, quiet)
-
-
 def make_stream_backends(configs: list[RunConfig], workers: int | None = None, devices: int | None = None,
                          quiet: bool = False, cache_dir: Path | None = None) -> list:
-    """The backend of each run, one per set of runs that share rollouts (`run.backends.build_backends`)."""
+    """The backend of each run, one per set of runs that share rollouts (`run.backends.build_backends`);
+    configs left ``auto`` are decided first, for the stream's width."""
     return build_backends(configs, workers, devices, quiet, cache_dir)
 
 
@@ -403,21 +398,18 @@ def run_stream(entries: list[tuple[RunConfig, Path]], resume: bool = True, worke
     progress = StreamProgress(quiet, PROGRESS_INTERVAL if progress_interval is None else progress_interval)
     progress.start_ticker()
     try:
-        progress.setup = "deciding the backend"
-        resolved = resolve_stream_backends([cfg for cfg, _ in entries], [folder for _, folder in entries], calibration_dir, workers, quiet)
+        progress.setup = "deciding and making the backends"
+        resolved, backends = stream_backends([cfg for cfg, _ in entries], [folder for _, folder in entries], calibration_dir, workers,
+                                             devices, quiet)
         for cfg, (_, folder) in zip(resolved, entries):
             progress.setup = f"opening runs: {len(states)}/{len(entries)}"
             states.append(RunState(cfg, folder, resume, cfg.backend))
-        progress.setup = "making the backends"
-        backends = make_stream_backends([s.cfg for s in states], workers, devices, quiet)
         for backend in _distinct(backends):
             # A template only grows: the newest of its runs' checkpoints holds every earlier one.
             saved = [s.checkpoint for s, b in zip(states, backends) if b is backend and s.checkpoint is not None]
             restore_backend(backend, max(saved, key=lambda c: int(c.get("template_growths", 0)), default=None))
         writer = Writer()
         stream = Stream([StreamRun(s, b) for s, b in zip(states, backends)], progress, writer)
-        from mjxevo.audit import Auditor  # each finished run's physics audit, in the background on its backend's MuJoCo C pool
-
         stream.auditor = Auditor(workers, quiet)
         try:
             stream.run()

@@ -61,9 +61,11 @@ from pathlib import Path
 
 import numpy as np
 
+from mjxevo.audit import MODES
 from mjxevo.run.config import UsageError
 from mjxevo.run.group import run_group
 from mjxevo.run.state import make_folder
+from mjxevo.stream import run_stream
 from mjxevo.study_plan import Group, load_study, plan_study, to_toml
 
 EXIT_USAGE = 2
@@ -121,8 +123,6 @@ def _run_one_group(group_name: str, runs: list, out: str, workers: int | None, q
 def _run_one_stream(label: str, entries: list, out: str, workers: int | None, quiet: bool) -> dict:
     """Run (or resume) runs of several groups in one stream; ``entries`` are (group name,
     RunConfig).  Also the Ray task of a stream."""
-    from mjxevo.stream import run_stream
-
     t0 = time.perf_counter()
     states = run_stream([(cfg, Path(out) / group / cfg.name) for group, cfg in entries], resume=True, workers=workers, quiet=quiet,
                         calibration_dir=Path(out))
@@ -227,7 +227,7 @@ def run_study(study_path: Path, out: Path, ray_address: str | None = None, cpus_
 
 def _import_ray():
     try:
-        import ray
+        import ray  # optional, heavy (mjxevo[ray]): loaded late on purpose, only with --ray-address
     except ImportError:
         raise UsageError("--ray-address: Ray is not installed; pip install 'mjxevo[ray]' (or run without --ray-address)") from None
     return ray
@@ -296,9 +296,7 @@ def summary_lines(out: Path, groups: list[Group]) -> list[str]:
     """The study at its end: per group its runs, generations done and final fitness (the
     best of the runs' final best bodies, and the mean over runs of the final population
     mean), then the next commands."""
-    import numpy as np
-
-    from mjxevo.analysis import find_runs
+    from mjxevo.analysis import find_runs  # SciPy (via mjxevo.analysis, ~1 s): loaded late on purpose, only for the summary at the end
 
     rows = [f"{'group':<16} {'runs':>5} {'generations':>12} {'best final (m)':>15} {'mean final (m)':>20}"]
     best_run, best_fit = None, -np.inf
@@ -341,8 +339,6 @@ def build_parser() -> argparse.ArgumentParser:
 
 def _overrides(audit: str | None) -> dict:
     """Run keys the command line sets in every group."""
-    from mjxevo.audit import MODES
-
     if audit is None:
         return {}
     if audit not in MODES:

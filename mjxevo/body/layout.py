@@ -15,6 +15,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Any, Callable, NamedTuple, Protocol
 
+import mujoco
 import numpy as np
 
 from mjxevo.body.grid import BRICK, CHILD_ROTATION, CORE, FACE_DIRECTIONS, HINGE, IDENTITY_ROTATION, ROTATIONS
@@ -350,8 +351,6 @@ def total_mass(lay: BodyLayout) -> float:
 
 def rot_to_quat(r: np.ndarray) -> np.ndarray:
     """3x3 rotation -> unit quaternion (w, x, y, z), MuJoCo's convention."""
-    import mujoco
-
     q = np.zeros(4)
     mujoco.mju_mat2Quat(q, np.ascontiguousarray(r, dtype=float).reshape(9))
     return q

@@ -17,10 +17,12 @@ from mjxevo.run.backends import (  # noqa: F401
     backend_state,
     calibration_sample,
     decide_backends,
+    group_backend,
     initial_bodies,
     restore_backend,
     sim_settings,
     stored_decision,
+    stream_backends,
 )
 from mjxevo.run.cli import build_parser, main, summary_lines  # noqa: F401
 from mjxevo.run.config import (  # noqa: F401

@@ -4,8 +4,10 @@ It decides which backend each run uses (`decide_backends`: as asked, as its data
 (`stored_decision`), or calibrated on this machine with the runs' own bodies: ``auto`` and the
 hybrid split, measured by `mjxevo.sim.calibrate`), which runs share one backend and one template
 world (`shared_backends`), and builds them (`build_backends`, each by `mjxevo.sim.make_backend`).
-A lockstep group (`mjxevo.run.group`) and a stream (`mjxevo.stream`) each call `decide_backends`
-once, open their runs' folders with the decided backend, then call `build_backends` once.
+A lockstep group (`mjxevo.run.group`) calls `group_backend` once and a stream (`mjxevo.stream`)
+calls `stream_backends` once: each decides, then builds, and hands back the decided configs (which
+the caller's run folders store) with the backends.  Building is cheap (a template backend makes
+its simulator at its first step), so a folder that refuses the decided config still fails fast.
 
 It also keeps the backend's array state that a checkpoint stores, so that a resumed run
 reproduces its results (`backend_state`, `restore_backend`).
@@ -209,3 +211,24 @@ def build_group_backend(cfg: RunConfig, batch_size: int, workers: int | None = N
         return make_backend(cfg.backend, sim_settings(cfg), batch_size=batch_size, workers=workers, devices=devices, gpu_share=cfg.gpu_share)
     except ValueError as e:
         raise UsageError(str(e)) from None
+
+
+# ---- the two entry points: decide, then build, in one call ----------------------------------------
+
+
+def stream_backends(configs: list[RunConfig], folders: list[Path], cache_dir: Path | None = None, workers: int | None = None,
+                    devices: int | None = None, quiet: bool = True) -> tuple[list[RunConfig], list]:
+    """A stream's simulators: each run's config with its backend decided (`stream_configs`)
+    and the backend of each run (`build_backends`)."""
+    resolved = stream_configs(configs, folders, cache_dir, workers, quiet)
+    return resolved, build_backends(resolved, workers, devices, quiet, cache_dir)
+
+
+def group_backend(configs: list[RunConfig], folders: list[Path], batch_size: int, cache_dir: Path | None = None,
+                  workers: int | None = None, devices: int | None = None, quiet: bool = True) -> tuple[list[RunConfig], object]:
+    """A lockstep group's simulator: its runs' configs with the backend decided for the group's
+    batch (`decide_backends`) and the one backend they share (`build_group_backend`)."""
+    resolved = decide_backends(configs, folders, batch_size, [batch_size], cache_dir, workers, quiet)
+    return resolved, build_group_backend(resolved[0], batch_size, workers, devices)
+
+

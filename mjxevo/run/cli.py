@@ -28,12 +28,10 @@ from mjxevo.run.config import EXIT_USAGE, UsageError, configs_from_args
 from mjxevo.run.group import run_group
 from mjxevo.run.resume import resume_configs, resume_groups
 from mjxevo.run.state import RunState, check_folder
+from mjxevo.sim import BACKENDS
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from mjxevo.lifetime import LEARNERS
-    from mjxevo.sim import BACKENDS
-
     p = argparse.ArgumentParser(prog="python -m mjxevo.run", description=__doc__, epilog=_EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--config", type=Path, help="TOML file with [body] [terrain] [learn] [evolve] [control] [fitness] tables and top-level keys named like the flags (population = 10); a flag given on the command line overrides the file")
     p.add_argument("--env", help=f"terrain: {', '.join(C.TERRAINS)} (default flat)")
@@ -44,7 +42,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--generations", type=int, help="generations after the initial population (default 9995 for budget 1, else 495)")
     p.add_argument("--population", type=int, help="population size (default 50)")
     p.add_argument("--offspring", type=int, help="offspring per generation, even (default 10)")
-    p.add_argument("--learner", help=f"lifetime learner: {', '.join(LEARNERS)} (default bo)")
+    p.add_argument("--learner", help=f"lifetime learner: {', '.join(C.LEARNERS)} (default bo)")
     p.add_argument("--lamarckian", action="store_true", default=None, help="write learned controllers back into the genotype")
     p.add_argument("--backend", help=f"simulator: {', '.join(BACKENDS)} (default auto: the one this machine measures fastest for the batch at the start; mujoco without a GPU)")
     p.add_argument("--gpu-share", type=float, help="with --backend hybrid: the share of each step's bodies on MuJoCo Warp, the rest on MuJoCo C (default: calibrated at the start and stored)")
@@ -81,7 +79,7 @@ def _presets_help() -> str:
 
 def summary_lines(runs: list[RunState], out: Path) -> list[str]:
     """What a run leaves: per run its best body (in m) and database; then the next commands."""
-    from mjxevo.analysis.data import best_individual, load_run
+    from mjxevo.analysis.data import best_individual, load_run  # SciPy (via mjxevo.analysis, ~1 s): loaded late on purpose, only for the summary
 
     lines, best_run, best_fit = [], None, -np.inf
     for r in runs:

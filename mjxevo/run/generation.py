@@ -16,6 +16,7 @@ import numpy as np
 
 from mjxevo import config as C
 from mjxevo.body.genotype import Body
+from mjxevo.evolve import initial_population, make_offspring, select_survivors
 from mjxevo.run.state import Member, RunState, save_checkpoint
 
 
@@ -31,7 +32,7 @@ def evaluations_per_body(learn: C.LearnConfig) -> int:
 def learning_steps(learn: C.LearnConfig) -> int:
     """Sequential steps of a generation's learning (`lifetime.learning_steps`: the LHS rows
     in one step; B=30 28, B=50 46).  Cached: a stream asks for every run at every commit."""
-    from mjxevo.lifetime import learning_steps as steps  # jax, imported on first use
+    from mjxevo.lifetime import learning_steps as steps  # JAX (via mjxevo.lifetime, ~2 s): loaded late on purpose, so that --help, MuJoCo C's workers and a resume check never import it
 
     return steps(learn)
 
@@ -49,8 +50,7 @@ class GenerationPlan:
 
 def plan_generation(run: RunState) -> GenerationPlan:
     """The initial population (generation 0) or the offspring of the current population."""
-    from mjxevo.evolve import initial_population, make_offspring
-    from mjxevo.lifetime import body_keys
+    from mjxevo.lifetime import body_keys  # JAX (via mjxevo.lifetime): loaded late on purpose, see learning_steps
 
     cfg, generation = run.cfg, run.next_generation
     rng = generation_rng(cfg.seed, generation)
@@ -70,7 +70,7 @@ def plan_generation(run: RunState) -> GenerationPlan:
 
 def evaluate_group(backend, runs: list[RunState], plans: list[GenerationPlan], on_evaluated=None) -> list[list]:
     """Learn every new body of every run in one batched pass; outcomes per run."""
-    from mjxevo.lifetime import learn_bodies
+    from mjxevo.lifetime import learn_bodies  # JAX (via mjxevo.lifetime): loaded late on purpose, see learning_steps
 
     bodies = [b for plan in plans for b in plan.bodies]
     keys = np.concatenate([plan.keys for plan in plans])
@@ -96,8 +96,7 @@ class GenerationRecord:
 def record_generation(run: RunState, plan: GenerationPlan, outcomes: list, backend_name: str | list[str]) -> GenerationRecord:
     """Select survivors and advance the run in memory; returns what to write.  ``backend_name``:
     the simulator of every body, or one per body (`row_backends`: a hybrid's placement)."""
-    from mjxevo.evolve import select_survivors
-    from mjxevo.lifetime import write_back
+    from mjxevo.lifetime import write_back  # JAX (via mjxevo.lifetime): loaded late on purpose, see learning_steps
 
     cfg, generation = run.cfg, plan.generation
     new_members, rows = [], []
@@ -155,6 +154,6 @@ def row_backends(backend, bodies: list[Body], chunk: int) -> str | list[str]:
     placement = getattr(backend, "placement", None)
     if placement is None:
         return backend.name
-    from mjxevo.lifetime import chunk_slices
+    from mjxevo.lifetime import chunk_slices  # JAX (via mjxevo.lifetime): loaded late on purpose, see learning_steps
 
     return [name for part in chunk_slices(len(bodies), chunk) for name in placement(bodies[part])]

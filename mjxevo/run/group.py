@@ -10,7 +10,8 @@ from pathlib import Path
 
 import numpy as np
 
-from mjxevo.run.backends import backend_state, build_group_backend, decide_backends, restore_backend
+from mjxevo.audit import at_end  # each finished run's physics audit, on the backend's MuJoCo C pool
+from mjxevo.run.backends import backend_state, group_backend, restore_backend
 from mjxevo.run.config import RunConfig
 from mjxevo.run.generation import commit_generation, evaluate_group, evaluations_per_body, plan_generation, row_backends
 from mjxevo.run.progress import Progress
@@ -45,16 +46,16 @@ def step_generation(backend, runs: list[RunState], progress: Progress | None) ->
 def run_group(runs_cfg: list[RunConfig], out: Path, resume: bool, workers: int | None = None, quiet: bool = False, devices: int | None = None) -> list[RunState]:
     """Run (or resume) several runs that share the same learning budget and terrain."""
     batch_size = runs_cfg[0].evolve.offspring * len(runs_cfg)
-    runs_cfg = decide_backends(runs_cfg, [out / cfg.name for cfg in runs_cfg], batch_size, [batch_size], out, workers, quiet)
+    runs_cfg, backend = group_backend(runs_cfg, [out / cfg.name for cfg in runs_cfg], batch_size, out, workers, devices, quiet)
     first = runs_cfg[0]
     runs: list[RunState] = []
     try:
         for cfg in runs_cfg:
             runs.append(RunState(cfg, out / cfg.name, resume, cfg.backend, quiet))
-        backend = build_group_backend(first, batch_size, workers, devices)
     except BaseException:
         for r in runs:
             r.db.close()
+        backend.close()
         raise
     if not quiet:
         for r in runs:
@@ -69,8 +70,6 @@ def run_group(runs_cfg: list[RunConfig], out: Path, resume: bool, workers: int |
         while not all(r.done for r in runs):
             g = min(r.next_generation for r in runs if not r.done)
             step_generation(backend, [r for r in runs if r.next_generation == g and not r.done], progress)
-        from mjxevo.audit import at_end  # each finished run's physics audit, on the backend's MuJoCo C pool
-
         at_end(runs, [backend] * len(runs), workers, quiet)
     finally:
         backend.close()

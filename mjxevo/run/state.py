@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import shutil
+import sqlite3
 import sys
 from dataclasses import dataclass
 from pathlib import Path
@@ -20,6 +21,7 @@ import numpy as np
 from mjxevo import config as C
 from mjxevo.body.genotype import Body
 from mjxevo.run.config import RunConfig, UsageError
+from mjxevo.store import RunDatabase
 
 
 @dataclass
@@ -34,8 +36,6 @@ class RunState:
     """One run: its database, its population, and where it is."""
 
     def __init__(self, cfg: RunConfig, folder: Path, resume: bool, resolved_backend: str, quiet: bool = True):
-        from mjxevo.store import RunDatabase
-
         self.cfg = cfg
         self.folder = folder
         self.db_path = folder / "run.sqlite"
@@ -164,8 +164,6 @@ def stored_run(folder: Path) -> StoredRun:
     """A run folder's stored config and completed generations; UsageError when its database
     cannot be read.  Opened read-write (never created) so that SQLite can roll back the hot
     journal a kill -9 during a commit leaves, as RunDatabase would."""
-    import sqlite3
-
     db = folder / "run.sqlite"
     try:
         conn = sqlite3.connect(f"file:{db.absolute()}?mode=rw", uri=True, timeout=30)
@@ -189,7 +187,7 @@ def _remove_run_files(folder: Path) -> None:
 
 def save_checkpoint(folder: Path, generation: int, state: dict) -> None:
     """Orbax checkpoint of the run's array state, written after the generation's commit."""
-    import orbax.checkpoint as ocp
+    import orbax.checkpoint as ocp  # heavy (orbax, JAX): loaded late on purpose, only where a checkpoint is written or read
 
     folder.mkdir(parents=True, exist_ok=True)
     target = folder / f"gen-{generation:06d}"
@@ -201,7 +199,7 @@ def save_checkpoint(folder: Path, generation: int, state: dict) -> None:
 
 
 def latest_checkpoint(folder: Path) -> tuple[int, dict] | None:
-    import orbax.checkpoint as ocp
+    import orbax.checkpoint as ocp  # heavy (orbax, JAX): loaded late on purpose, only where a checkpoint is written or read
 
     for path in sorted(folder.glob("gen-*"), reverse=True):
         try:

@@ -32,11 +32,13 @@ import json
 import math
 import os
 import sqlite3
+from importlib.metadata import version
 from pathlib import Path
 from typing import Any, Iterable
 
 import numpy as np
 
+import mjxevo
 from mjxevo.store.schema import (
     AUDIT_COLUMNS,
     BEST_PER_GENERATION_SQL,
@@ -51,12 +53,8 @@ from mjxevo.store.schema import (
 
 def _mjxevo_version() -> str:
     try:
-        from importlib.metadata import version
-
         return version("mjxevo")
     except Exception:  # not installed (source checkout)
-        import mjxevo
-
         return str(getattr(mjxevo, "__version__", "unknown"))
 
 
