@@ -50,6 +50,8 @@ def main() -> int:
     p.add_argument("--no-raw", action="store_true", help="skip the raw-body baseline")
     p.add_argument("--own-flat", action="store_true", help="MuJoCo Warp's flat runs in a template (a backend) of their own")
     p.add_argument("--ticks", type=int, default=None, help="control ticks per captured graph (default: the simulator's)")
+    p.add_argument("--iterations", type=int, default=None,
+                   help="cap the study's Newton loop at this many iterations (a preset NAME-itK registered here; the raw baseline too)")
     p.add_argument("--kernel-cache", default=None)
     p.add_argument("--out", type=Path, default=ROOT / "bench" / "gpu-step.json")
     a = p.parse_args()
@@ -69,6 +71,13 @@ def main() -> int:
 
     data = load_study(a.study)
     data["backend"] = a.backend
+    if a.iterations is not None:  # bench_iteration_cap.py screens such a cap on evolved gaits
+        from mjxevo import config as C
+
+        base = C.PHYSICS_PRESETS[data.get("physics", C.DEFAULT_PHYSICS)]
+        name = f"{base.name}-it{a.iterations}"
+        C.PHYSICS_PRESETS.setdefault(name, dataclasses.replace(base, name=name, iterations=a.iterations))
+        data["physics"] = name
     if a.duration is not None:
         data["duration"] = a.duration
     configs = [cfg for g in plan_study(data, str(a.study)) for cfg in g.runs]

@@ -60,7 +60,8 @@ for step in "$@"; do
         log "classes $w worlds ${CLASSES_ARGS:-}"
         timeout ${CLASSES_BOX:-300} python3 bench/bench_classes.py --worlds $w --rollout --sequential --kernel-cache /tmp/warp-cache ${CLASSES_ARGS:-} --out "$OUT/classes-$w${CLASSES_TAG:-}.json" 2>&1 | grep -v -i "^warp\|^module " | tee -a "$OUT/log.txt"
       done ;;
-    step)  # issue 29 item 1: where a steady 900-body step of the study goes (bench/paper-steady.toml), + replay + raw; STEP_ARGS (--own-flat, --ticks N, --study)
+    step)  # issue 29 item 1: where a steady 900-body step of the study goes (bench/paper-steady.toml), + replay + raw; STEP_ARGS (--own-flat, --ticks N, --study,
+      # --iterations K: the Newton loop capped, step and raw alike; bench_iteration_cap.py screens a cap on evolved gaits)
       log "step ${STEP_ARGS:-}"; timeout ${STEP_BOX:-300} python3 bench/bench_gpu_step.py --kernel-cache /tmp/warp-cache ${STEP_ARGS:-} --out "$OUT/step${STEP_TAG:-}.json" 2>&1 | grep -v -i "^warp\|^module " | tee -a "$OUT/log.txt" ;;
     cache) tar czf "$OUT/warp-cache.tgz" -C /tmp warp-cache && ls -la "$OUT/warp-cache.tgz" ;;
     sim) log sim; timeout 330 python3 bench/bench_sim.py --batches 1,1024,8192,32768 --envs flat,hills --duration 1 --distinct 256 --cpu-workers 16 --time-budget 290 --out "$OUT/sim.json" 2>&1 | grep -v -i warp | tee -a "$OUT/log.txt" ;;
@@ -74,6 +75,14 @@ for step in "$@"; do
       run_timing /tmp/$step "$OUT/$step-${dur}s.json" | tee -a "$OUT/log.txt" ;;
     latency) log latency; timeout 420 python3 bench/bench_latency.py --batches ${LAT_BATCHES:-10,150} --envs ${LAT_ENVS:-hills} --variants ${LAT_VARIANTS:-default,graphs,graphs_unroll} --timeout 140 --out "$OUT/latency.json" 2>&1 | grep -v -i warp | tee -a "$OUT/log.txt" ;;
     learn) log learn; timeout 150 python3 bench/bench_learn.py --out "$OUT/learn.json" 2>&1 | tail -12 | tee -a "$OUT/log.txt" ;;
+    resume9)  # issue 29: the smoke study on backend = "warp", uninterrupted, and killed with -9 mid-step (RESUME_KILL_S after its
+      # start: the first run has filled the kernel cache) then --resume'd: the databases must be the same (bench/compare_databases.py)
+      sed 's/^backend = "mujoco"/backend = "warp"/' experiments/smoke.toml > /tmp/smoke-warp.toml
+      log "resume9: uninterrupted"; timeout ${RESUME_BOX:-280} python3 -m mjxevo.study /tmp/smoke-warp.toml --out /tmp/r9-whole --quiet 2>&1 | tail -3 | tee -a "$OUT/log.txt"
+      log "resume9: killed after ${RESUME_KILL_S:-25} s"; python3 -m mjxevo.study /tmp/smoke-warp.toml --out /tmp/r9-killed --quiet > /tmp/r9.log 2>&1 &
+      sleep ${RESUME_KILL_S:-25}; kill -9 $! ; wait $! 2>/dev/null; ls /tmp/r9-killed | head -3 | tee -a "$OUT/log.txt"
+      log "resume9: resumed"; timeout ${RESUME_BOX:-280} python3 -m mjxevo.study /tmp/smoke-warp.toml --out /tmp/r9-killed --resume --quiet 2>&1 | tail -3 | tee -a "$OUT/log.txt"
+      python3 bench/compare_databases.py /tmp/r9-whole /tmp/r9-killed 2>&1 | tee -a "$OUT/log.txt" "$OUT/resume9.txt" ;;
     runs)
       for seeds in 0-4 0; do
         log "run hills B30 seeds $seeds"
