@@ -98,6 +98,11 @@ CANDIDATES: dict[str, C.PhysicsConfig] = {
     # The same at 10 ms (half the GPU steps) and at 2.5 ms.
     "f10-euler": _p("f10-euler", C.PHYSICS_PRESETS["euler"], timestep=0.01),
     "f2.5-euler": _p("f2.5-euler", C.PHYSICS_PRESETS["euler"], timestep=0.0025),
+    # `euler` with its Newton loop capped (issue 29: a MuJoCo Warp batch runs until its slowest
+    # world converges, ~5 iterations a step for the study's bodies; screened first on euler's
+    # own evolved gaits by bench_iteration_cap.py).
+    "euler-it3": _p("euler-it3", C.PHYSICS_PRESETS["euler"], iterations=3),
+    "euler-it4": _p("euler-it4", C.PHYSICS_PRESETS["euler"], iterations=4),
     # Issue 21's candidates should `euler` miss on ridge-reach hills: `euler` with 10 no-slip
     # iterations after each solve (less creep of feet on slopes); softer and stiffer contacts
     # (solref time constant 0.04 s and 0.01 s = 2 steps, against MuJoCo's 0.02 s); a smaller
