@@ -50,6 +50,24 @@ def test_the_package_imports_run_down_its_floors_without_a_circle_or_a_new_pair(
     assert checker.check(ROOT / "mjxevo") == []
 
 
+def test_every_late_import_of_the_package_says_why():
+    assert _checker().late_imports_without_a_reason(ROOT / "mjxevo") == []
+
+
+def test_the_checker_catches_a_late_import_that_says_nothing(tmp_path):
+    """An import inside a function passes with a comment on its line or on the first line of
+    its block of imports, and fails without one (catches a late import added to dodge a
+    circle or by habit, which issue 30 asked to move up)."""
+    root = _package(tmp_path, {
+        "a.py": "def f():\n    import json\n    return json\n",
+        "b.py": "def f():\n    import jax  # heavy: loaded late on purpose\n    return jax\n",
+        "c.py": "def f():\n    # SciPy: loaded late on purpose\n    import scipy\n    import scipy.stats\n\n    return scipy\n",
+        "d.py": "def f():\n    x = 1  # a comment on code\n    import re\n    return re, x\n",
+    })
+    problems = _checker().late_imports_without_a_reason(root)
+    assert [p.split(" ")[0] for p in problems] == ["fake.a:2", "fake.d:3"], problems
+
+
 def test_the_known_pairs_are_reported():
     """The pairs `KNOWN_PAIRS` lets be are still printed (to be removed by the sim/ split)."""
     checker = _checker()

@@ -6,7 +6,8 @@
 
 Every module of the package is put on a floor (`FLOORS`, lowest first).  A module may import
 modules of its own floor or of lower floors, never of a higher one; no two modules may import
-each other; and the imports that run may form no circle.  The checks read every import
+each other; the imports that run may form no circle; and an import inside a function says, in a
+comment, which heavy dependency it keeps out (`late_imports_without_a_reason`).  The checks read every import
 statement: the ones inside functions (the project imports heavy modules, JAX, MuJoCo, orbax,
 inside the functions that need them so that `--help` stays fast, and such a lazy import is
 still a dependency; one that only exists to dodge a circle is a circle), and the ones under
@@ -154,6 +155,33 @@ def function_imports(path: Path) -> int:
                if in_function and isinstance(node, (ast.Import, ast.ImportFrom)))
 
 
+def late_imports_without_a_reason(root: Path) -> list[str]:
+    """Imports inside functions that say nothing of why they are late.  Such an import is
+    only for a heavy dependency kept out of --help, MuJoCo C's worker processes or a
+    read-only report (JAX, SciPy, Warp, orbax, the optional extras), and a comment on its
+    line, or on the first line of the block of imports it sits in, says so."""
+    problems = []
+    for path in sorted(root.rglob("*.py")):
+        lines = path.read_text().splitlines()
+        module = module_name(root, path)
+        for node, in_function, _ in _walk(ast.parse("\n".join(lines), str(path))):
+            if not (in_function and isinstance(node, (ast.Import, ast.ImportFrom))):
+                continue
+            i, said = node.lineno - 1, False
+            while i >= 0:  # this line, then up through the imports and comments just above it
+                text = lines[i].strip()
+                if i < node.lineno - 1 and not text.startswith(("import ", "from ", "#")):
+                    break
+                if "#" in text:
+                    said = True
+                    break
+                i -= 1
+            if not said:
+                problems.append(f"{module}:{node.lineno} imports inside a function without saying why it is late "
+                                f"(move it to the top, or name the heavy dependency it keeps out): {lines[node.lineno - 1].strip()}")
+    return problems
+
+
 def read_graph(root: Path) -> tuple[dict[str, Path], dict[str, list[Edge]]]:
     files = {module_name(root, p): p for p in sorted(root.rglob("*.py"))}
     known = set(files)
@@ -291,14 +319,14 @@ def main(argv: list[str]) -> int:
         print(f"{sum(counts.values()):4d}  imports inside functions in {sum(1 for n in counts.values() if n)} of {len(files)} modules")
     for note in known_pairs_found(graph):
         print(note)
-    problems = check(root)
+    problems = check(root) + late_imports_without_a_reason(root)
     for p in problems:
         print(p)
     if problems:
         return 1
     floors = " < ".join("/".join(p.removeprefix("mjxevo.") for p in prefixes) for prefixes in FLOORS)
     print(f"check_imports: {len(files)} modules, {sum(len(e) for e in graph.values())} imports, no circle, "
-          f"no new pair, none runs up a floor ({floors})")
+          f"no new pair, none runs up a floor, every late import says why ({floors})")
     return 0
 
 
