@@ -16,7 +16,6 @@ from pathlib import Path
 import numpy as np
 
 from mjxevo.analysis.data import connect_ro
-
 from mjxevo.audit import (
     PERTURBATION,
     REPRODUCE_ABS,

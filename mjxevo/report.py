@@ -55,7 +55,6 @@ def expected_runs(study_dir: Path) -> list[str] | None:
     path = study_dir / "study.toml"
     if not path.exists():
         return None
-
     try:
         groups = S.plan_study(S.load_study(path), str(path))
     except Exception as e:  # a broken study.toml: report what there is
@@ -88,7 +87,6 @@ def compute(study_dir: Path, target: float = A.PAPER_EVALUATIONS, audit: str = "
         "best_per_experiment": A.best_per_experiment(with_data),
         "physics": physics_of(runs),
     }
-
     result["audit"] = study_audit(with_data, audit, workers, audit_cache, quiet=False)
     return result, with_data
 
@@ -255,7 +253,6 @@ def write_report(study_dir: Path, out: Path, target: float = A.PAPER_EVALUATIONS
     if not study_dir.is_dir():
         raise UsageError(f"{study_dir}: no such study folder")
     check_folder(out, "--out")
-
     if audit not in REPORT_MODES:
         raise UsageError(f"--audit {audit!r}: allowed {', '.join(REPORT_MODES)}")
     if not A.find_runs(study_dir):

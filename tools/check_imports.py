@@ -7,9 +7,9 @@
 Every module of the package is put on a floor (`FLOORS`, lowest first).  A module may import
 modules of its own floor or of lower floors, never of a higher one; no two modules may import
 each other; the imports that run may form no circle; and an import inside a function says, in a
-comment, which heavy dependency it keeps out (`late_imports_without_a_reason`).  The checks read every import
-statement: the ones inside functions (the project imports heavy modules, JAX, MuJoCo, orbax,
-inside the functions that need them so that `--help` stays fast, and such a lazy import is
+comment, which heavy dependency it keeps out (`late_imports_without_a_reason`).  The checks
+read every import statement: the ones inside functions (the project imports heavy modules,
+JAX, SciPy, orbax, inside the functions that need them so that `--help` stays fast, and such a lazy import is
 still a dependency; one that only exists to dodge a circle is a circle), and the ones under
 ``if TYPE_CHECKING:``.  Those never run, so they close no import-time circle, but they are a
 dependency all the same: a type that two modules share belongs in the lower one, so an

@@ -230,5 +230,3 @@ def group_backend(configs: list[RunConfig], folders: list[Path], batch_size: int
     batch (`decide_backends`) and the one backend they share (`build_group_backend`)."""
     resolved = decide_backends(configs, folders, batch_size, [batch_size], cache_dir, workers, quiet)
     return resolved, build_group_backend(resolved[0], batch_size, workers, devices)
-
-
