@@ -8,14 +8,22 @@ hills for 900), each with its own random controller.  Schemes:
             ridges parked (headroom and look-ahead as the backend grows it);
   terrain   one template per terrain (no parked ridges);
   classes   one tight template per `class_key` (terrain x size bins);
-  nodes     one tight template per terrain x cluster count only.
+  nodes     one tight template per terrain x cluster count only;
+  lanesK    today's template, the worlds dealt round-robin into K programs of it (K lanes,
+            e.g. lanes4) launched together: each lane's solver loop ends with its own slowest
+            world (a batch of distinct gaits loops ~4.9 Newton iterations a step where a lone
+            body loops ~1.4; K lanes of it ~4.3 at K = 4, ~3.6 at K = 16, MuJoCo C);
+  SCHEME:BP the scheme with MuJoCo Warp's broadphase BP (nxn, sap_tile, sap_segmented).
 
 Per scheme: geoms, dofs and NXN broadphase pairs per world, summed over the worlds, against
 the bodies' own compiled models (raw); with --rollout, the whole --duration rollout of
 every class launched together (`warp_backend.launch_together`: one stream per program)
 and, with --sequential, one class after another; wall and device time (CUDA events).
-``raw-median``: the median body in every world, its own model (the raw-body baseline the
-issue compares a step with).
+``raw-median``: the median body in every world, its own model, one controller in every
+world (the raw-body baseline the issue compares a step with: its worlds are identical, so
+its solver loop ends when that one gait's does); ``raw-distinct``: the same body with the
+batch's distinct controllers (what a step of one body's BO candidates costs: its solver
+waits for the slowest gait, as a study's step does).
 
     python bench/bench_classes.py --worlds 900 --out bench/classes-cpu.json              # sizes only (CPU)
     python bench/bench_classes.py --worlds 900 --rollout --sequential --out classes.json  # on a GPU
@@ -42,6 +50,11 @@ sys.path.insert(0, str(ROOT / "bench"))
 from harness import Table, write_json  # noqa: E402
 
 SCHEMES = ("one", "terrain", "nodes", "classes")
+
+
+def lanes_of(scheme: str) -> int:
+    """K of a ``lanesK`` scheme (0 for any other)."""
+    return int(scheme[5:]) if scheme.startswith("lanes") and scheme[5:].isdigit() else 0
 
 # A template class holds the bodies of one terrain and one size, in a template of its own; a
 # body's class is a function of its tree and terrain alone (measured here, not shipped: one
@@ -94,6 +107,8 @@ def partition(scheme: str, pairs) -> dict:
         tree = tmpl.body_cluster_tree(body)
         if scheme == "one":
             key = ("all",)
+        elif lanes_of(scheme):
+            key = ("lane", i % lanes_of(scheme))
         elif scheme == "terrain":
             key = (cfg.terrain,)
         elif scheme == "nodes":
@@ -104,8 +119,9 @@ def partition(scheme: str, pairs) -> dict:
     return out
 
 
-def make_sims(scheme: str, pairs, classes: dict, device, ticks: int | None = None):
-    """One WarpSimulator per class, fitted to its bodies, with its batch written."""
+def make_sims(scheme: str, pairs, classes: dict, device, ticks: int | None = None, broadphase: str | None = None):
+    """One WarpSimulator per class, fitted to its bodies, with its batch written (a lane's
+    simulator is fitted to every body, so that all lanes share today's one template)."""
     from mjxevo.body.terrain import has_ridges
     from mjxevo.run.backends import sim_settings
     from mjxevo.sim.backends.warp_backend import WarpSimulator
@@ -115,15 +131,16 @@ def make_sims(scheme: str, pairs, classes: dict, device, ticks: int | None = Non
     for key, members in classes.items():
         cfg = pairs[members[0]][0]
         s = sim_settings(cfg)
-        if scheme == "one":
+        if scheme == "one" or lanes_of(scheme):
             kwargs = dict(world=hills) if hills is not None else {}
             terrain = hills if hills is not None else cfg.terrain
         else:
             kwargs = dict(geom_headroom=0, lookahead_adds=0)
             terrain = cfg.terrain
-        sim = WarpSimulator(s.body, terrain, s.physics, s.control, s.fitness, len(members), device=device, ticks_per_graph=ticks, **kwargs)
-        bodies = [pairs[i][1] for i in members]
-        sim.fit(bodies, bodies if scheme == "one" else ())
+        sim = WarpSimulator(s.body, terrain, s.physics, s.control, s.fitness, len(members), device=device, ticks_per_graph=ticks,
+                            broadphase=broadphase, **kwargs)
+        bodies = [pairs[i][1] for i in (range(len(pairs)) if lanes_of(scheme) else members)]
+        sim.fit(bodies, bodies if scheme == "one" or lanes_of(scheme) else ())
         by_terrain: dict = {}
         for i in members:
             by_terrain.setdefault(pairs[i][0].terrain, []).append(i)
@@ -212,16 +229,17 @@ def main() -> int:
                    ("x geoms", 7, ".2f"), ("x dofs", 7, ".2f"), ("x pairs", 7, ".2f"), ("wall s", 8, ".3f"), ("device s", 8, ".3f"),
                    ("seq s", 8, ".3f")])
     table.print_header()
-    for scheme, ticks in [(s, t) for s in a.schemes.split(",") for t in ([int(t) for t in a.ticks.split(",")] if a.ticks else [None])]:
+    for name, ticks in [(s, t) for s in a.schemes.split(",") for t in ([int(t) for t in a.ticks.split(",")] if a.ticks else [None])]:
+        scheme, _, broadphase = name.partition(":")
         classes = partition(scheme, pairs)
         t0 = time.perf_counter()
-        sims = make_sims(scheme, pairs, classes, a.device, ticks)
-        row = dict(scheme=scheme, ticks_per_graph=sims[0][1].ticks_per_graph, prepare_s=time.perf_counter() - t0, **sizes(sims, pairs, raw_models),
+        sims = make_sims(scheme, pairs, classes, a.device, ticks, broadphase or None)
+        row = dict(scheme=name, ticks_per_graph=sims[0][1].ticks_per_graph, prepare_s=time.perf_counter() - t0, **sizes(sims, pairs, raw_models),
                    class_sizes=sorted((len(m) for m in classes.values()), reverse=True))
         if a.rollout:
             row.update(rollout(sims, learned, a.reps, a.sequential))
         res["rows"].append(row)
-        table.print_row(scheme, row["classes"], row["geoms"], row["dofs"], row["pairs"], row["ratio_geoms"], row["ratio_dofs"],
+        table.print_row(name, row["classes"], row["geoms"], row["dofs"], row["pairs"], row["ratio_geoms"], row["ratio_dofs"],
                         row["ratio_pairs"], row.get("wall_s", float("nan")), row.get("device_max_s", float("nan")), row.get("sequential_s", float("nan")))
         write_json(a.out, res, default=str)
     if a.rollout:  # the raw-body baseline: the median body (by geoms) in every world, its own model
@@ -233,19 +251,19 @@ def main() -> int:
         sim = WarpSimulator(s.body, s.terrain, s.physics, s.control, s.fitness, len(pairs), device=a.device, geom_headroom=0, lookahead_adds=0)
         sim.fit([b])
         batch = sim.stack([b] * len(pairs))
-        x = np.repeat(learned[k : k + 1], len(pairs), axis=0)
-        t0 = time.perf_counter()
-        sim.rollout(batch, x)
-        first = time.perf_counter() - t0
-        walls = []
-        for _ in range(a.reps):
+        for scheme, x in (("raw-median", np.repeat(learned[k : k + 1], len(pairs), axis=0)), ("raw-distinct", learned)):
             t0 = time.perf_counter()
             sim.rollout(batch, x)
-            walls.append(time.perf_counter() - t0)
-        row = dict(scheme="raw-median", env=c.terrain.name, first_s=first, wall_s=min(walls))
-        res["rows"].append(row)
-        print(f"raw-median ({c.terrain.name}, {raw_models[k].ngeom} geoms): {min(walls):.3f} s per rollout of {len(pairs)} worlds", flush=True)
-        write_json(a.out, res, default=str)
+            first = time.perf_counter() - t0
+            walls = []
+            for _ in range(a.reps):
+                t0 = time.perf_counter()
+                sim.rollout(batch, x)
+                walls.append(time.perf_counter() - t0)
+            row = dict(scheme=scheme, env=c.terrain.name, first_s=first, wall_s=min(walls))
+            res["rows"].append(row)
+            print(f"{scheme} ({c.terrain.name}, {raw_models[k].ngeom} geoms): {min(walls):.3f} s per rollout of {len(pairs)} worlds", flush=True)
+            write_json(a.out, res, default=str)
     return 0
 
 

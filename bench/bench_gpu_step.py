@@ -14,7 +14,11 @@ compiles), splits its wall time into:
 
 Then the same batch's graphs replayed alone (kernel time: every program of the last step
 launched together again), and the raw-body baseline: the last step's median body in as many
-worlds as the step had, in its own model (the issue's "raw rollout").
+worlds as the step had, in its own model, one controller in every world (the issue's "raw
+rollout": its worlds are identical, so its solver loop ends with that one gait), and
+``raw_distinct``: that body with the step's distinct controllers (its solver loop waits for
+the slowest of 900 gaits, as the step's does: on MuJoCo C a batch of distinct gaits of one
+body loops ~4.7 Newton iterations a step, of the study's mixed bodies ~4.9, one gait ~1.5).
 
     python bench/bench_gpu_step.py --steps 6 --out step.json      # on a GPU (kind of the machine in the JSON)
 
@@ -151,6 +155,14 @@ def main() -> int:
             raw.rollout(rb, x)
             res["raw"] = dict(worlds=worlds, terrain=sim0.terrain.name, wall_s=time.perf_counter() - t)
             print(f"raw: the median live body of the largest program in {worlds} worlds: {res['raw']['wall_s']:.3f} s", flush=True)
+            # The same body with the step's distinct controllers: its worlds no longer move alike, so its
+            # solver loop waits for the slowest gait, as a study's step (and a BO step of one body) does.
+            xd = np.asarray(learned0, np.float32)[:worlds]
+            raw.rollout(rb, xd)
+            t = time.perf_counter()
+            raw.rollout(rb, xd)
+            res["raw_distinct"] = dict(worlds=worlds, terrain=sim0.terrain.name, wall_s=time.perf_counter() - t)
+            print(f"raw-distinct: that body with the step's {worlds} distinct controllers: {res['raw_distinct']['wall_s']:.3f} s", flush=True)
             write_json(a.out, res)
     steady = res["steps"][1:]
     if steady:

@@ -13,6 +13,13 @@ physics and under looser --tolerances, and reports per tolerance:
   groups    the same for the bodies cut into --groups batches by size, each waiting for its
             own slowest (the slowest group per step, averaged).
 
+With --lanes K,..: the bodies dealt round-robin into K batches that each run on their own
+(CUDA streams: each batch's loop ends with its own slowest world), per batch the mean over
+the steps of its slowest body (the slowest and the mean batch); and, at the preset's
+tolerance, the same for the median body (by modules) with every body's controller, i.e. a
+batch of one body's distinct gaits (a BO step of one body; the raw-body baseline with
+distinct controllers), against the mixed bodies.
+
     python bench/bench_solver_iterations.py --bodies 900 --duration 3 --out bench/solver-iterations-cpu.json
 
 Prints a table and writes JSON.  A tolerance other than the preset's changes the physics: it
@@ -74,6 +81,7 @@ def main() -> int:
     p.add_argument("--duration", type=float, default=3.0)
     p.add_argument("--tolerances", default="1e-8,1e-6,1e-5")
     p.add_argument("--groups", type=int, default=4)
+    p.add_argument("--lanes", default="", help="K,.. batches run on their own (round-robin), and the one-body comparison")
     p.add_argument("--out", type=Path, default=ROOT / "bench" / "solver-iterations-cpu.json")
     a = p.parse_args()
     import bench_classes
@@ -98,6 +106,19 @@ def main() -> int:
         res["rows"].append(row)
         table.print_row(tol, row["mean"], row["batch"], row["groups"], row["p99_body"], row["max"], row["seconds"])
         write_json(a.out, res)
+        if a.lanes and "lanes" not in res:  # the first (the preset's) tolerance
+            c, b = pairs[order[len(order) // 2]]
+            one = np.stack([iterations(c, b, learned[i], a.duration, float(tol)) for i in range(len(pairs))])
+            res["lanes"] = []
+            for name, its_ in (("mixed bodies", its), (f"one body ({b.n_modules} modules, {c.terrain.name}), distinct controllers", one)):
+                lane_rows = {}
+                for k in [1] + [int(k) for k in a.lanes.split(",")]:
+                    per = [its_[g].max(axis=0).mean() for g in np.array_split(np.arange(len(its_)), k)]
+                    lane_rows[k] = dict(slowest=float(max(per)), mean=float(np.mean(per)))
+                res["lanes"].append(dict(batch=name, body_step_mean=float(its_.mean()), lanes=lane_rows))
+                print(f"{name}: body-step mean {its_.mean():.2f}; " + ", ".join(f"{k} lane{'s' * (k > 1)} {v['slowest']:.2f} (mean {v['mean']:.2f})"
+                                                                             for k, v in lane_rows.items()), flush=True)
+            write_json(a.out, res)
     return 0
 
 

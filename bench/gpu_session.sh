@@ -75,12 +75,30 @@ for step in "$@"; do
       run_timing /tmp/$step "$OUT/$step-${dur}s.json" | tee -a "$OUT/log.txt" ;;
     latency) log latency; timeout 420 python3 bench/bench_latency.py --batches ${LAT_BATCHES:-10,150} --envs ${LAT_ENVS:-hills} --variants ${LAT_VARIANTS:-default,graphs,graphs_unroll} --timeout 140 --out "$OUT/latency.json" 2>&1 | grep -v -i warp | tee -a "$OUT/log.txt" ;;
     learn) log learn; timeout 150 python3 bench/bench_learn.py --out "$OUT/learn.json" 2>&1 | tail -12 | tee -a "$OUT/log.txt" ;;
-    resume9)  # issue 29: the smoke study on backend = "warp", uninterrupted, and killed with -9 mid-step (RESUME_KILL_S after its
-      # start: the first run has filled the kernel cache) then --resume'd: the databases must be the same (bench/compare_databases.py)
+    resume9)  # issue 29: the smoke study on backend = "warp", uninterrupted, and killed with -9 mid-study then --resume'd: the
+      # databases must be the same (bench/compare_databases.py)
       sed 's/^backend = "mujoco"/backend = "warp"/' experiments/smoke.toml > /tmp/smoke-warp.toml
       log "resume9: uninterrupted"; timeout ${RESUME_BOX:-280} python3 -m mjxevo.study /tmp/smoke-warp.toml --out /tmp/r9-whole --quiet 2>&1 | tail -3 | tee -a "$OUT/log.txt"
-      log "resume9: killed after ${RESUME_KILL_S:-25} s"; python3 -m mjxevo.study /tmp/smoke-warp.toml --out /tmp/r9-killed --quiet > /tmp/r9.log 2>&1 &
-      sleep ${RESUME_KILL_S:-25}; kill -9 $! ; wait $! 2>/dev/null; ls /tmp/r9-killed | head -3 | tee -a "$OUT/log.txt"
+      # Killed once RESUME_KILL_ROWS (2) generations are committed across its databases (the kernels are cached by then,
+      # so a fixed delay could outlast the whole study), and the count at the kill is logged (it must be short of the whole).
+      log "resume9: killed after ${RESUME_KILL_ROWS:-2} committed generations"; python3 -m mjxevo.study /tmp/smoke-warp.toml --out /tmp/r9-killed --quiet > /tmp/r9.log 2>&1 &
+      r9=$!; python3 - ${RESUME_KILL_ROWS:-2} $r9 <<'PY' | tee -a "$OUT/log.txt"
+import os, pathlib, signal, sqlite3, sys, time
+want, pid, t0 = int(sys.argv[1]), int(sys.argv[2]), time.time()
+def committed():
+    n = 0
+    for db in pathlib.Path("/tmp/r9-killed").glob("*/run.sqlite"):
+        try:
+            n += sqlite3.connect(f"file:{db}?mode=ro", uri=True, timeout=0.1).execute("SELECT COUNT(*) FROM timing").fetchone()[0]
+        except sqlite3.Error:
+            pass
+    return n
+while committed() < want and time.time() - t0 < 280 and os.path.exists(f"/proc/{pid}"):
+    time.sleep(0.05)
+n = committed(); os.kill(pid, signal.SIGKILL)
+print(f"killed -9 at {time.time() - t0:.1f} s with {n} generations committed")
+PY
+      wait $r9 2>/dev/null; ls /tmp/r9-killed | head -3 | tee -a "$OUT/log.txt"
       log "resume9: resumed"; timeout ${RESUME_BOX:-280} python3 -m mjxevo.study /tmp/smoke-warp.toml --out /tmp/r9-killed --resume --quiet 2>&1 | tail -3 | tee -a "$OUT/log.txt"
       python3 bench/compare_databases.py /tmp/r9-whole /tmp/r9-killed 2>&1 | tee -a "$OUT/log.txt" "$OUT/resume9.txt" ;;
     runs)

@@ -206,6 +206,16 @@ class LearnConfig:
     n_random: int = 10_000
     n_perturb: int = 10_000
 
+    @property
+    def lhs_rows(self) -> int:
+        """Latin-hypercube rows of a body's BO, all evaluated in its learning's first step (0: none)."""
+        return 0 if self.learner == "evosearch" else initial_design_rows(self.budget)
+
+
+def initial_design_rows(budget: int) -> int:
+    """SPEC 4: a BO run of ``budget`` evaluations starts with max(1, B // 10) Latin-hypercube rows (none for B = 1)."""
+    return 0 if budget == 1 else max(1, budget // 10)
+
 
 @dataclass(frozen=True)
 class EvolveConfig:

@@ -72,17 +72,11 @@ def bo_config(cfg: LearnConfig) -> bo.BOConfig:
     )
 
 
-def lhs_rows(cfg: LearnConfig) -> int:
-    """Latin-hypercube rows of a body's BO (max(1, B // 10)), all evaluated in its learning's
-    first step; 0 without any (B = 1, evosearch)."""
-    return 0 if cfg.learner == "evosearch" else bo_config(cfg).n_init
-
-
 def learning_steps(cfg: LearnConfig) -> int:
     """Sequential steps of a body's learning: its evaluations, its Latin-hypercube rows
     counted as one step (B=30: 28, B=50: 46; B=1 and evosearch: 1)."""
     evaluations = 1 if cfg.learner == "evosearch" else cfg.budget
-    return evaluations - max(lhs_rows(cfg) - 1, 0)
+    return evaluations - max(cfg.lhs_rows - 1, 0)
 
 
 def chunk_slices(n_bodies: int, size: int) -> list[slice]:

@@ -42,6 +42,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from mjxevo.config import initial_design_rows
 from mjxevo.learn import gp as gp_lib
 from mjxevo.learn.acquisition import MaximiserConfig, maximise_ucb
 from mjxevo.learn.lhs import latin_hypercube
@@ -62,7 +63,7 @@ class BOConfig:
         if self.budget < 1:
             raise ValueError("budget must be >= 1")
         if self.n_init is None:
-            object.__setattr__(self, "n_init", 0 if self.budget == 1 else max(1, self.budget // 10))
+            object.__setattr__(self, "n_init", initial_design_rows(self.budget))
         if self.budget > 1 and not (1 <= self.n_init <= self.budget):
             raise ValueError("n_init must be in [1, budget]")
 

@@ -305,3 +305,20 @@ def test_the_c_share_leaves_the_gpu_a_core(stand_in, monkeypatch):
 
 class _Pooled:
     pool = type("Pool", (), {"_ensure": lambda self: None})()
+
+
+def test_the_hybrids_gpu_share_runs_the_largest_step_in_one_rollout(monkeypatch):
+    """The stream's largest step (generation 0: 13,500 rows for paper.toml) reaches the
+    hybrid's GPU backend as its own largest step, scaled by the share (each of the 90 handles
+    rounding up by less than a body).  Catches the hybrid building its GPU backend for the
+    steady width only (its generation 0 then ran as sequential rollouts, where Warp alone ran
+    one)."""
+    import mjxevo.sim.backends.hybrid as hybrid
+
+    built = []
+    monkeypatch.setattr(hybrid, "WarpBackend", lambda s, capacity, **k: built.append((capacity, k["largest_step"])))
+    monkeypatch.setattr(hybrid, "MujocoBackend", lambda s, b, workers, processes: _Pooled())
+    hybrid.HybridBackend(_sample900().settings, 900, 1.0, workers=16, handle_sizes=[10] * 90, largest_step=13500)
+    hybrid.HybridBackend(_sample900().settings, 900, 0.5, workers=16, handle_sizes=[10] * 90, largest_step=13500)
+    hybrid.HybridBackend(_sample900().settings, 900, 0.5, workers=16, handle_sizes=[10] * 90)
+    assert built == [(900, 13500), (450, 6750 + 90), (450, None)]

@@ -94,6 +94,8 @@ def test_bucket_sizes_are_few_and_fit_the_devices():
     assert bucket_sizes(900, 8, largest=4500) == (120, 232, 456, 904, 1280, 1800, 2552, 3600, 4504)
     assert bucket_sizes(900, 1, largest=1000) == (113, 225, 450, 900, 1000)
     assert bucket_sizes(900, 1, largest=900) == bucket_sizes(900, 1)
+    # MuJoCo Warp's (a size costs a capture, not a compile): paper.toml's first step, its LHS rows included
+    assert bucket_sizes(900, 1, largest=13500, between=8) == (113, 225, 450, 900, 1273, 1800, 2546, 3600, 5092, 7200, 10183, 13500)
 
 
 class _Index(int):
@@ -140,17 +142,21 @@ class _CountingSim:
 
 
 def test_a_generation_zero_step_is_one_rollout():
-    """paper.toml's generation 0 (90 runs x 50 initial bodies = 4,500 in chunks of 10) is
-    submitted to the backend the stream builds for it, which launches it in ONE rollout, and
-    every body gets its own result back.  Catches the stream's backends sized
-    for a steady step only (900 bodies a rollout: 5 sequential rollouts of generation 0, the
-    H200's 1 min 25 s first step) and rows handed back to the wrong chunk."""
+    """paper.toml's generation 0 opens with one step of every initial body's Latin-hypercube
+    rows (90 runs x 50 bodies: B=1 1 row, B=30 3, B=50 5 = 13,500 rows, each handle of 10 once
+    per row, as `lifetime` submits them), and the backend the stream builds for it launches it
+    in ONE rollout, every row getting its own result back.  Catches the stream's backends sized
+    for a steady step only (900 bodies a rollout: the H200's 1 min 25 s first step), sized for
+    the initial bodies without their LHS rows (4,500: three rollouts of 13 s one after another,
+    H200 2026-12-22), and rows handed back to the wrong chunk."""
     from mjxevo.stream import make_stream_backends
     from mjxevo.study_plan import load_study, plan_study
 
     root = Path(__file__).resolve().parents[2]
     configs = [dataclasses.replace(c, backend="warp") for g in plan_study(load_study(root / "experiments" / "paper.toml")) for c in g.runs]
     assert len(configs) == 90 and sum(c.evolve.population for c in configs) == 4500  # SPEC 7's study, 50 initial bodies a run
+    rows_of = {1: 1, 30: 3, 50: 5}  # SPEC 4: B/10 Latin-hypercube rows (B = 1: one random sample)
+    assert sum(c.evolve.population * rows_of[c.learn.budget] for c in configs) == 13500
     backends = make_stream_backends(configs, workers=1, quiet=True)
     distinct = list({id(b): b for b in backends}.values())
     assert len(distinct) == 1  # flat and hills in one template
@@ -158,16 +164,17 @@ def test_a_generation_zero_step_is_one_rollout():
     for backend in distinct:
         runs = [c for c, b in zip(configs, backends) if b is backend]
         backend.sim = _CountingSim()
-        handles, start = [], 0
-        for _ in runs:
-            for _ in range(5):  # a run's 50 initial bodies in chunks of its 10 offspring
-                handles.append(backend.prepare([_Index(i) for i in range(start, start + 10)]))
+        requests, start = [], 0
+        for cfg in runs:
+            for _ in range(5):  # a run's 50 initial bodies in chunks of its 10 offspring, each chunk once per LHS row
+                handle = backend.prepare([_Index(i) for i in range(start, start + 10)])
+                requests += [(handle, np.zeros((10, 40), np.float32)) for _ in range(rows_of[cfg.learn.budget])]
                 start += 10
-        requests = [(h, np.zeros((10, 40), np.float32)) for h in handles]
         out = backend.submit(requests).result()
-        assert backend.sim.launches == [len(runs) * 50] == [4500]
+        assert backend.sim.launches == [13500]
         rollouts += len(backend.sim.launches)
-        np.testing.assert_array_equal(np.concatenate([f for f, _ in out]), np.arange(start))
+        expected = np.concatenate([np.asarray(h.host, float) for h, _ in requests])
+        np.testing.assert_array_equal(np.concatenate([f for f, _ in out]), expected)
         backend.close()
     assert rollouts == 1
 

@@ -34,7 +34,8 @@ def make_backend(name: str, settings: SimSettings, batch_size: int, workers: int
             raise ValueError("--backend hybrid needs a gpu_share (mjxevo.sim.calibrate.decide measures one)")
         if gpu_share > 0 and not warp_installed():
             raise ValueError("--backend hybrid: its GPU share runs on MuJoCo Warp; pip install -e \".[warp]\"")
-        return HybridBackend(settings, batch_size, gpu_share, workers=workers, devices=devices, world=world, handle_sizes=handle_sizes)
+        return HybridBackend(settings, batch_size, gpu_share, workers=workers, devices=devices, world=world, handle_sizes=handle_sizes,
+                             largest_step=largest_step)
     if resolved == "mjx":
         return MjxBackend(settings, batch_size, workers=workers, devices=devices, world=world, largest_step=largest_step)
     if resolved == "warp":

@@ -94,7 +94,8 @@ class HybridBackend(Backend):
     name = "hybrid"
 
     def __init__(self, settings: SimSettings, batch_size: int, gpu_share: float, gpu: str = "warp", workers: int | None = None,
-                 devices: int | None = None, world: TerrainConfig | None = None, handle_sizes: list[int] | None = None):
+                 devices: int | None = None, world: TerrainConfig | None = None, handle_sizes: list[int] | None = None,
+                 largest_step: int | None = None):
         if not 0 <= gpu_share <= 1:
             raise ValueError(f"gpu_share {gpu_share}: allowed [0, 1]")
         if gpu not in GPU_BACKENDS:
@@ -107,10 +108,15 @@ class HybridBackend(Backend):
         self.gpu = self.cpu = None
         if self.share > 0:
             capacity = max(1, gpu_capacity(handle_sizes or [batch_size], self.share))
+            # The GPU share of the largest step (a stream's generation 0) in one rollout too, as
+            # on the GPU backend alone: each handle's share rounds up by less than one body.
+            largest = None
+            if largest_step is not None:
+                largest = min(largest_step, math.ceil(self.share * largest_step) + len(handle_sizes or [batch_size]))
             if gpu == "warp":
-                self.gpu = WarpBackend(settings, capacity, workers=self.cpu_workers, world=world)
+                self.gpu = WarpBackend(settings, capacity, workers=self.cpu_workers, world=world, largest_step=largest)
             else:
-                self.gpu = MjxBackend(settings, capacity, workers=self.cpu_workers, devices=devices, world=world)
+                self.gpu = MjxBackend(settings, capacity, workers=self.cpu_workers, devices=devices, world=world, largest_step=largest)
         if self.share < 1:
             # Always worker processes (even one): the C share must run beside the main thread.
             self.cpu = MujocoBackend(settings, batch_size, workers if self.share == 0 else self.cpu_workers, processes=self.share > 0)

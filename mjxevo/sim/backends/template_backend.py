@@ -35,22 +35,23 @@ class _TemplateHandle:
         return len(self.bodies)
 
 
-def bucket_sizes(capacity: int, n_devices: int, count: int = 4, largest: int | None = None) -> tuple[int, ...]:
+def bucket_sizes(capacity: int, n_devices: int, count: int = 4, largest: int | None = None, between: int = 4) -> tuple[int, ...]:
     """Batch sizes of `MjxBackend.evaluate_many`'s rollouts: ``capacity`` and up to
     ``count - 1`` halvings, each a multiple of the devices, and, where ``largest`` (the
     biggest step the caller will submit: a stream's generation 0, every run's whole initial
-    population) exceeds ``capacity``, sizes up to it a factor sqrt(2) apart (at most 4, and
-    ``largest`` itself), so that a step of any size goes out as ONE rollout padded by at
-    most ~41 %: above ~1,000 worlds a MuJoCo Warp rollout costs in proportion to its worlds
-    (H200: 12.7 s at 4,500 against 5.2 s at 900).  A step is padded up to the smallest size
-    that holds it, so compiles stay bounded (at most ``count + 5`` per template)."""
+    population, each with all its Latin-hypercube rows) exceeds ``capacity``, sizes up to it a
+    factor sqrt(2) apart (the ``between`` largest of them, and ``largest`` itself), so that a
+    step of any size goes out as ONE rollout padded by at most ~41 % where ``between`` reaches
+    down to ``capacity``: above ~1,000 worlds a MuJoCo Warp rollout costs in proportion to its
+    worlds (H200: 12.7 s at 4,500 against 5.2 s at 900).  A step is padded up to the smallest
+    size that holds it, so compiles stay bounded (at most ``count + between + 1`` per template)."""
     def fit(n: float) -> int:
         return -(-max(1, int(np.ceil(n))) // n_devices) * n_devices
 
     sizes = {fit(-(-capacity // 2**k)) for k in range(count)}
     if largest is not None and largest > capacity:
-        between = [capacity * 2 ** (k / 2) for k in range(1, 64) if capacity * 2 ** (k / 2) < largest]
-        sizes.update(fit(n) for n in between[-4:])
+        steps = [capacity * 2 ** (k / 2) for k in range(1, 64) if capacity * 2 ** (k / 2) < largest]
+        sizes.update(fit(n) for n in steps[-between:])
         sizes.add(fit(largest))
     return tuple(sorted(sizes))
 
@@ -235,7 +236,9 @@ class WarpBackend(TemplateBackend):
         s = settings
         sim = WarpSimulator(s.body, s.terrain, s.physics, s.control, s.fitness, batch_size, max_templates=max_templates,
                             device=device, world=world)
-        super().__init__(settings, batch_size, sim, bucket_sizes(batch_size, 1, largest=largest_step), workers)
+        # Up to 8 sizes between the steady width and the largest step: the programs of one template share its
+        # kernels, so a size costs a capture (~7-10 s on an H200 for 900 worlds), not a kernel compile.
+        super().__init__(settings, batch_size, sim, bucket_sizes(batch_size, 1, largest=largest_step, between=8), workers)
 
     @property
     def compiles(self) -> int:
