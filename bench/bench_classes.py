@@ -9,6 +9,9 @@ hills for 900), each with its own random controller.  Schemes:
   terrain   one template per terrain (no parked ridges);
   classes   one tight template per `class_key` (terrain x size bins);
   nodes     one tight template per terrain x cluster count only;
+  sizesK    one tight template per terrain x K bins of cluster count (each terrain's bodies
+            cut at the quantiles of their cluster counts, equal counts in one bin): 2K
+            templates, few enough to compile in a call (~30 s each on an H200);
   lanesK    today's template, the worlds dealt round-robin into K programs of it (K lanes,
             e.g. lanes4) launched together: each lane's solver loop ends with its own slowest
             world (a batch of distinct gaits loops ~4.9 Newton iterations a step where a lone
@@ -50,6 +53,18 @@ sys.path.insert(0, str(ROOT / "bench"))
 from harness import Table, write_json  # noqa: E402
 
 SCHEMES = ("one", "terrain", "nodes", "classes")
+
+
+def sizes_of(scheme: str) -> int:
+    """K of a ``sizesK`` scheme (0 for any other)."""
+    return int(scheme[5:]) if scheme.startswith("sizes") and scheme[5:].isdigit() else 0
+
+
+def size_bins(counts: list[int], k: int) -> dict[int, int]:
+    """Cluster count -> bin (0..k-1): cuts at the k-quantiles of ``counts``, a count never split."""
+    values = np.sort(np.asarray(counts))
+    cuts = sorted({int(values[min(len(values) - 1, (len(values) * j) // k)]) for j in range(1, k)})
+    return {c: int(np.searchsorted(cuts, c, side="right")) for c in set(counts)}
 
 
 def lanes_of(scheme: str) -> int:
@@ -103,9 +118,15 @@ def partition(scheme: str, pairs) -> dict:
     from mjxevo.sim.templates import template as tmpl
 
     out: dict = {}
+    trees = [tmpl.body_cluster_tree(body) for _, body in pairs]
+    if sizes_of(scheme):
+        bins = {t: size_bins([len(trees[i].parents) for i, (c, _) in enumerate(pairs) if c.terrain == t], sizes_of(scheme))
+                for t in {c.terrain for c, _ in pairs}}
     for i, (cfg, body) in enumerate(pairs):
-        tree = tmpl.body_cluster_tree(body)
-        if scheme == "one":
+        tree = trees[i]
+        if sizes_of(scheme):
+            key = (cfg.terrain, bins[cfg.terrain][len(tree.parents)])
+        elif scheme == "one":
             key = ("all",)
         elif lanes_of(scheme):
             key = ("lane", i % lanes_of(scheme))
