@@ -9,7 +9,10 @@ experiments/paper.toml, their initial populations, handles of 10 as in the strea
     then `HybridBackend` with the share it chose, timed the same way; where the calibration
     finds no split, also the best forced split of --shares (what a split would have given);
   * ideal = 1 / (1 / T_warp + 1 / T_mujoco), the time if both sides shrank in proportion to
-    their share; and whether hybrid is slower than the faster alone.
+    their share; and whether hybrid is slower than the faster alone.  Where it keeps one
+    backend (share 0 or 1), also against that side alone timed in the same interleaved
+    rounds (``hybrid_over_its_side_alone``: the other ratio compares timings a minute apart,
+    which on a GPU drift by ~3 %: H200 2026-12-22, 7.06 s and 7.29 s for the same work).
 
 Host work of the C share, measured on the main thread:
   * prepare (MJCF text) per body;
@@ -210,14 +213,18 @@ def main() -> int:
                 gpu = [(hh.gpu, x[: hh.n_gpu]) for hh, x in req if hh.gpu is not None]
                 cpu = [(hh.cpu, x[hh.n_gpu :]) for hh, x in req if hh.cpu is not None]
                 out = {}
-                for name, fn in (("hybrid", lambda: hb.evaluate_many(req)), ("gpu_share_alone", lambda: hb.gpu.evaluate_many(gpu) if gpu else None),
-                                 ("cpu_share_alone", lambda: hb.cpu.evaluate_many(cpu) if cpu else None)):
+                cases = (("hybrid", lambda: hb.evaluate_many(req)), ("gpu_share_alone", lambda: hb.gpu.evaluate_many(gpu) if gpu else None),
+                         ("cpu_share_alone", lambda: hb.cpu.evaluate_many(cpu) if cpu else None))
+                for _, fn in cases:
                     fn()
-                    wall, cpu_s = np.inf, np.inf
-                    for _ in range(a.reps):
+                best = {name: (np.inf, np.inf) for name, _ in cases}
+                for _ in range(a.reps):  # interleaved rounds: the card's drift between timings hits every case alike
+                    for name, fn in cases:
                         t0, c0 = time.perf_counter(), time.thread_time()
                         fn()
-                        wall, cpu_s = min(wall, time.perf_counter() - t0), min(cpu_s, time.thread_time() - c0)
+                        wall, cpu_s = time.perf_counter() - t0, time.thread_time() - c0
+                        best[name] = (min(best[name][0], wall), min(best[name][1], cpu_s))
+                for name, (wall, cpu_s) in best.items():
                     out[f"{name}_s"], out[f"{name}_main_thread_cpu_s"] = wall * scale, cpu_s  # host work does not grow with the duration
                 out["c_bodies"] = sum(len(x) for _, x in cpu)
                 return out
@@ -231,6 +238,9 @@ def main() -> int:
             row["forced"] = {str(f): timed(float(f)) for f in a.shares.split(",")}
         row["hybrid_over_ideal"] = row["hybrid_s"] / row["ideal_s"]
         row["hybrid_over_faster_alone"] = row["hybrid_s"] / min(row["warp_s"], row["mujoco_s"])
+        if d.gpu_share in (0.0, 1.0):  # the one backend it keeps, timed in the same rounds as the hybrid step
+            side = row["hybrid"]["gpu_share_alone_s" if d.gpu_share == 1 else "cpu_share_alone_s"]
+            row["hybrid_over_its_side_alone"] = row["hybrid_s"] / side
         res["rows"].append(row)
         write()
         forced = ("; forced " + ", ".join(f"{k}: {v['hybrid_s']:.2f} (sides alone {v['gpu_share_alone_s']:.2f} / {v['cpu_share_alone_s']:.2f})"
