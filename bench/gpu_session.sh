@@ -89,7 +89,7 @@ import os, pathlib, signal, sqlite3, sys, time
 want, pid, t0 = int(sys.argv[1]), int(sys.argv[2]), time.time()
 def committed():
     n = 0
-    for db in pathlib.Path("/tmp/r9-killed").glob("*/run.sqlite"):
+    for db in pathlib.Path("/tmp/r9-killed").rglob("run.sqlite"):  # study/<env-budget>/<run>/run.sqlite
         try:
             n += sqlite3.connect(f"file:{db}?mode=ro", uri=True, timeout=0.1).execute("SELECT COUNT(*) FROM timing").fetchone()[0]
         except sqlite3.Error:
@@ -97,12 +97,21 @@ def committed():
     return n
 while committed() < want and time.time() - t0 < 280 and os.path.exists(f"/proc/{pid}"):
     time.sleep(0.05)
-n = committed(); os.kill(pid, signal.SIGKILL)
-print(f"killed -9 at {time.time() - t0:.1f} s with {n} generations committed")
+n, alive = committed(), os.path.exists(f"/proc/{pid}")
+os.kill(pid, signal.SIGKILL)
+print(f"killed -9 at {time.time() - t0:.1f} s with {n} generations committed" + ("" if alive else ": NOT mid-study, it had ended"))
 PY
-      wait $r9 2>/dev/null; ls /tmp/r9-killed | head -3 | tee -a "$OUT/log.txt"
+      wait $r9 2>/dev/null; rm -rf /tmp/r9-atkill; cp -r /tmp/r9-killed /tmp/r9-atkill
       log "resume9: resumed"; timeout ${RESUME_BOX:-280} python3 -m mjxevo.study /tmp/smoke-warp.toml --out /tmp/r9-killed --resume --quiet 2>&1 | tail -3 | tee -a "$OUT/log.txt"
-      python3 bench/compare_databases.py /tmp/r9-whole /tmp/r9-killed 2>&1 | tee -a "$OUT/log.txt" "$OUT/resume9.txt" ;;
+      # What the killed study had committed, kept bit for bit by its resume (the check that holds on a GPU, where MuJoCo
+      # Warp is not run-to-run deterministic), then the whole against the uninterrupted study, and (RESUME_TWICE=1) a
+      # second uninterrupted study against the first: the run-to-run difference on the card, which a resume cannot beat.
+      python3 bench/compare_databases.py --kept /tmp/r9-atkill /tmp/r9-killed 2>&1 | tail -4 | tee -a "$OUT/log.txt" "$OUT/resume9.txt"
+      python3 bench/compare_databases.py /tmp/r9-whole /tmp/r9-killed 2>&1 | tee -a "$OUT/resume9.txt" | tail -1 | tee -a "$OUT/log.txt"
+      if [ -n "${RESUME_TWICE:-}" ]; then
+        timeout ${RESUME_BOX:-280} python3 -m mjxevo.study /tmp/smoke-warp.toml --out /tmp/r9-whole2 --quiet > /dev/null 2>&1
+        python3 bench/compare_databases.py /tmp/r9-whole /tmp/r9-whole2 2>&1 | tail -1 | sed 's/^/twice uninterrupted: /' | tee -a "$OUT/log.txt" "$OUT/resume9.txt"
+      fi ;;
     runs)
       for seeds in 0-4 0; do
         log "run hills B30 seeds $seeds"
