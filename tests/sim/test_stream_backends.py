@@ -96,6 +96,8 @@ def test_bucket_sizes_are_few_and_fit_the_devices():
     assert bucket_sizes(900, 1, largest=900) == bucket_sizes(900, 1)
     # MuJoCo Warp's (a size costs a capture, not a compile): paper.toml's first step, its LHS rows included
     assert bucket_sizes(900, 1, largest=13500, between=8) == (113, 225, 450, 900, 1273, 1800, 2546, 3600, 5092, 7200, 10183, 13500)
+    # MJX's four (each size compiles): evenly apart in log from the steady width, no 900 -> 5,092 gap
+    assert bucket_sizes(900, 1, largest=13500) == (113, 225, 450, 900, 1547, 2659, 4570, 7855, 13500)
 
 
 class _Index(int):

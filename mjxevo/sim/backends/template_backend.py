@@ -40,18 +40,21 @@ def bucket_sizes(capacity: int, n_devices: int, count: int = 4, largest: int | N
     ``count - 1`` halvings, each a multiple of the devices, and, where ``largest`` (the
     biggest step the caller will submit: a stream's generation 0, every run's whole initial
     population, each with all its Latin-hypercube rows) exceeds ``capacity``, sizes up to it a
-    factor sqrt(2) apart (the ``between`` largest of them, and ``largest`` itself), so that a
-    step of any size goes out as ONE rollout padded by at most ~41 % where ``between`` reaches
-    down to ``capacity``: above ~1,000 worlds a MuJoCo Warp rollout costs in proportion to its
-    worlds (H200: 12.7 s at 4,500 against 5.2 s at 900).  A step is padded up to the smallest
-    size that holds it, so compiles stay bounded (at most ``count + between + 1`` per template)."""
+    factor sqrt(2) apart (or, where that takes more than ``between`` sizes, ``between`` sizes
+    evenly apart in log), and ``largest`` itself, so that a step of any size goes out as ONE
+    rollout padded by at most ~41 % (more with few sizes: MJX, whose sizes each compile):
+    above ~1,000 worlds a MuJoCo Warp rollout costs in proportion to its worlds (H200: 12.7 s
+    at 4,500 against 5.2 s at 900).  A step is padded up to the smallest size that holds
+    it, so compiles stay bounded (at most ``count + between + 1`` per template)."""
     def fit(n: float) -> int:
         return -(-max(1, int(np.ceil(n))) // n_devices) * n_devices
 
     sizes = {fit(-(-capacity // 2**k)) for k in range(count)}
     if largest is not None and largest > capacity:
         steps = [capacity * 2 ** (k / 2) for k in range(1, 64) if capacity * 2 ** (k / 2) < largest]
-        sizes.update(fit(n) for n in steps[-between:])
+        if len(steps) > between:  # more than ``between`` sqrt(2) steps: ``between`` sizes evenly apart in log
+            steps = [capacity * (largest / capacity) ** (j / (between + 1)) for j in range(1, between + 1)]
+        sizes.update(fit(n) for n in steps)
         sizes.add(fit(largest))
     return tuple(sorted(sizes))
 
