@@ -309,10 +309,10 @@ class _Pooled:
 
 def test_the_hybrids_gpu_share_runs_the_largest_step_in_one_rollout(monkeypatch):
     """The stream's largest step (generation 0: 13,500 rows for paper.toml) reaches the
-    hybrid's GPU backend as its own largest step, scaled by the share (each of the 90 handles
-    rounding up by less than a body).  Catches the hybrid building its GPU backend for the
-    steady width only (its generation 0 then ran as sequential rollouts, where Warp alone ran
-    one)."""
+    hybrid's GPU backend as its own largest step, scaled by the share (each of its 1,350
+    requests, chunks of 10, rounding up by less than a body).  Catches the hybrid building
+    its GPU backend for the steady width only (its generation 0 then ran as sequential
+    rollouts, where Warp alone ran one)."""
     import mjxevo.sim.backends.hybrid as hybrid
 
     built = []
@@ -321,4 +321,4 @@ def test_the_hybrids_gpu_share_runs_the_largest_step_in_one_rollout(monkeypatch)
     hybrid.HybridBackend(_sample900().settings, 900, 1.0, workers=16, handle_sizes=[10] * 90, largest_step=13500)
     hybrid.HybridBackend(_sample900().settings, 900, 0.5, workers=16, handle_sizes=[10] * 90, largest_step=13500)
     hybrid.HybridBackend(_sample900().settings, 900, 0.5, workers=16, handle_sizes=[10] * 90)
-    assert built == [(900, 13500), (450, 6750 + 90), (450, None)]
+    assert built == [(900, 13500), (450, 6750 + 1350), (450, None)]

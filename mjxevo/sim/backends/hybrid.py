@@ -109,10 +109,12 @@ class HybridBackend(Backend):
         if self.share > 0:
             capacity = max(1, gpu_capacity(handle_sizes or [batch_size], self.share))
             # The GPU share of the largest step (a stream's generation 0) in one rollout too, as
-            # on the GPU backend alone: each handle's share rounds up by less than one body.
+            # on the GPU backend alone: each request's share rounds up by less than one body, and
+            # that step's requests are chunks of at least the smallest handle.
             largest = None
             if largest_step is not None:
-                largest = min(largest_step, math.ceil(self.share * largest_step) + len(handle_sizes or [batch_size]))
+                chunks = math.ceil(largest_step / max(1, min(handle_sizes or [batch_size])))
+                largest = min(largest_step, math.ceil(self.share * largest_step) + chunks)
             if gpu == "warp":
                 self.gpu = WarpBackend(settings, capacity, workers=self.cpu_workers, world=world, largest_step=largest)
             else:
