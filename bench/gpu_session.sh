@@ -38,13 +38,14 @@ for step in "$@"; do
     stages)  # issue 19 item 4: where a padded step goes (per-stage CUDA events, raw / padded-same / padded-mixed / tight-mixed, 900 worlds)
       log "stages ${STAGES_ARGS:-}"; timeout ${STAGES_BOX:-240} python3 bench/bench_warp_stages.py --kernel-cache /tmp/warp-cache --out "$OUT/warp_stages.json" ${STAGES_ARGS:-} 2>&1 | tee -a "$OUT/log.txt" ;;
     backends) log "backends $BACKENDS_ARGS"; timeout ${BACKENDS_BOX:-480} python3 bench/bench_backends.py --kernel-cache /tmp/warp-cache --out "$OUT/backends.json" $BACKENDS_ARGS 2>&1 | tee -a "$OUT/log.txt" ;;
-    stream) log "stream ${STREAM_BACKENDS:-warp,mujoco}"; timeout ${STREAM_BOX:-420} python3 bench/bench_stream.py --backends ${STREAM_BACKENDS:-warp,mujoco} --workers 16 --out "$OUT/stream.json" 2>&1 | tee -a "$OUT/log.txt" ;;
+    stream)  # STREAM_ARGS="--duration 30": rollouts at the study's own length (1-s ones scaled by 30 read +30 % on an H200, 2026-12-22)
+      log "stream ${STREAM_BACKENDS:-warp,mujoco}"; timeout ${STREAM_BOX:-420} python3 bench/bench_stream.py --backends ${STREAM_BACKENDS:-warp,mujoco} --workers 16 ${STREAM_ARGS:-} --out "$OUT/stream.json" 2>&1 | tee -a "$OUT/log.txt" ;;
     hybrid)  # issue 20: hybrid (MuJoCo Warp + C at once) vs each alone at 900/150/10/50 hills bodies (bench_hybrid: the 1.1x-ideal
       # and never-slower goals), then paper.toml projected on hybrid and on Warp alone (bench_stream: the 25 % goal); ~7.7 min
       log "hybrid ${HYBRID_BATCHES:-900,150,10,50}"
       timeout ${HYBRID_BOX:-170} python3 bench/bench_hybrid.py --batches ${HYBRID_BATCHES:-900,150,10,50} --env hills --shares ${HYBRID_SHARES:-0.5} --out "$OUT/hybrid.json" 2>&1 | grep -v -i "^module \|^warp " | tee -a "$OUT/log.txt"
       log "hybrid stream ${HYBRID_STREAM_BACKENDS:-hybrid,warp}"
-      timeout ${HYBRID_STREAM_BOX:-290} python3 bench/bench_stream.py --backends ${HYBRID_STREAM_BACKENDS:-hybrid,warp} --out "$OUT/stream-hybrid.json" 2>&1 | grep -v -i "^module \|^warp " | tee -a "$OUT/log.txt" ;;
+      timeout ${HYBRID_STREAM_BOX:-290} python3 bench/bench_stream.py --backends ${HYBRID_STREAM_BACKENDS:-hybrid,warp} ${STREAM_ARGS:-} --out "$OUT/stream-hybrid.json" 2>&1 | grep -v -i "^module \|^warp " | tee -a "$OUT/log.txt" ;;
     presets)  # issue 14: what each candidate preset costs on MuJoCo Warp (PRESETS, comma-separated), one process
       log "presets $PRESETS"; timeout ${PRESET_BOX:-240} python3 bench/bench_preset_cost.py --backends warp --presets $PRESETS --batches ${PRESET_BATCHES:-900,4096} --envs hills --duration 1 --repeats 2 --time-budget $((${PRESET_BOX:-240} - 40)) --out "$OUT/preset-cost.json" 2>&1 | grep -v -i "^module \|^warp " | tee -a "$OUT/log.txt" ;;
     slice)  # issue 11: a measured slice of the paper's study on one backend (SLICE_BACKEND, SLICE_S seconds)
