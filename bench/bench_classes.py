@@ -18,6 +18,10 @@ hills for 900), each with its own random controller.  Schemes:
             body loops ~1.4; K lanes of it ~4.3 at K = 4, ~3.6 at K = 16, MuJoCo C);
   SCHEME:BP the scheme with MuJoCo Warp's broadphase BP (nxn, sap_tile, sap_segmented).
 
+--max-contacts N sizes every program's buffers for N contacts a world instead of the physics'
+32 (njmax = 4 N + joints + dofs rows: the solver's row kernels launch over worlds x njmax);
+the rollouts count the worlds whose buffers overflowed (contacts dropped: the physics changed).
+
 Per scheme: geoms, dofs and NXN broadphase pairs per world, summed over the worlds, against
 the bodies' own compiled models (raw); with --rollout, the whole --duration rollout of
 every class launched together (`warp_backend.launch_together`: one stream per program)
@@ -37,6 +41,7 @@ Prints a table and writes JSON.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import platform
 import sys
 import bisect
@@ -140,7 +145,8 @@ def partition(scheme: str, pairs) -> dict:
     return out
 
 
-def make_sims(scheme: str, pairs, classes: dict, device, ticks: int | None = None, broadphase: str | None = None):
+def make_sims(scheme: str, pairs, classes: dict, device, ticks: int | None = None, broadphase: str | None = None,
+              max_contacts: int | None = None):
     """One WarpSimulator per class, fitted to its bodies, with its batch written (a lane's
     simulator is fitted to every body, so that all lanes share today's one template)."""
     from mjxevo.body.terrain import has_ridges
@@ -158,7 +164,8 @@ def make_sims(scheme: str, pairs, classes: dict, device, ticks: int | None = Non
         else:
             kwargs = dict(geom_headroom=0, lookahead_adds=0)
             terrain = cfg.terrain
-        sim = WarpSimulator(s.body, terrain, s.physics, s.control, s.fitness, len(members), device=device, ticks_per_graph=ticks,
+        physics = s.physics if max_contacts is None else dataclasses.replace(s.physics, max_contacts=max_contacts)
+        sim = WarpSimulator(s.body, terrain, physics, s.control, s.fitness, len(members), device=device, ticks_per_graph=ticks,
                             broadphase=broadphase, **kwargs)
         bodies = [pairs[i][1] for i in (range(len(pairs)) if lanes_of(scheme) else members)]
         sim.fit(bodies, bodies if scheme == "one" or lanes_of(scheme) else ())
@@ -199,7 +206,8 @@ def rollout(sims, learned, reps: int, sequential: bool) -> dict:
     first = time.perf_counter() - t0
     runs = [together() for _ in range(reps)]
     best = min(runs)
-    out = dict(first_s=first, wall_s=best[0], launch_host_s=best[1], device_max_s=best[2], load_s=best[3])
+    out = dict(first_s=first, wall_s=best[0], launch_host_s=best[1], device_max_s=best[2], load_s=best[3],
+               overflowed_worlds=int(sum(np.count_nonzero(sim.last_overflow) for _, sim, _, _ in sims)))
     if sequential:  # one class after another, each alone: which class holds a step that runs them together
         walls, alone = [], [np.inf] * len(jobs)
         for _ in range(reps):
@@ -225,11 +233,11 @@ def main() -> int:
     p.add_argument("--reps", type=int, default=2)
     p.add_argument("--ticks", default="", help="control ticks per captured graph, a list to compare (default: the simulator's)")
     p.add_argument("--device", default=None)
+    p.add_argument("--max-contacts", type=int, default=None,
+                   help="contacts a world may hold (MuJoCo Warp's njmax, naconmax: capacity fitted tighter; overflowed worlds are counted)")
     p.add_argument("--kernel-cache", default=None)
     p.add_argument("--out", type=Path, default=ROOT / "bench" / "classes-cpu.json")
     a = p.parse_args()
-    import dataclasses
-
     import warp as wp
 
     if a.kernel_cache:
@@ -254,7 +262,7 @@ def main() -> int:
         scheme, _, broadphase = name.partition(":")
         classes = partition(scheme, pairs)
         t0 = time.perf_counter()
-        sims = make_sims(scheme, pairs, classes, a.device, ticks, broadphase or None)
+        sims = make_sims(scheme, pairs, classes, a.device, ticks, broadphase or None, a.max_contacts)
         row = dict(scheme=name, ticks_per_graph=sims[0][1].ticks_per_graph, prepare_s=time.perf_counter() - t0, **sizes(sims, pairs, raw_models),
                    class_sizes=sorted((len(m) for m in classes.values()), reverse=True))
         if a.rollout:
@@ -269,7 +277,8 @@ def main() -> int:
         k = int(np.argsort([m.ngeom for m in raw_models])[len(raw_models) // 2])
         c, b = pairs[k]
         s = sim_settings(c)
-        sim = WarpSimulator(s.body, s.terrain, s.physics, s.control, s.fitness, len(pairs), device=a.device, geom_headroom=0, lookahead_adds=0)
+        physics = s.physics if a.max_contacts is None else dataclasses.replace(s.physics, max_contacts=a.max_contacts)
+        sim = WarpSimulator(s.body, s.terrain, physics, s.control, s.fitness, len(pairs), device=a.device, geom_headroom=0, lookahead_adds=0)
         sim.fit([b])
         batch = sim.stack([b] * len(pairs))
         for scheme, x in (("raw-median", np.repeat(learned[k : k + 1], len(pairs), axis=0)), ("raw-distinct", learned)):
