@@ -16,13 +16,11 @@ Prints a table and writes JSON.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import platform
 import sys
 from datetime import date
 from pathlib import Path
 
-import mujoco
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -33,27 +31,11 @@ from harness import Table, write_json  # noqa: E402
 
 def peaks(cfg, body, learned, duration: float) -> tuple[int, int]:
     """The most contacts and constraint rows of one body's rollout (MuJoCo C)."""
-    from mjxevo.body.mjcf import body_to_mjcf
-    from mjxevo.control import control_step, decode_genes, hinge_genes
-    from mjxevo.run.backends import sim_settings
+    from bench_solver_iterations import physics_steps
 
-    s = sim_settings(cfg)
-    m = mujoco.MjModel.from_xml_string(body_to_mjcf(body, s.body, s.terrain, s.physics, s.fitness.spawn_clearance))
-    d = mujoco.MjData(m)
-    control = dataclasses.replace(s.control, duration=duration)
-    genes = hinge_genes(body, learned, control.genes_per_set)
-    params = decode_genes(np.asarray(genes, float))
-    n = len(genes)
-    neighbours = body.neighbour_matrix(control.neighbour_distance).astype(bool).reshape(n, n)
-    phase = np.zeros(n)
-    substeps = int(round(control.control_dt / m.opt.timestep))
     ncon = nefc = 0
-    for _ in range(control.control_steps):
-        target, phase = control_step(phase, d.sensordata[:n], params, neighbours, control, s.body.geometry.joint_range, np)
-        d.ctrl[0::2] = target
-        for _ in range(substeps):
-            mujoco.mj_step(m, d)
-            ncon, nefc = max(ncon, d.ncon), max(nefc, d.nefc)
+    for d in physics_steps(cfg, body, learned, duration):
+        ncon, nefc = max(ncon, d.ncon), max(nefc, d.nefc)
     return ncon, nefc
 
 

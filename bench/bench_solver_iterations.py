@@ -45,15 +45,17 @@ sys.path.insert(0, str(ROOT / "bench"))
 from harness import Table, write_json  # noqa: E402
 
 
-def iterations(cfg, body, learned, duration: float, tolerance: float) -> np.ndarray:
-    """solver_niter at every physics step of one body's rollout (MuJoCo C)."""
+def physics_steps(cfg, body, learned, duration: float, tolerance: float | None = None):
+    """One body's rollout on MuJoCo C (its controller from ``learned``), yielding its MjData
+    after every physics step; ``tolerance`` overrides the solver's."""
     from mjxevo.body.mjcf import body_to_mjcf
     from mjxevo.control import control_step, decode_genes, hinge_genes
     from mjxevo.run.backends import sim_settings
 
     s = sim_settings(cfg)
     m = mujoco.MjModel.from_xml_string(body_to_mjcf(body, s.body, s.terrain, s.physics, s.fitness.spawn_clearance))
-    m.opt.tolerance = tolerance
+    if tolerance is not None:
+        m.opt.tolerance = tolerance
     d = mujoco.MjData(m)
     control = dataclasses.replace(s.control, duration=duration)
     genes = hinge_genes(body, learned, control.genes_per_set)
@@ -62,16 +64,17 @@ def iterations(cfg, body, learned, duration: float, tolerance: float) -> np.ndar
     neighbours = body.neighbour_matrix(control.neighbour_distance).astype(bool).reshape(n, n)
     phase = np.zeros(n)
     substeps = int(round(control.control_dt / m.opt.timestep))
-    out = np.zeros(control.control_steps * substeps, np.int32)
-    k = 0
     for _ in range(control.control_steps):
         target, phase = control_step(phase, d.sensordata[:n], params, neighbours, control, s.body.geometry.joint_range, np)
         d.ctrl[0::2] = target
         for _ in range(substeps):
             mujoco.mj_step(m, d)
-            out[k] = d.solver_niter[0]
-            k += 1
-    return out
+            yield d
+
+
+def iterations(cfg, body, learned, duration: float, tolerance: float) -> np.ndarray:
+    """solver_niter at every physics step of one body's rollout (MuJoCo C)."""
+    return np.array([d.solver_niter[0] for d in physics_steps(cfg, body, learned, duration, tolerance)], np.int32)
 
 
 def main() -> int:
