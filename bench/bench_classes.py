@@ -60,9 +60,18 @@ from harness import Table, write_json  # noqa: E402
 SCHEMES = ("one", "terrain", "nodes", "classes")
 
 
+def scheme_count(scheme: str, prefix: str) -> int:
+    """K of a scheme named ``prefix`` + K (``sizesK``, ``lanesK``; 0 for any other)."""
+    k = scheme.removeprefix(prefix)
+    return int(k) if scheme.startswith(prefix) and k.isdigit() else 0
+
+
 def sizes_of(scheme: str) -> int:
-    """K of a ``sizesK`` scheme (0 for any other)."""
-    return int(scheme[5:]) if scheme.startswith("sizes") and scheme[5:].isdigit() else 0
+    return scheme_count(scheme, "sizes")
+
+
+def lanes_of(scheme: str) -> int:
+    return scheme_count(scheme, "lanes")
 
 
 def size_bins(counts: list[int], k: int) -> dict[int, int]:
@@ -71,10 +80,6 @@ def size_bins(counts: list[int], k: int) -> dict[int, int]:
     cuts = sorted({int(values[min(len(values) - 1, (len(values) * j) // k)]) for j in range(1, k)})
     return {c: int(np.searchsorted(cuts, c, side="right")) for c in set(counts)}
 
-
-def lanes_of(scheme: str) -> int:
-    """K of a ``lanesK`` scheme (0 for any other)."""
-    return int(scheme[5:]) if scheme.startswith("lanes") and scheme[5:].isdigit() else 0
 
 # A template class holds the bodies of one terrain and one size, in a template of its own; a
 # body's class is a function of its tree and terrain alone (measured here, not shipped: one
@@ -145,6 +150,38 @@ def partition(scheme: str, pairs) -> dict:
     return out
 
 
+def with_capacity(physics, max_contacts: int | None):
+    """The physics with its buffers sized for ``max_contacts`` contacts a world (None: as it is)."""
+    return physics if max_contacts is None else dataclasses.replace(physics, max_contacts=max_contacts)
+
+
+def compile_raw(pairs) -> list:
+    """Each body's own compiled MjModel (on its terrain)."""
+    from mjxevo.body.mjcf import body_to_mjcf
+    from mjxevo.run.backends import sim_settings
+
+    out = []
+    for c, b in pairs:
+        s = sim_settings(c)
+        out.append(mujoco.MjModel.from_xml_string(body_to_mjcf(b, s.body, s.terrain, s.physics, s.fitness.spawn_clearance)))
+    return out
+
+
+def median_raw(pairs, models, device, max_contacts: int | None = None):
+    """The raw-body baseline: the median body (by geoms) in every world, its own model.
+    Returns (its index in ``pairs``, the simulator, the batch)."""
+    from mjxevo.run.backends import sim_settings
+    from mjxevo.sim.backends.warp_backend import WarpSimulator
+
+    k = int(np.argsort([m.ngeom for m in models])[len(models) // 2])
+    c, b = pairs[k]
+    s = sim_settings(c)
+    sim = WarpSimulator(s.body, s.terrain, with_capacity(s.physics, max_contacts), s.control, s.fitness, len(pairs), device=device,
+                        geom_headroom=0, lookahead_adds=0)
+    sim.fit([b])
+    return k, sim, sim.stack([b] * len(pairs))
+
+
 def make_sims(scheme: str, pairs, classes: dict, device, ticks: int | None = None, broadphase: str | None = None,
               max_contacts: int | None = None):
     """One WarpSimulator per class, fitted to its bodies, with its batch written (a lane's
@@ -155,20 +192,20 @@ def make_sims(scheme: str, pairs, classes: dict, device, ticks: int | None = Non
 
     hills = next((c.terrain for c, _ in pairs if has_ridges(c.terrain)), None)
     sims = []
+    whole = scheme == "one" or lanes_of(scheme)  # today's one template, fitted to every body
     for key, members in classes.items():
         cfg = pairs[members[0]][0]
         s = sim_settings(cfg)
-        if scheme == "one" or lanes_of(scheme):
+        if whole:
             kwargs = dict(world=hills) if hills is not None else {}
             terrain = hills if hills is not None else cfg.terrain
         else:
             kwargs = dict(geom_headroom=0, lookahead_adds=0)
             terrain = cfg.terrain
-        physics = s.physics if max_contacts is None else dataclasses.replace(s.physics, max_contacts=max_contacts)
-        sim = WarpSimulator(s.body, terrain, physics, s.control, s.fitness, len(members), device=device, ticks_per_graph=ticks,
-                            broadphase=broadphase, **kwargs)
-        bodies = [pairs[i][1] for i in (range(len(pairs)) if lanes_of(scheme) else members)]
-        sim.fit(bodies, bodies if scheme == "one" or lanes_of(scheme) else ())
+        sim = WarpSimulator(s.body, terrain, with_capacity(s.physics, max_contacts), s.control, s.fitness, len(members), device=device,
+                            ticks_per_graph=ticks, broadphase=broadphase, **kwargs)
+        bodies = [pairs[i][1] for i in (range(len(pairs)) if whole else members)]
+        sim.fit(bodies, bodies if whole else ())
         by_terrain: dict = {}
         for i in members:
             by_terrain.setdefault(pairs[i][0].terrain, []).append(i)
@@ -243,15 +280,10 @@ def main() -> int:
     if a.kernel_cache:
         wp.config.kernel_cache_dir = a.kernel_cache
     from mjxevo.sim.templates.template_host import TemplateHost  # noqa: F401  (mujoco before warp's device pick)
-    from mjxevo.body.mjcf import body_to_mjcf
-    from mjxevo.run.backends import sim_settings
 
     pairs = study_bodies(a.study, a.worlds)
     pairs = [(dataclasses.replace(c, control=dataclasses.replace(c.control, duration=a.duration)), b) for c, b in pairs]
-    raw_models = []
-    for c, b in pairs:
-        s = sim_settings(c)
-        raw_models.append(mujoco.MjModel.from_xml_string(body_to_mjcf(b, s.body, s.terrain, s.physics, s.fitness.spawn_clearance)))
+    raw_models = compile_raw(pairs)
     learned = np.random.default_rng(0).random((len(pairs), 40)).astype(np.float32)
     res = dict(bench="classes", date=str(date.today()), machine=platform.node(), argv=sys.argv[1:], worlds=len(pairs), rows=[])
     table = Table([("scheme", 10, "s"), ("classes", 7, "d"), ("geoms", 7, ".1f"), ("dofs", 6, ".1f"), ("pairs", 7, ".0f"),
@@ -271,16 +303,9 @@ def main() -> int:
         table.print_row(name, row["classes"], row["geoms"], row["dofs"], row["pairs"], row["ratio_geoms"], row["ratio_dofs"],
                         row["ratio_pairs"], row.get("wall_s", float("nan")), row.get("device_max_s", float("nan")), row.get("sequential_s", float("nan")))
         write_json(a.out, res, default=str)
-    if a.rollout:  # the raw-body baseline: the median body (by geoms) in every world, its own model
-        from mjxevo.sim.backends.warp_backend import WarpSimulator
-
-        k = int(np.argsort([m.ngeom for m in raw_models])[len(raw_models) // 2])
-        c, b = pairs[k]
-        s = sim_settings(c)
-        physics = s.physics if a.max_contacts is None else dataclasses.replace(s.physics, max_contacts=a.max_contacts)
-        sim = WarpSimulator(s.body, s.terrain, physics, s.control, s.fitness, len(pairs), device=a.device, geom_headroom=0, lookahead_adds=0)
-        sim.fit([b])
-        batch = sim.stack([b] * len(pairs))
+    if a.rollout:  # the raw-body baseline
+        k, sim, batch = median_raw(pairs, raw_models, a.device, a.max_contacts)
+        c = pairs[k][0]
         for scheme, x in (("raw-median", np.repeat(learned[k : k + 1], len(pairs), axis=0)), ("raw-distinct", learned)):
             t0 = time.perf_counter()
             sim.rollout(batch, x)

@@ -74,12 +74,7 @@ def main() -> int:
 
     if a.kernel_cache:
         wp.config.kernel_cache_dir = a.kernel_cache
-    import mujoco
-
     import bench_classes as BC
-    from mjxevo.body.mjcf import body_to_mjcf
-    from mjxevo.run.backends import sim_settings
-    from mjxevo.sim.backends.warp_backend import WarpSimulator
 
     pairs = BC.study_bodies(a.study, a.worlds)
     pairs = [(dataclasses.replace(c, control=dataclasses.replace(c.control, duration=a.duration)), b) for c, b in pairs]
@@ -88,16 +83,9 @@ def main() -> int:
     (_, sim, batch, order), = BC.make_sims("one", pairs, BC.partition("one", pairs), a.device)
     res["cases"]["one"] = profile(sim, batch, learned[order])
     write_json(a.out, res)
-    geoms = []
-    for c, b in pairs:
-        s = sim_settings(c)
-        geoms.append(mujoco.MjModel.from_xml_string(body_to_mjcf(b, s.body, s.terrain, s.physics, s.fitness.spawn_clearance)).ngeom)
-    k = int(np.argsort(geoms)[len(geoms) // 2])
-    c, b = pairs[k]
-    s = sim_settings(c)
-    raw = WarpSimulator(s.body, s.terrain, s.physics, s.control, s.fitness, len(pairs), device=a.device, geom_headroom=0, lookahead_adds=0)
-    raw.fit([b])
-    res["cases"]["raw-distinct"] = dict(profile(raw, raw.stack([b] * len(pairs)), learned), body=f"{c.terrain.name}, {geoms[k]} geoms")
+    models = BC.compile_raw(pairs)
+    k, raw, raw_batch = BC.median_raw(pairs, models, a.device)
+    res["cases"]["raw-distinct"] = dict(profile(raw, raw_batch, learned), body=f"{pairs[k][0].terrain.name}, {models[k].ngeom} geoms")
     write_json(a.out, res)
     one, rd = res["cases"]["one"], res["cases"]["raw-distinct"]
     table = Table([("kernel", 48, "s"), ("one ms", 9, ".1f"), ("n", 7, "d"), ("raw ms", 9, ".1f"), ("n", 7, "d"), ("extra ms", 9, ".1f")])
