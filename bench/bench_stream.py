@@ -199,8 +199,9 @@ def measure_sim(full, measured, workers, reps, log) -> dict:
     if buckets:  # template backends: every bucket the stream can pad to (steps of fewer bodies use the smaller ones)
         # (Buckets above every run's offspring are generation 0's, more rows than the runs' handles hold: not measured here.)
         for size in buckets[:-1]:
-            if size // full[0].evolve.offspring <= len(full):
-                batches[f"{size // full[0].evolve.offspring} runs"] = list(range(max(1, size // full[0].evolve.offspring)))
+            runs = size // full[0].evolve.offspring
+            if runs <= len(full):
+                batches[f"{runs} runs"] = list(range(max(1, runs)))
     requests_of = {name: [(handles[id(of[i])], x_of[i]) for i in members] for name, members in batches.items()}
     for name, requests in requests_of.items():
         cases.append(("stream", name, sum(len(x) for _, x in requests), lambda requests=requests: stream_backend.evaluate_many(requests)))
@@ -527,7 +528,7 @@ def _step_rows(budget: int, step_in_generation: int) -> int:
     """Vectors per body a step of a chunk evaluates: its LHS rows at step 0, else 1."""
     from mjxevo.config import LearnConfig
 
-    return max(1, LearnConfig(budget=budget).lhs_rows) if step_in_generation == 0 else 1
+    return LearnConfig(budget=budget).first_step_rows if step_in_generation == 0 else 1
 
 
 def _bo_kind(budget: int, step_in_generation: int) -> str | None:

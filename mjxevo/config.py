@@ -207,9 +207,9 @@ class LearnConfig:
     n_perturb: int = 10_000
 
     @property
-    def lhs_rows(self) -> int:
-        """Latin-hypercube rows of a body's BO, all evaluated in its learning's first step (0: none)."""
-        return 0 if self.learner == "evosearch" else initial_design_rows(self.budget)
+    def first_step_rows(self) -> int:
+        """Vectors per body its learning's first step evaluates: all its Latin-hypercube rows (SPEC 4), or 1 without any."""
+        return 1 if self.learner == "evosearch" else max(1, initial_design_rows(self.budget))
 
 
 def initial_design_rows(budget: int) -> int:

@@ -76,7 +76,7 @@ def learning_steps(cfg: LearnConfig) -> int:
     """Sequential steps of a body's learning: its evaluations, its Latin-hypercube rows
     counted as one step (B=30: 28, B=50: 46; B=1 and evosearch: 1)."""
     evaluations = 1 if cfg.learner == "evosearch" else cfg.budget
-    return evaluations - max(cfg.lhs_rows - 1, 0)
+    return evaluations - (cfg.first_step_rows - 1)
 
 
 def chunk_slices(n_bodies: int, size: int) -> list[slice]:

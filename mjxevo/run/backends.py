@@ -193,7 +193,7 @@ def build_backends(configs: list[RunConfig], workers: int | None = None, devices
             members = [runs[m] for m in members]
             capacity = sum(configs[i].evolve.offspring for i in members)
             # Generation 0's first step: every run's initial bodies, each with all its Latin-hypercube rows.
-            largest = sum(max(configs[i].evolve.offspring, configs[i].evolve.population) * max(1, configs[i].learn.lhs_rows) for i in members)
+            largest = sum(max(configs[i].evolve.offspring, configs[i].evolve.population) * configs[i].learn.first_step_rows for i in members)
             try:
                 backend = make_backend(name, shared, batch_size=capacity, workers=workers, devices=devices, world=world,
                                        gpu_share=share, handle_sizes=[configs[i].evolve.offspring for i in members],
