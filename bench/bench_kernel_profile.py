@@ -60,11 +60,24 @@ def profile(sim, batch, learned) -> dict:
                 kernels={k: dict(ms=ms, launches=n) for k, (ms, n) in sorted(out.items(), key=lambda kv: -kv[1][0])})
 
 
+def summed(parts: list[dict]) -> dict:
+    """The profiles of a scheme's programs (each rolled out alone) added up: walls, kernel ms and launches."""
+    kernels: dict = {}
+    for part in parts:
+        for k, v in part["kernels"].items():
+            ms, n = kernels.get(k, (0.0, 0))
+            kernels[k] = (ms + v["ms"], n + v["launches"])
+    return dict(programs=len(parts), wall_s=sum(p["wall_s"] for p in parts), kernel_ms=sum(p["kernel_ms"] for p in parts),
+                launches=sum(p["launches"] for p in parts),
+                kernels={k: dict(ms=ms, launches=n) for k, (ms, n) in sorted(kernels.items(), key=lambda kv: -kv[1][0])})
+
+
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--study", type=Path, default=ROOT / "experiments" / "paper.toml")
     p.add_argument("--worlds", type=int, default=900)
     p.add_argument("--duration", type=float, default=1.0, help="simulated seconds profiled (the rollout's length)")
+    p.add_argument("--schemes", default="one", help="bench_classes schemes profiled against raw-distinct (a scheme of several templates: each rolled out alone, kernels summed)")
     p.add_argument("--top", type=int, default=30)
     p.add_argument("--kernel-cache", default=None)
     p.add_argument("--device", default=None)
@@ -80,23 +93,26 @@ def main() -> int:
     pairs = [(dataclasses.replace(c, control=dataclasses.replace(c.control, duration=a.duration)), b) for c, b in pairs]
     learned = np.random.default_rng(0).random((len(pairs), 40)).astype(np.float32)
     res = dict(bench="kernel_profile", date=str(date.today()), machine=platform.node(), argv=sys.argv[1:], worlds=len(pairs), cases={})
-    (_, sim, batch, order), = BC.make_sims("one", pairs, BC.partition("one", pairs), a.device)
-    res["cases"]["one"] = profile(sim, batch, learned[order])
-    write_json(a.out, res)
+    for scheme in a.schemes.split(","):
+        parts = [profile(sim, batch, learned[order]) for _, sim, batch, order in BC.make_sims(scheme, pairs, BC.partition(scheme, pairs), a.device)]
+        res["cases"][scheme] = summed(parts)
+        write_json(a.out, res)
     models = BC.compile_raw(pairs)
     k, raw, raw_batch = BC.median_raw(pairs, models, a.device)
     res["cases"]["raw-distinct"] = dict(profile(raw, raw_batch, learned), body=f"{pairs[k][0].terrain.name}, {models[k].ngeom} geoms")
     write_json(a.out, res)
-    one, rd = res["cases"]["one"], res["cases"]["raw-distinct"]
-    table = Table([("kernel", 48, "s"), ("one ms", 9, ".1f"), ("n", 7, "d"), ("raw ms", 9, ".1f"), ("n", 7, "d"), ("extra ms", 9, ".1f")])
-    table.print_header()
-    names = sorted(set(one["kernels"]) | set(rd["kernels"]),
-                   key=lambda n: -(one["kernels"].get(n, {}).get("ms", 0.0) - rd["kernels"].get(n, {}).get("ms", 0.0)))
-    for n in names[: a.top]:
-        o, r = one["kernels"].get(n, dict(ms=0.0, launches=0)), rd["kernels"].get(n, dict(ms=0.0, launches=0))
-        table.print_row(n[:48], o["ms"], o["launches"], r["ms"], r["launches"], o["ms"] - r["ms"])
-    table.print_row("all kernels", one["kernel_ms"], one["launches"], rd["kernel_ms"], rd["launches"], one["kernel_ms"] - rd["kernel_ms"])
-    print(f"wall of the profiled rollout: one {one['wall_s']:.2f} s, raw-distinct {rd['wall_s']:.2f} s ({a.duration} s simulated)", flush=True)
+    rd = res["cases"]["raw-distinct"]
+    for scheme in a.schemes.split(","):
+        one = res["cases"][scheme]
+        table = Table([("kernel", 48, "s"), (f"{scheme[:6]} ms", 9, ".1f"), ("n", 7, "d"), ("raw ms", 9, ".1f"), ("n", 7, "d"), ("extra ms", 9, ".1f")])
+        table.print_header()
+        names = sorted(set(one["kernels"]) | set(rd["kernels"]),
+                       key=lambda n: -(one["kernels"].get(n, {}).get("ms", 0.0) - rd["kernels"].get(n, {}).get("ms", 0.0)))
+        for n in names[: a.top]:
+            o, r = one["kernels"].get(n, dict(ms=0.0, launches=0)), rd["kernels"].get(n, dict(ms=0.0, launches=0))
+            table.print_row(n[:48], o["ms"], o["launches"], r["ms"], r["launches"], o["ms"] - r["ms"])
+        table.print_row("all kernels", one["kernel_ms"], one["launches"], rd["kernel_ms"], rd["launches"], one["kernel_ms"] - rd["kernel_ms"])
+        print(f"wall of the profiled rollout: {scheme} {one['wall_s']:.2f} s, raw-distinct {rd['wall_s']:.2f} s ({a.duration} s simulated)", flush=True)
     return 0
 
 
