@@ -30,7 +30,9 @@ and, with --sequential, one class after another; wall and device time (CUDA even
 world (the raw-body baseline the issue compares a step with: its worlds are identical, so
 its solver loop ends when that one gait's does); ``raw-distinct``: the same body with the
 batch's distinct controllers (what a step of one body's BO candidates costs: its solver
-waits for the slowest gait, as a study's step does).
+waits for the slowest gait, as a study's step does); ``raw-largest``: the body with the most
+dofs in every world, distinct controllers (a batch that holds this body waits for its
+deepest kinematic chain and widest solve at every step, whatever template hosts it).
 
     python bench/bench_classes.py --worlds 900 --out bench/classes-cpu.json              # sizes only (CPU)
     python bench/bench_classes.py --worlds 900 --rollout --sequential --out classes.json  # on a GPU
@@ -167,13 +169,16 @@ def compile_raw(pairs) -> list:
     return out
 
 
-def median_raw(pairs, models, device, max_contacts: int | None = None):
-    """The raw-body baseline: the median body (by geoms) in every world, its own model.
-    Returns (its index in ``pairs``, the simulator, the batch)."""
+def median_raw(pairs, models, device, max_contacts: int | None = None, largest: bool = False):
+    """The raw-body baseline: the median body (by geoms; ``largest``: the one with the most
+    dofs) in every world, its own model.  Returns (its index in ``pairs``, the simulator, the batch)."""
     from mjxevo.run.backends import sim_settings
     from mjxevo.sim.backends.warp_backend import WarpSimulator
 
-    k = int(np.argsort([m.ngeom for m in models])[len(models) // 2])
+    if largest:  # the most dofs (then geoms): the deepest, widest world a batch of these bodies holds
+        k = max(range(len(models)), key=lambda i: (models[i].nv, models[i].ngeom))
+    else:
+        k = int(np.argsort([m.ngeom for m in models])[len(models) // 2])
     c, b = pairs[k]
     s = sim_settings(c)
     sim = WarpSimulator(s.body, s.terrain, with_capacity(s.physics, max_contacts), s.control, s.fitness, len(pairs), device=device,
@@ -303,10 +308,12 @@ def main() -> int:
         table.print_row(name, row["classes"], row["geoms"], row["dofs"], row["pairs"], row["ratio_geoms"], row["ratio_dofs"],
                         row["ratio_pairs"], row.get("wall_s", float("nan")), row.get("device_max_s", float("nan")), row.get("sequential_s", float("nan")))
         write_json(a.out, res, default=str)
-    if a.rollout:  # the raw-body baseline
+    if a.rollout:  # the raw-body baselines
         k, sim, batch = median_raw(pairs, raw_models, a.device, a.max_contacts)
-        c = pairs[k][0]
-        for scheme, x in (("raw-median", np.repeat(learned[k : k + 1], len(pairs), axis=0)), ("raw-distinct", learned)):
+        kl, sim_l, batch_l = median_raw(pairs, raw_models, a.device, a.max_contacts, largest=True)
+        for scheme, k, sim, batch, x in (("raw-median", k, sim, batch, np.repeat(learned[k : k + 1], len(pairs), axis=0)),
+                                         ("raw-distinct", k, sim, batch, learned), ("raw-largest", kl, sim_l, batch_l, learned)):
+            c = pairs[k][0]
             t0 = time.perf_counter()
             sim.rollout(batch, x)
             first = time.perf_counter() - t0
@@ -315,9 +322,10 @@ def main() -> int:
                 t0 = time.perf_counter()
                 sim.rollout(batch, x)
                 walls.append(time.perf_counter() - t0)
-            row = dict(scheme=scheme, env=c.terrain.name, first_s=first, wall_s=min(walls))
+            row = dict(scheme=scheme, env=c.terrain.name, geoms=raw_models[k].ngeom, dofs=raw_models[k].nv, first_s=first, wall_s=min(walls))
             res["rows"].append(row)
-            print(f"{scheme} ({c.terrain.name}, {raw_models[k].ngeom} geoms): {min(walls):.3f} s per rollout of {len(pairs)} worlds", flush=True)
+            print(f"{scheme} ({c.terrain.name}, {raw_models[k].ngeom} geoms, {raw_models[k].nv} dofs): {min(walls):.3f} s per rollout of {len(pairs)} worlds",
+                  flush=True)
             write_json(a.out, res, default=str)
     return 0
 

@@ -18,7 +18,9 @@ worlds as the step had, in its own model, one controller in every world (the iss
 rollout": its worlds are identical, so its solver loop ends with that one gait), and
 ``raw_distinct``: that body with the step's distinct controllers (its solver loop waits for
 the slowest of 900 gaits, as the step's does: on MuJoCo C a batch of distinct gaits of one
-body loops ~4.7 Newton iterations a step, of the study's mixed bodies ~4.9, one gait ~1.5).
+body loops ~4.7 Newton iterations a step, of the study's mixed bodies ~4.9, one gait ~1.5),
+and ``raw_largest``: the live body with the most hinges, the same controllers (a lower bound
+on any batch that holds it: each step waits for its deepest chain and its widest solve).
 
     python bench/bench_gpu_step.py --steps 6 --out step.json      # on a GPU (kind of the machine in the JSON)
 
@@ -163,6 +165,23 @@ def main() -> int:
             raw.rollout(rb, xd)
             res["raw_distinct"] = dict(worlds=worlds, terrain=sim0.terrain.name, wall_s=time.perf_counter() - t)
             print(f"raw-distinct: that body with the step's {worlds} distinct controllers: {res['raw_distinct']['wall_s']:.3f} s", flush=True)
+            write_json(a.out, res)
+            # The live body with the most hinges, distinct controllers: every step of a batch that holds it
+            # waits for its deepest chain and widest solve, whatever template (or templates) host the batch.
+            from mjxevo.sim.templates.template import body_cluster_tree
+
+            big = max(live, key=lambda b: (len(body_cluster_tree(b).parents), b.n_modules))
+            raw_l = WarpSimulator(sim0.body_cfg, sim0.terrain, sim0.physics, sim0.control, sim0.fitness, worlds,
+                                  geom_headroom=0, lookahead_adds=0)
+            raw_l.fit([big])
+            rl = raw_l.stack([big] * worlds)
+            raw_l.rollout(rl, xd)
+            t = time.perf_counter()
+            raw_l.rollout(rl, xd)
+            res["raw_largest"] = dict(worlds=worlds, terrain=sim0.terrain.name, hinges=len(body_cluster_tree(big).parents) - 1,
+                                      modules=big.n_modules, wall_s=time.perf_counter() - t)
+            print(f"raw-largest: the live body with the most hinges ({res['raw_largest']['hinges']}) with those controllers: "
+                  f"{res['raw_largest']['wall_s']:.3f} s", flush=True)
             write_json(a.out, res)
     steady = res["steps"][1:]
     if steady:

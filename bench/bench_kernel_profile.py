@@ -4,7 +4,8 @@ today's one template against one body raw, kernel by kernel, on a GPU.
 Bodies: the first --worlds initial bodies of --study (paper.toml: 750 flat, 150 hills for
 900), in the template the warp backend builds for them (`bench_classes` scheme ``one``), and
 the median body (by geoms) in as many worlds in its own model, with the same distinct
-controllers (``raw-distinct``: its solver loop also waits for the slowest of its gaits).
+controllers (``raw-distinct``: its solver loop also waits for the slowest of its gaits), and the
+body with the most dofs likewise (``raw-largest``).
 Each case rolls out once (kernel compiles, graph capture), then once under Warp's CUDA
 activity timing (CUPTI: every kernel inside the captured graphs, with its device time);
 kernels are summed by name.  The table: the kernels that cost the template most, their
@@ -101,8 +102,11 @@ def main() -> int:
     k, raw, raw_batch = BC.median_raw(pairs, models, a.device)
     res["cases"]["raw-distinct"] = dict(profile(raw, raw_batch, learned), body=f"{pairs[k][0].terrain.name}, {models[k].ngeom} geoms")
     write_json(a.out, res)
+    k, big, big_batch = BC.median_raw(pairs, models, a.device, largest=True)
+    res["cases"]["raw-largest"] = dict(profile(big, big_batch, learned), body=f"{pairs[k][0].terrain.name}, {models[k].ngeom} geoms, {models[k].nv} dofs")
+    write_json(a.out, res)
     rd = res["cases"]["raw-distinct"]
-    for scheme in a.schemes.split(","):
+    for scheme in a.schemes.split(",") + ["raw-largest"]:
         one = res["cases"][scheme]
         table = Table([("kernel", 48, "s"), (f"{scheme[:6]} ms", 9, ".1f"), ("n", 7, "d"), ("raw ms", 9, ".1f"), ("n", 7, "d"), ("extra ms", 9, ".1f")])
         table.print_header()
