@@ -16,7 +16,8 @@ hills for 900), each with its own random controller.  Schemes:
             e.g. lanes4) launched together: each lane's solver loop ends with its own slowest
             world (a batch of distinct gaits loops ~4.9 Newton iterations a step where a lone
             body loops ~1.4; K lanes of it ~4.3 at K = 4, ~3.6 at K = 16, MuJoCo C);
-  SCHEME:BP the scheme with MuJoCo Warp's broadphase BP (nxn, sap_tile, sap_segmented).
+  SCHEME:BP the scheme with MuJoCo Warp's broadphase BP (nxn, sap_tile, sap_segmented; nxn_full:
+            NXN over every pair its filter keeps, not cut to the pairs the batch can collide).
 
 --max-contacts N sizes every program's buffers for N contacts a world instead of the physics'
 32 (njmax = 4 N + joints + dofs rows: the solver's row kernels launch over worlds x njmax);
@@ -207,8 +208,9 @@ def make_sims(scheme: str, pairs, classes: dict, device, ticks: int | None = Non
         else:
             kwargs = dict(geom_headroom=0, lookahead_adds=0)
             terrain = cfg.terrain
+        full = broadphase == "nxn_full"  # every pair MuJoCo Warp's filter keeps (the list before it was cut to the batch's)
         sim = WarpSimulator(s.body, terrain, with_capacity(s.physics, max_contacts), s.control, s.fitness, len(members), device=device,
-                            ticks_per_graph=ticks, broadphase=broadphase, **kwargs)
+                            ticks_per_graph=ticks, broadphase="nxn" if full else broadphase, cut_pairs=not full, **kwargs)
         bodies = [pairs[i][1] for i in (range(len(pairs)) if whole else members)]
         sim.fit(bodies, bodies if whole else ())
         by_terrain: dict = {}
@@ -248,7 +250,9 @@ def rollout(sims, learned, reps: int, sequential: bool) -> dict:
     first = time.perf_counter() - t0
     runs = [together() for _ in range(reps)]
     best = min(runs)
+    launched_pairs = [next(iter(sim._programs.values())).pairs for _, sim, _, _ in sims]  # NXN pairs each program's worlds test
     out = dict(first_s=first, wall_s=best[0], launch_host_s=best[1], device_max_s=best[2], load_s=best[3],
+               launched_pairs=sum((p.capacity if p is not None else 0) * len(order) for p, (_, _, _, order) in zip(launched_pairs, sims)) / sum(len(o) for *_, o in sims),
                overflowed_worlds=int(sum(np.count_nonzero(sim.last_overflow) for _, sim, _, _ in sims)))
     if sequential:  # one class after another, each alone: which class holds a step that runs them together
         walls, alone = [], [np.inf] * len(jobs)
@@ -307,6 +311,8 @@ def main() -> int:
         res["rows"].append(row)
         table.print_row(name, row["classes"], row["geoms"], row["dofs"], row["pairs"], row["ratio_geoms"], row["ratio_dofs"],
                         row["ratio_pairs"], row.get("wall_s", float("nan")), row.get("device_max_s", float("nan")), row.get("sequential_s", float("nan")))
+        if "launched_pairs" in row:
+            print(f"  {name}: NXN pairs tested a world {row['launched_pairs']:.0f} (the filter's {row['pairs']:.0f})", flush=True)
         write_json(a.out, res, default=str)
     if a.rollout:  # the raw-body baselines
         k, sim, batch = median_raw(pairs, raw_models, a.device, a.max_contacts)

@@ -45,6 +45,11 @@ def profile(sim, batch, learned) -> dict:
     """Device ms and launches per kernel name of one rollout (after a warm-up rollout)."""
     import warp as wp
 
+    # Kernels inside a replayed CUDA graph reach CUPTI as one graph record, not kernel by kernel:
+    # profile the same launches issued one by one (device times per kernel; the solver's while
+    # loop then reads its condition on the host, which costs wall time, not kernel time).
+    sim.capture = False
+    sim._programs.clear()
     sim.rollout(batch, learned)
     wp.synchronize()
     t0 = time.perf_counter()

@@ -276,3 +276,82 @@ def test_warp_honours_noslip_iterations(warp_run):
         assert np.abs(c - traj[i]).max() < C_TOL[env]
         ignored += np.abs(c - r["traj"][i]).max() > C_TOL[env]  # Warp without no-slip against C with it
     assert ignored >= N // 2, "premise: no-slip must change most trajectories by more than the tolerance"
+
+
+def test_broadphase_pairs_cut_to_the_batch_leave_the_rollout_as_it_was(warp_run):
+    """The NXN pair list cut to the pairs some world of the batch can collide
+    (`warp_program.PairList`) gives the rollout of MuJoCo Warp's whole list bit for bit (Warp's
+    CPU device tests the pairs in order, and the pairs cut emit nothing), for the batch the
+    program was built for, a batch that needs fewer pairs (the list rewritten) and the first
+    again.  Catches a cut that drops a pair some world needs (one world's live geoms taken for
+    all, the ridges' pairs with the slots of hills bodies dropped, self-collision pairs of two
+    live slots dropped) and a list not rewritten for the batch loaded."""
+    r = warp_run
+    sim, bodies, learned = r["sim"], r["bodies"], r["learned"]
+    program = sim.program(r["batch"].template, N, True, r["batch"])
+    assert program.pairs is not None and program.pairs.capacity < len(program.pairs.geom_pair)  # premise: the list is cut
+    full = WarpSimulator(BODY, _terrain(r["env"]), CONVERGED, CONTROL, FIT, batch_size=N, device="cpu", cut_pairs=False)
+    full.fit(bodies)
+    assert full.template == sim.template
+    f, bad, traj, contacts = full.rollout(full.stack(bodies), learned, record=True)
+    assert np.array_equal(traj, r["traj"]) and np.array_equal(contacts, r["contacts"]) and np.array_equal(f, r["fit"])
+    assert contacts.max() > 0
+    one = [bodies[0]] * N  # one body in every world: fewer pairs can touch
+    assert np.count_nonzero(program.pairs.needed(sim.stack(one).rows["geom_margin"])) < np.count_nonzero(program.pairs.needed(r["batch"].rows["geom_margin"]))
+    for batch_bodies in (one, bodies):
+        cut = sim.rollout(sim.stack(batch_bodies), learned, record=True)
+        whole = full.rollout(full.stack(batch_bodies), learned, record=True)
+        assert all(np.array_equal(a, b) for a, b in zip(cut, whole))
+
+
+def test_a_batch_that_needs_more_pairs_than_its_program_holds_gets_a_program_that_holds_them(monkeypatch):
+    """A program's pair list holds a batch's pairs with room; a later batch of the template that
+    needs more (here: no room, no anticipated bodies) gets the program built again for it, not
+    a list that drops its pairs.  Catches `fits` not checked (contacts of the new pairs lost:
+    the rollout would differ from the whole list's) and a rebuild that forgets the need."""
+    from mjxevo.sim.backends import warp_program
+
+    monkeypatch.setattr(warp_program.PairList, "SLACK", 0.0)
+    bodies, learned = _bodies(4)
+    sim = WarpSimulator(BODY, _terrain("hills"), CONVERGED, CONTROL, FIT, batch_size=N, device="cpu")
+    sim.fit(bodies)
+    sim.grown_for = []  # nothing anticipated: the capacity is the first batch's need (+ 32)
+    small = min(bodies, key=lambda b: b.n_modules)
+    sim.rollout(sim.stack([small] * N), learned)
+    program = sim.program(sim.template, N)
+    assert sim.pair_rebuilds == 0 and not program.pairs.fits(sim.stack(bodies).rows["geom_margin"])  # premise
+    f = sim.rollout(sim.stack(bodies), learned)[0]
+    assert sim.pair_rebuilds == 1 and sim.program(sim.template, N).pairs.capacity >= 1.5 * program.pairs.capacity - 1
+    full = WarpSimulator(BODY, _terrain("hills"), CONVERGED, CONTROL, FIT, batch_size=N, device="cpu", cut_pairs=False)
+    full.fit(bodies)
+    assert np.array_equal(f, full.rollout(full.stack(bodies), learned)[0])
+
+
+def test_pair_list_needs_every_pair_live_together_somewhere_and_writes_them_first():
+    """`PairList` on a hand-made list: a pair is needed iff its two geoms are live (margin not
+    parked) in one same world; the list written holds the needed pairs first, in the original
+    order, then pairs that are not.  Catches live geoms of different worlds combined, and a
+    needed pair written after the capacity."""
+    import warp as wp
+
+    from mjxevo.sim.backends.warp_program import PairList
+
+    geom_pair = np.array([[0, 1], [0, 2], [1, 2], [1, 3], [2, 3], [0, 3]], np.int32)
+    model = type("M", (), {})()
+    model.nxn_geom_pair_filtered = wp.array(geom_pair, dtype=wp.vec2i, device="cpu")
+    model.nxn_pairid_filtered = wp.array(np.full((6, 2), -1, np.int32), dtype=wp.vec2i, device="cpu")
+    parked, live = -1000.0, 0.0
+    margins = np.array([[live, live, parked, parked], [parked, parked, live, live]], np.float32)  # world 0: 0, 1; world 1: 2, 3
+    assert PairList.needed_of(geom_pair, margins).tolist() == [True, False, False, False, True, False]
+    pairs = PairList(model, needed=2)
+    assert pairs.capacity == 6  # 2 + 32 room, at most the whole list
+    pairs = PairList(model, needed=2, anticipated=3)
+    pairs.capacity = 3  # as a bigger list would cut it
+    pairs.written = np.arange(6)
+    model.nxn_geom_pair_filtered = wp.array(geom_pair[:3], dtype=wp.vec2i, device="cpu")
+    model.nxn_pairid_filtered = wp.array(np.full((3, 2), -1, np.int32), dtype=wp.vec2i, device="cpu")
+    pairs.write(margins)
+    assert model.nxn_geom_pair_filtered.numpy().tolist() == [[0, 1], [2, 3], [0, 2]]
+    assert pairs.fits(margins) and not pairs.fits(np.zeros((1, 4), np.float32))  # every geom live: all 6 pairs
+    with pytest.raises(ValueError, match="broadphase pairs"):
+        pairs.write(np.zeros((1, 4), np.float32))

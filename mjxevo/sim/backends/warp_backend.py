@@ -34,7 +34,7 @@ from mjxevo.sim.templates.writer import PARKED_MARGIN
 from mjxevo.sim.templates.writer import DERIVED_FIELDS
 from mjxevo.sim.templates.writer import parked as _parked
 from mjxevo.sim.backends.warp_types import _TOKENS, WarpBatch, _Layout  # noqa: F401  (WarpBatch re-exported)
-from mjxevo.sim.backends.warp_program import BUFFER_OVERFLOWS, Launched, Program, compile_count, contact_capacity, host_copy, module_loads  # noqa: F401  (re-exported)
+from mjxevo.sim.backends.warp_program import BUFFER_OVERFLOWS, Launched, Program, batch_margins, compile_count, contact_capacity, host_copy, module_loads  # noqa: F401  (re-exported)
 
 wp.config.log_level = max(wp.config.log_level, wp.LOG_WARNING)  # no line per loaded kernel module
 
@@ -101,12 +101,13 @@ class WarpSimulator(TemplateHost):
     divisor of the control ticks up to `TICKS_PER_GRAPH`, so that a 30-s rollout is ~30
     graph launches: the host's launches never fill CUDA's launch queue and block it, so
     that it goes on, and other programs' launches go out, while the device runs);
-    ``capture=False`` launches every kernel from Python instead, and ``broadphase``
-    (``nxn``, ``sap_tile``, ``sap_segmented``) overrides MuJoCo Warp's choice (for measuring).
+    ``capture=False`` launches every kernel from Python instead, ``broadphase``
+    (``nxn``, ``sap_tile``, ``sap_segmented``) overrides MuJoCo Warp's choice and
+    ``cut_pairs=False`` keeps its whole NXN pair list (both for measuring).
     """
 
     def __init__(self, *args, device: str | None = None, ticks_per_graph: int | None = None, capture: bool = True, broadphase: str | None = None,
-                 derive_on_device: bool | None = None, **kwargs):
+                 derive_on_device: bool | None = None, cut_pairs: bool = True, **kwargs):
         super().__init__(*args, **kwargs)  # the template parameters: see TemplateHost
         wp.init()
         self.device = wp.get_device(device) if device is not None else wp.get_preferred_device()
@@ -124,11 +125,15 @@ class WarpSimulator(TemplateHost):
         if broadphase is not None and broadphase.upper() not in mjw.BroadphaseType.__members__:
             raise ValueError(f"broadphase {broadphase!r}: allowed {', '.join(n.lower() for n in mjw.BroadphaseType.__members__)}")
         self.broadphase = broadphase
+        # The NXN broadphase's pair list cut to the pairs a batch can collide (`warp_program.PairList`);
+        # False: every pair MuJoCo Warp's filter keeps (for measuring).
+        self.cut_pairs = cut_pairs
         self._layouts: dict[Template, _Layout] = {}
         self._programs: dict[tuple, Program] = {}  # least recently used first
         self.max_programs = 4  # device memory: older templates' programs are rebuilt if needed
         self.last_overflow = np.zeros(0, np.int64)  # per world, of the latest rollout
         self.overflowed_bodies = 0  # real bodies (not padding) whose buffers overflowed, all rollouts
+        self.pair_rebuilds = 0  # programs built again because a batch needed more broadphase pairs than they held
 
     # ---- host side ----------------------------------------------------------------------
     def _make_layout(self, ref: mujoco.MjModel) -> _Layout:
@@ -197,15 +202,46 @@ class WarpSimulator(TemplateHost):
         )
 
     # ---- device side --------------------------------------------------------------------
-    def program(self, template: Template, nworld: int, record: bool = False) -> Program:
+    def program(self, template: Template, nworld: int, record: bool = False, batch: WarpBatch | None = None) -> Program:
+        """The program of ``template`` at ``nworld`` worlds, built on first use; ``batch``: the
+        batch it will run next (a program whose broadphase list cannot hold that batch's pairs
+        is built again, sized for them: `warp_program.PairList`)."""
         key = (template, nworld, record)
         program = self._programs.pop(key, None)
+        margins = batch_margins([batch]) if batch is not None and self.cut_pairs else None
+        before = 0
+        if program is not None and program.pairs is not None and batch is not None and not program.pairs.fits(margins):
+            before, program = program.pairs.capacity, None
+            self.pair_rebuilds += 1
         if program is None:
             if len(self._programs) >= self.max_programs:
                 del self._programs[next(iter(self._programs))]
-            program = Program(self._layouts[template], template.n_hinges, nworld, self, record)
+            anticipated = self.anticipated_margins(template) if margins is not None else None  # room for the bodies to come
+            program = Program(self._layouts[template], template.n_hinges, nworld, self, record, margins, anticipated, before)
         self._programs[key] = program
         return program
+
+    def anticipated_margins(self, template: Template) -> np.ndarray:
+        """geom_margin rows (live: 0, parked: PARKED_MARGIN) of the cluster trees the template's
+        latest growth was made for (its bodies, the populations and their look-ahead), every
+        terrain geom live: the broadphase pairs those bodies may need (a program holds at
+        least these, so that the next generations' bodies fit its list: `warp_program.PairList`)."""
+        ref = self._layouts[template].reference
+        robot = np.flatnonzero(ref.geom_bodyid > 0)  # the template's slots, in slot order
+        if len(robot) != template.n_geoms:
+            raise RuntimeError("the template model's robot geoms are not its slots")
+        first = np.cumsum((0,) + template.geom_slots)
+        rows = []
+        for tree in self.grown_for if template == self.template else ():
+            mapping = self.mapping(tree)
+            if mapping is None:
+                continue
+            row = np.full(ref.ngeom, np.float32(PARKED_MARGIN))
+            row[ref.geom_bodyid == 0] = 0.0
+            for c, t in enumerate(mapping):
+                row[robot[first[t] : first[t] + tree.geoms[c]]] = 0.0
+            rows.append(row)
+        return np.asarray(rows, np.float32).reshape(len(rows), ref.ngeom)
 
     concurrent_launches = False  # a program's buffers hold one rollout's results at a time
 
@@ -242,7 +278,7 @@ def launch_together(jobs: list[tuple[WarpSimulator, WarpBatch, object]], record:
     the solver only).  One program's launch is `WarpSimulator.launch`."""
     programs = []
     for sim, batch, learned in jobs:
-        program = sim.program(batch.template, len(batch.set_slot), record)
+        program = sim.program(batch.template, len(batch.set_slot), record, batch)
         timed = program.device.is_cuda
         events = [wp.Event(program.device, enable_timing=True) for _ in range(3)] if timed else [None] * 3
         if timed:  # events on the program's stream: before its rows, before and after its graphs

@@ -162,13 +162,93 @@ def _next_tick(tick: wp.array(dtype=wp.int32)):
     tick[0] = tick[0] + 1
 
 
+# ---- the broadphase's pair list, fitted to the bodies a program holds ---------------------------
+
+
+# A geom is parked in a world where its margin is this low (writer.PARKED_MARGIN, -1000 m): it can
+# never be in contact there (MuJoCo Warp's culls drop a pair whose distance exceeds the summed margins).
+PARKED_BELOW = -500.0
+
+
+def live_geoms(margins: np.ndarray) -> np.ndarray:
+    """[worlds, ngeom] bool: the geoms not parked in each world (per-world ``geom_margin`` rows)."""
+    return np.asarray(margins).reshape(len(margins), -1) > PARKED_BELOW
+
+
+class PairList:
+    """The geom pairs MuJoCo Warp's NXN broadphase tests, cut to the pairs some world of the
+    loaded batch can collide.
+
+    MuJoCo Warp tests every pair its filter keeps (contype, parents, welds) in every world:
+    ``nworld x pairs`` threads a physics step.  A union template's pairs are mostly pairs of
+    geom slots that no one body holds together (parked in every world: a parked geom can never
+    be in contact) and the hills' ridges against slots only flat bodies use: 8,224 pairs a
+    world for paper.toml's first 900 bodies, of which 3,334 can touch (the NXN kernel was ~15 %
+    of such a step on an H100, 2026-12-22, bench/RESULTS.md).  So the program's list holds
+    ``capacity`` entries: first, in MuJoCo Warp's order, every pair that both geoms of which are
+    live in some world of the batch; then pairs that are not (they emit nothing: the same
+    contacts, in the same order).  The list is rewritten in place when a batch is loaded (the
+    captured graphs read the same arrays); a batch that needs more than ``capacity`` pairs
+    needs a program built for it (`fits`)."""
+
+    SLACK = 0.25  # capacity above the batch's need: the next bodies of a template need a few % more or less
+    GROWTH = 1.5  # a program built again for a batch that needs more holds at least this much more than before
+
+    def __init__(self, model, needed: int | None, anticipated: int = 0, before: int = 0):
+        self.geom_pair = model.nxn_geom_pair_filtered.numpy()
+        self.pairid = model.nxn_pairid_filtered.numpy()
+        full = len(self.geom_pair)
+        # The batch's need with room, or what the template's growth anticipated (its bodies to come);
+        # geometric growth: a program is built again at most a few times, however its bodies change.
+        room = needed + max(32, int(np.ceil(self.SLACK * needed))) if needed is not None else full
+        self.capacity = min(full, max(room, anticipated, int(self.GROWTH * before)))
+        self.written: np.ndarray | None = None  # the entries of the full list in the program's list now
+        if self.capacity < full:
+            device = model.nxn_geom_pair_filtered.device
+            model.nxn_geom_pair_filtered = wp.array(self.geom_pair[: self.capacity], dtype=wp.vec2i, device=device)
+            model.nxn_pairid_filtered = wp.array(self.pairid[: self.capacity], dtype=wp.vec2i, device=device)
+            self.written = np.arange(self.capacity)
+        self.model = model
+
+    @staticmethod
+    def needed_of(geom_pair: np.ndarray, margins: np.ndarray | None) -> np.ndarray:
+        """[pairs] bool: the pairs whose two geoms are both live in some world of these rows."""
+        if margins is None:
+            return np.ones(len(geom_pair), bool)
+        live = live_geoms(margins).astype(np.float32)
+        together = live.T @ live  # [ngeom, ngeom]: worlds in which both geoms are live
+        return together[geom_pair[:, 0], geom_pair[:, 1]] > 0
+
+    def needed(self, margins: np.ndarray | None) -> np.ndarray:
+        return self.needed_of(self.geom_pair, margins)
+
+    def fits(self, margins: np.ndarray | None) -> bool:
+        return int(np.count_nonzero(self.needed(margins))) <= self.capacity
+
+    def write(self, margins: np.ndarray | None) -> None:
+        """The list for a batch with these ``geom_margin`` rows (`fits` must hold)."""
+        if self.written is None:  # the whole list: nothing to choose
+            return
+        need = self.needed(margins)
+        chosen = np.flatnonzero(need)
+        if len(chosen) > self.capacity:
+            raise ValueError(f"the batch needs {len(chosen)} broadphase pairs, the program holds {self.capacity}")
+        entries = np.concatenate([chosen, np.flatnonzero(~need)[: self.capacity - len(chosen)]])
+        if np.array_equal(entries, self.written):
+            return
+        self.model.nxn_geom_pair_filtered.assign(self.geom_pair[entries])
+        self.model.nxn_pairid_filtered.assign(self.pairid[entries])
+        self.written = entries
+
+
 # ---- one template at one number of worlds ---------------------------------------------------
 
 
 class Program:
     """Model, data and captured graphs of one template at ``nworld`` worlds."""
 
-    def __init__(self, layout: _Layout, n_hinges: int, nworld: int, sim: ProgramHost, record: bool):
+    def __init__(self, layout: _Layout, n_hinges: int, nworld: int, sim: ProgramHost, record: bool, margins: np.ndarray | None = None,
+                 anticipated_margins: np.ndarray | None = None, pair_capacity_before: int = 0):
         ref = layout.reference
         if ref.actuator_damping.any():  # MuJoCo Warp folds it into dof_damping: not read per body here
             raise NotImplementedError("actuator damping is not supported by the warp backend")
@@ -192,6 +272,15 @@ class Program:
             self.model.opt.disableflags |= int(mjw.DisableBit.NATIVECCD)
             if sim.broadphase is not None:  # MuJoCo Warp picks NXN (every filtered pair) for models this small
                 self.model.opt.broadphase = int(mjw.BroadphaseType[sim.broadphase.upper()])
+            # The broadphase's pairs: those the first batch (``margins``: its geom_margin rows) can collide, with
+            # room, or those of the bodies the template was grown for (``anticipated_margins``), if more.
+            self.pairs = None
+            if int(self.model.opt.broadphase) == int(mjw.BroadphaseType.NXN):
+                full = self.model.nxn_geom_pair_filtered.numpy()
+                count = lambda rows: int(np.count_nonzero(PairList.needed_of(full, rows)))  # noqa: E731
+                self.pairs = PairList(self.model, count(margins) if margins is not None else None,
+                                      count(anticipated_margins) if anticipated_margins is not None and len(anticipated_margins) else 0,
+                                      pair_capacity_before)
             # CUDA graph conditional nodes (the solver's early exit) need CUDA 12.4+.
             self.model.opt.graph_conditional = bool(not wp.get_device().is_cuda or wp.is_conditional_graph_supported())
             robot_geoms = int((ref.geom_bodyid > 0).sum())
@@ -281,6 +370,8 @@ class Program:
         with self.scope():
             for name in self.layout.fields:
                 getattr(self.model, name).assign(np.concatenate([b.rows[name] for b in batches]))
+            if self.pairs is not None:
+                self.pairs.write(batch_margins(batches))
             if self.derive_on_device:
                 # What mj_setConst would derive from the values just loaded, for every world
                 # (subtree masses, body / dof invweight0, actuator_acc0, geom bounds): MuJoCo
@@ -354,6 +445,13 @@ class Launched:
     seconds: float | None
     loading: object = None  # an event before its rows were loaded (`launch_together`)
     load_seconds: float = 0.0  # device time of loading its rows (set_const included), once collected
+
+
+def batch_margins(batches: list[WarpBatch]) -> np.ndarray | None:
+    """The per-world geom_margin rows of batches (None: the margins are not per body)."""
+    if any("geom_margin" not in b.rows for b in batches):
+        return None
+    return np.concatenate([b.rows["geom_margin"] for b in batches])
 
 
 def host_copy(a: wp.array) -> np.ndarray:

@@ -69,3 +69,4 @@ class ProgramHost(Protocol):
     max_sets: int
     derive_on_device: bool
     capture: bool
+    cut_pairs: bool

@@ -94,6 +94,7 @@ class TemplateHost:
         self._tight: tmpl.Template | None = None
         self.template: tmpl.Template | None = None
         self.template_growths = 0
+        self.grown_for: list[tmpl.ClusterTree] = []  # the cluster trees of the latest growth: its bodies, populations, look-ahead
         self._writer: W.TemplateWriter | None = None
         self._mappings: dict[tmpl.ClusterTree, list[int] | None] = {}  # of self._writer's template
 
@@ -146,6 +147,7 @@ class TemplateHost:
             add_random_modules(grown, rng, self.lookahead_adds, self.body_cfg.brick_probability, self.body_cfg.max_modules)
             trees.append(tmpl.body_cluster_tree(grown))
         self._tight = tmpl.union(self._tight, trees)
+        self.grown_for = trees  # what the growth anticipated (for sizing what depends on the bodies to come)
         # Geom headroom from the tight union (not compounded over growths).
         slots = tuple(int(np.ceil(g * self.geom_headroom_factor)) + self.geom_headroom for g in self._tight.geom_slots)
         self.template = tmpl.Template(self._tight.parents, slots)
