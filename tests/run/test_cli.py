@@ -302,3 +302,51 @@ def test_auto_backend_says_in_one_line_what_it_picked_and_why(tmp_path, capsys):
     assert lines == ["--backend auto -> mujoco: no GPU/TPU: MuJoCo C on the CPU cores"]  # this machine has none
     with RunDatabase(tmp_path / "c1-s0" / "run.sqlite") as db:
         assert json.loads(db.get_meta("config"))["backend"] == "mujoco"
+
+
+def test_killed_between_checkpoint_and_commit_resumes_without_computing_committed_rows(tmp_path, monkeypatch):
+    """A kill after a generation's checkpoint and before its transaction: the resume computes
+    that generation from the checkpoint before and keeps every committed row as it was, so
+    that where the physics is not run-to-run deterministic (MuJoCo Warp on a GPU) a resume
+    still never rewrites what a user has read.  Catches the other order (transaction, then
+    checkpoint: a kill in between has the resume truncate a committed generation and compute
+    it again) and a resume that refuses a checkpoint newer than the database."""
+    from mjxevo.run import generation as G
+
+    args = ["--env", "flat", "--budget", "3", "--generations", "3", "--out", str(tmp_path / "killed"), *SMALL]
+    from mjxevo import stream as S
+    from mjxevo.store import RunDatabase as DB
+
+    real = DB.commit_generation
+
+    class Killed(BaseException):
+        pass
+
+    def commit(self, generation, *a, **k):
+        if generation == 2:
+            raise Killed  # the process dies here: generation 2 checkpointed, not committed
+        return real(self, generation, *a, **k)
+
+    monkeypatch.setattr(DB, "commit_generation", commit)
+    with pytest.raises(Killed):
+        main(args)
+    monkeypatch.setattr(DB, "commit_generation", real)
+    db_path = tmp_path / "killed" / "c1-s0" / "run.sqlite"
+    ckpts = sorted(p.name for p in (tmp_path / "killed" / "c1-s0" / "checkpoint").glob("gen-*"))
+    assert ckpts[-1] == "gen-000002" and _generations(db_path) == 2  # premise: the checkpoint is ahead of the database
+    with RunDatabase(db_path) as db:
+        before = db.dump_deterministic()
+    computed = []
+    orig = G.record_generation
+    for module in (G, S):
+        monkeypatch.setattr(module, "record_generation", lambda run, plan, *a, **k: computed.append(plan.generation) or orig(run, plan, *a, **k))
+    assert main(["--out", str(tmp_path / "killed"), "--resume", "--quiet"]) == 0
+    assert computed == [2, 3]  # generations 0 and 1 were committed: not computed again
+    for module in (G, S):
+        monkeypatch.setattr(module, "record_generation", orig)
+    assert main([*args[:-len(SMALL) - 2], "--out", str(tmp_path / "whole"), *SMALL]) == 0
+    with RunDatabase(db_path) as a, RunDatabase(tmp_path / "whole" / "c1-s0" / "run.sqlite") as b:
+        da, dw = a.dump_deterministic(), b.dump_deterministic()
+    assert da == dw
+    for table, rows in before.items():  # every row committed before the kill is still there, the same
+        assert set(map(repr, rows)) <= set(map(repr, da[table])), table
