@@ -124,18 +124,17 @@ class StreamRun:
 
 
 class Writer:
-    """Writes each finished generation (checkpoint, then database transaction) on one
+    """Writes each committed generation (database transaction, then checkpoint) on one
     background thread, in order, while the main thread goes on with the next steps.
 
     A stream commits dozens of generations per step (every B=1 run, every step); an orbax
     save alone costs ~40-130 ms and a `synchronous=FULL` transaction a few ms more
     (bench/RESULTS.md), which in the main thread would add seconds to each step.  Here they
-    overlap the next rollouts.  Per run the order is the lockstep path's (the checkpoint,
-    then the transaction), so a kill leaves what it leaves there: committed generations, each
-    with its checkpoint, and perhaps a checkpoint of a generation not committed, which a
-    resume computes again from the checkpoint before (committed rows are never computed
-    again: that holds where the physics is not run-to-run deterministic too).  The thread
-    writes through its own connection to each database.
+    overlap the next rollouts.  Per run the order is the lockstep path's (the transaction,
+    then the checkpoint), so a kill leaves what it leaves there: the last committed
+    generation, with or without its checkpoint, which a resume handles (it truncates the
+    database back to the newest checkpoint and recomputes the rest: the same rows).  The
+    thread writes through its own connection to each database.
     """
 
     def __init__(self, max_pending: int = 256):

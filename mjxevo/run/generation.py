@@ -134,22 +134,18 @@ def record_generation(run: RunState, plan: GenerationPlan, outcomes: list, backe
 
 
 def commit_generation(run: RunState, plan: GenerationPlan, outcomes: list, backend_name: str | list[str], timing: dict, checkpoint_state: dict) -> None:
-    """Checkpoint the generation, then record it in one transaction.
+    """Record the generation, write it in one transaction, then checkpoint.
 
-    The checkpoint (`backend_state`: the array state a resumed run needs) comes first, so
-    that a kill in between leaves the generation uncommitted, which a resume computes (from
-    the checkpoint before); a committed generation always has its checkpoint, so a resume
-    never computes a committed generation again.  (The other order would have a resume
-    rewrite the generation it lost the checkpoint of: the same rows on MuJoCo C, other rows
-    where the physics is not run-to-run deterministic, as MuJoCo Warp on a GPU.)
+    The checkpoint (`backend_state`: the array state a resumed run needs) follows the
+    commit, so a kill in between only costs the generation, which a resume recomputes.
     """
     write_generation(run.db, run.checkpoint_dir, record_generation(run, plan, outcomes, backend_name), timing, checkpoint_state)
 
 
 def write_generation(db, checkpoint_dir: Path, record: GenerationRecord, timing: dict, checkpoint_state: dict) -> None:
-    """The generation's checkpoint, then its transaction (in this order: see `commit_generation`)."""
-    save_checkpoint(checkpoint_dir, record.generation, checkpoint_state)
+    """The generation's transaction, then its checkpoint (in this order: see `commit_generation`)."""
     db.commit_generation(record.generation, record.rows, record.population_ids, record.stats, timing)
+    save_checkpoint(checkpoint_dir, record.generation, checkpoint_state)
 
 
 def row_backends(backend, bodies: list[Body], chunk: int) -> str | list[str]:

@@ -81,19 +81,18 @@ class RunState:
         last_db = self.db.last_complete_generation()
         if last_db is None:
             return
-        # The newest checkpoint of a committed generation: one newer than the database is of a
-        # generation killed between its checkpoint and its transaction (the order a commit
-        # writes them in), which the resume computes again.
-        ckpt = latest_checkpoint(self.checkpoint_dir, last_db)
+        ckpt = latest_checkpoint(self.checkpoint_dir)
         if ckpt is None and last_db == 0:
-            # A folder of an older mjxevo, which committed before it checkpointed, killed in between
-            # at generation 0: nothing to resume from, and generation 0 computes the same rows.
+            # Killed between generation 0's transaction and its checkpoint (the order a commit
+            # writes them in): nothing to resume from, and generation 0 recomputes the same rows.
             self.db.truncate_after(None)
             return
         if ckpt is None:
             raise UsageError(f"--resume: {self.checkpoint_dir} holds no readable checkpoint for a run with {last_db + 1} generations in its database")
         gen, state = ckpt
-        last = gen
+        last = min(gen, last_db)
+        if gen > last_db:
+            raise UsageError(f"--resume: checkpoint generation {gen} is newer than the database ({last_db}); the run folder is inconsistent")
         self.db.truncate_after(last)
         self.checkpoint = state
         rows = self.db.load_population(last)
@@ -187,7 +186,7 @@ def _remove_run_files(folder: Path) -> None:
 
 
 def save_checkpoint(folder: Path, generation: int, state: dict) -> None:
-    """Orbax checkpoint of the run's array state, written before the generation's commit."""
+    """Orbax checkpoint of the run's array state, written after the generation's commit."""
     import orbax.checkpoint as ocp  # heavy (orbax, JAX): loaded late on purpose, only where a checkpoint is written or read
 
     folder.mkdir(parents=True, exist_ok=True)
@@ -199,13 +198,10 @@ def save_checkpoint(folder: Path, generation: int, state: dict) -> None:
         shutil.rmtree(old, ignore_errors=True)
 
 
-def latest_checkpoint(folder: Path, at_most: int | None = None) -> tuple[int, dict] | None:
-    """(generation, state) of the newest readable checkpoint, of generation ``at_most`` or older."""
+def latest_checkpoint(folder: Path) -> tuple[int, dict] | None:
     import orbax.checkpoint as ocp  # heavy (orbax, JAX): loaded late on purpose, only where a checkpoint is written or read
 
     for path in sorted(folder.glob("gen-*"), reverse=True):
-        if at_most is not None and int(path.name.split("-")[1]) > at_most:
-            continue
         try:
             state = ocp.PyTreeCheckpointer().restore(path.absolute())
             return int(path.name.split("-")[1]), {k: np.asarray(v) for k, v in state.items()}
