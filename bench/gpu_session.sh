@@ -64,7 +64,8 @@ for step in "$@"; do
     step)  # issue 29 item 1: where a steady 900-body step of the study goes (bench/paper-steady.toml), + replay + raw; STEP_ARGS (--own-flat, --ticks N, --study,
       # --iterations K: the Newton loop capped, step and raw alike; bench_iteration_cap.py screens a cap on evolved gaits)
       log "step ${STEP_ARGS:-}"; timeout ${STEP_BOX:-300} python3 bench/bench_gpu_step.py --kernel-cache /tmp/warp-cache ${STEP_ARGS:-} --out "$OUT/step${STEP_TAG:-}.json" 2>&1 | grep -v -i "^warp\|^module " | tee -a "$OUT/log.txt" ;;
-    profile)  # issue 29 item 3: which kernels the template's step goes to, against the raw body with distinct controllers (CUPTI)
+    profile)  # issue 29 item 3: which kernels the template's step goes to, against the raw body with distinct controllers and the
+      # largest body (CUPTI, launches issued one by one: inside replayed graphs CUPTI sees no kernels); PROFILE_ARGS="--schemes one,terrain"
       log "profile ${PROFILE_ARGS:-}"; timeout ${PROFILE_BOX:-240} python3 bench/bench_kernel_profile.py --kernel-cache /tmp/warp-cache ${PROFILE_ARGS:-} --out "$OUT/kernel-profile.json" 2>&1 | grep -v -i "^warp\|^module " | tee -a "$OUT/log.txt" ;;
     cache) tar czf "$OUT/warp-cache.tgz" -C /tmp warp-cache && ls -la "$OUT/warp-cache.tgz" ;;
     sim) log sim; timeout 330 python3 bench/bench_sim.py --batches 1,1024,8192,32768 --envs flat,hills --duration 1 --distinct 256 --cpu-workers 16 --time-budget 290 --out "$OUT/sim.json" 2>&1 | grep -v -i warp | tee -a "$OUT/log.txt" ;;
