@@ -147,23 +147,24 @@ def main() -> int:
             live = [m.body for r in stream.runs if r.backend.sim is sim0 for m in r.state.population]
             body = sorted(live, key=lambda b: b.n_modules)[len(live) // 2]
             worlds = sum(len(b.set_slot) for _, b, _ in jobs)
-            raw = WarpSimulator(sim0.body_cfg, sim0.terrain, sim0.physics, sim0.control, sim0.fitness, worlds,
-                                geom_headroom=0, lookahead_adds=0)
-            raw.fit([body])
-            rb = raw.stack([body] * worlds)
+            def raw_rollout(b, x) -> float:
+                """Seconds of a rollout of body ``b`` alone in every world, its own model (after one that builds it)."""
+                raw = WarpSimulator(sim0.body_cfg, sim0.terrain, sim0.physics, sim0.control, sim0.fitness, worlds,
+                                    geom_headroom=0, lookahead_adds=0)
+                raw.fit([b])
+                rb = raw.stack([b] * worlds)
+                raw.rollout(rb, x)
+                t = time.perf_counter()
+                raw.rollout(rb, x)
+                return time.perf_counter() - t
+
             x = np.repeat(np.asarray(learned0[:1]), worlds, axis=0)
-            raw.rollout(rb, x)
-            t = time.perf_counter()
-            raw.rollout(rb, x)
-            res["raw"] = dict(worlds=worlds, terrain=sim0.terrain.name, wall_s=time.perf_counter() - t)
+            res["raw"] = dict(worlds=worlds, terrain=sim0.terrain.name, wall_s=raw_rollout(body, x))
             print(f"raw: the median live body of the largest program in {worlds} worlds: {res['raw']['wall_s']:.3f} s", flush=True)
             # The same body with the step's distinct controllers: its worlds no longer move alike, so its
             # solver loop waits for the slowest gait, as a study's step (and a BO step of one body) does.
             xd = np.asarray(learned0, np.float32)[:worlds]
-            raw.rollout(rb, xd)
-            t = time.perf_counter()
-            raw.rollout(rb, xd)
-            res["raw_distinct"] = dict(worlds=worlds, terrain=sim0.terrain.name, wall_s=time.perf_counter() - t)
+            res["raw_distinct"] = dict(worlds=worlds, terrain=sim0.terrain.name, wall_s=raw_rollout(body, xd))
             print(f"raw-distinct: that body with the step's {worlds} distinct controllers: {res['raw_distinct']['wall_s']:.3f} s", flush=True)
             write_json(a.out, res)
             # The live body with the most hinges, distinct controllers: every step of a batch that holds it
@@ -171,15 +172,8 @@ def main() -> int:
             from mjxevo.sim.templates.template import body_cluster_tree
 
             big = max(live, key=lambda b: (len(body_cluster_tree(b).parents), b.n_modules))
-            raw_l = WarpSimulator(sim0.body_cfg, sim0.terrain, sim0.physics, sim0.control, sim0.fitness, worlds,
-                                  geom_headroom=0, lookahead_adds=0)
-            raw_l.fit([big])
-            rl = raw_l.stack([big] * worlds)
-            raw_l.rollout(rl, xd)
-            t = time.perf_counter()
-            raw_l.rollout(rl, xd)
             res["raw_largest"] = dict(worlds=worlds, terrain=sim0.terrain.name, hinges=len(body_cluster_tree(big).parents) - 1,
-                                      modules=big.n_modules, wall_s=time.perf_counter() - t)
+                                      modules=big.n_modules, wall_s=raw_rollout(big, xd))
             print(f"raw-largest: the live body with the most hinges ({res['raw_largest']['hinges']}) with those controllers: "
                   f"{res['raw_largest']['wall_s']:.3f} s", flush=True)
             write_json(a.out, res)

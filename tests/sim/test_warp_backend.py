@@ -343,9 +343,9 @@ def test_pair_list_needs_every_pair_live_together_somewhere_and_writes_them_firs
     parked, live = -1000.0, 0.0
     margins = np.array([[live, live, parked, parked], [parked, parked, live, live]], np.float32)  # world 0: 0, 1; world 1: 2, 3
     assert PairList.needed_of(geom_pair, margins).tolist() == [True, False, False, False, True, False]
-    pairs = PairList(model, needed=2)
+    pairs = PairList(model, margins)  # 2 pairs needed
     assert pairs.capacity == 6  # 2 + 32 room, at most the whole list
-    pairs = PairList(model, needed=2, anticipated=3)
+    pairs = PairList(model, margins, anticipated=margins)
     pairs.capacity = 3  # as a bigger list would cut it
     pairs.written = np.arange(6)
     model.nxn_geom_pair_filtered = wp.array(geom_pair[:3], dtype=wp.vec2i, device="cpu")

@@ -194,13 +194,19 @@ class PairList:
     SLACK = 0.25  # capacity above the batch's need: the next bodies of a template need a few % more or less
     GROWTH = 1.5  # a program built again for a batch that needs more holds at least this much more than before
 
-    def __init__(self, model, needed: int | None, anticipated: int = 0, before: int = 0):
+    def __init__(self, model, margins: np.ndarray | None, anticipated: np.ndarray | None = None, before: int = 0):
+        """``margins``: the geom_margin rows of the first batch (None: keep the whole list);
+        ``anticipated``: those of the bodies the template was grown for; ``before``: the
+        capacity of the program this one replaces."""
         self.geom_pair = model.nxn_geom_pair_filtered.numpy()
         self.pairid = model.nxn_pairid_filtered.numpy()
         full = len(self.geom_pair)
         # The batch's need with room, or what the template's growth anticipated (its bodies to come);
         # geometric growth: a program is built again at most a few times, however its bodies change.
-        room = needed + max(32, int(np.ceil(self.SLACK * needed))) if needed is not None else full
+        count = lambda rows: int(np.count_nonzero(self.needed(rows)))  # noqa: E731
+        needed = None if margins is None else count(margins)
+        room = full if needed is None else needed + max(32, int(np.ceil(self.SLACK * needed)))
+        anticipated = count(anticipated) if anticipated is not None and len(anticipated) else 0
         self.capacity = min(full, max(room, anticipated, int(self.GROWTH * before)))
         self.written: np.ndarray | None = None  # the entries of the full list in the program's list now
         if self.capacity < full:
@@ -274,13 +280,8 @@ class Program:
                 self.model.opt.broadphase = int(mjw.BroadphaseType[sim.broadphase.upper()])
             # The broadphase's pairs: those the first batch (``margins``: its geom_margin rows) can collide, with
             # room, or those of the bodies the template was grown for (``anticipated_margins``), if more.
-            self.pairs = None
-            if int(self.model.opt.broadphase) == int(mjw.BroadphaseType.NXN):
-                full = self.model.nxn_geom_pair_filtered.numpy()
-                count = lambda rows: int(np.count_nonzero(PairList.needed_of(full, rows)))  # noqa: E731
-                self.pairs = PairList(self.model, count(margins) if margins is not None else None,
-                                      count(anticipated_margins) if anticipated_margins is not None and len(anticipated_margins) else 0,
-                                      pair_capacity_before)
+            nxn = int(self.model.opt.broadphase) == int(mjw.BroadphaseType.NXN)
+            self.pairs = PairList(self.model, margins, anticipated_margins, pair_capacity_before) if nxn else None
             # CUDA graph conditional nodes (the solver's early exit) need CUDA 12.4+.
             self.model.opt.graph_conditional = bool(not wp.get_device().is_cuda or wp.is_conditional_graph_supported())
             robot_geoms = int((ref.geom_bodyid > 0).sum())
