@@ -58,6 +58,10 @@ def main() -> int:
     p.add_argument("--ticks", type=int, default=None, help="control ticks per captured graph (default: the simulator's)")
     p.add_argument("--iterations", type=int, default=None,
                    help="cap the study's Newton loop at this many iterations (a preset NAME-itK registered here; the raw baseline too)")
+    p.add_argument("--gpu-determinism", default=None, help="the study's gpu_determinism (off, on, all; default: the study's)")
+    p.add_argument("--determinism-check", type=int, default=0, metavar="K",
+                   help="after the replay: the step's programs launched K more times (fitness equal bit for bit?) and "
+                        "where one physics step from the same state first differs (bench/determinism_probe.py)")
     p.add_argument("--kernel-cache", default=None)
     p.add_argument("--out", type=Path, default=ROOT / "bench" / "gpu-step.json")
     a = p.parse_args()
@@ -86,6 +90,8 @@ def main() -> int:
         data["physics"] = name
     if a.duration is not None:
         data["duration"] = a.duration
+    if a.gpu_determinism is not None:
+        data["gpu_determinism"] = a.gpu_determinism
     configs = [cfg for g in plan_study(data, str(a.study)) for cfg in g.runs]
     work = Path(tempfile.mkdtemp(prefix="gpu-step-"))
     t0 = time.perf_counter()
@@ -107,7 +113,7 @@ def main() -> int:
     stream = Stream([StreamRun(s, b) for s, b in zip(states, backends)], None, writer)
     setup = time.perf_counter() - t0
     res = dict(bench="gpu_step", date=str(date.today()), machine=platform.node(), argv=sys.argv[1:], study=str(a.study),
-               runs=len(configs), setup_s=setup, steps=[])
+               runs=len(configs), setup_s=setup, gpu_determinism=configs[0].gpu_determinism, steps=[])
     table = Table([("step", 4, "d"), ("bodies", 6, "d"), ("wall s", 7, ".2f"), ("rollout", 7, ".2f"), ("load", 6, ".2f"),
                    ("learn", 6, ".2f"), ("host", 6, ".2f"), ("idle", 6, ".2f"), ("busy %", 6, ".0f")])
     table.print_header()
@@ -140,6 +146,16 @@ def main() -> int:
                              device_s=max(j.seconds or 0.0 for j in launched))
         print(f"replay of the last step's {len(jobs)} programs ({res['replay']['worlds']} worlds): {min(walls):.3f} s", flush=True)
         write_json(a.out, res)
+        if a.determinism_check:
+            from determinism_probe import replay_equal, stage_probe
+
+            res["determinism"] = replay_equal(jobs, a.determinism_check + 1)
+            print(f"determinism ({configs[0].gpu_determinism}): {res['determinism']}", flush=True)
+            write_json(a.out, res)
+            biggest = max(jobs, key=lambda j: len(j[1].set_slot))
+            res["stage_probe"] = stage_probe(biggest[0].program(biggest[1].template, len(biggest[1].set_slot)), pairs=a.determinism_check)
+            print(f"stage probe: first differing stage {res['stage_probe']['first_differing_stage']}: {res['stage_probe']['differing']}", flush=True)
+            write_json(a.out, res)
         if not a.no_raw:
             from mjxevo.sim.backends.warp_backend import WarpSimulator
 
@@ -150,7 +166,7 @@ def main() -> int:
             def raw_rollout(b, x) -> float:
                 """Seconds of a rollout of body ``b`` alone in every world, its own model (after one that builds it)."""
                 raw = WarpSimulator(sim0.body_cfg, sim0.terrain, sim0.physics, sim0.control, sim0.fitness, worlds,
-                                    geom_headroom=0, lookahead_adds=0)
+                                    geom_headroom=0, lookahead_adds=0, determinism=sim0.determinism)
                 raw.fit([b])
                 rb = raw.stack([b] * worlds)
                 raw.rollout(rb, x)

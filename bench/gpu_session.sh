@@ -20,11 +20,13 @@ PY
 }
 for step in "$@"; do
   case $step in
-    install)  # warp-lang (carried in parts to /tmp/parts, ../shared/tools/carry-big-wheel.sh) + .whl/*.whl -> /tmp/site
+    install)  # warp-lang (carried in parts to /tmp/parts, WARP_WHEEL its name) + the small wheels (.whl/*.whl, or copied
+      # to /tmp/parts by an earlier call of the same warm machine) -> /tmp/site
       log install
       if [ ! -d /tmp/site/warp ]; then
-        cat /tmp/parts/part* > /tmp/warp_lang-1.19.0-py3-none-manylinux_2_28_x86_64.whl && sha256sum /tmp/warp_lang-*.whl | cut -c1-16 | tee -a "$OUT/log.txt"
-        python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --target /tmp/site /tmp/warp_lang-1.19.0-py3-none-manylinux_2_28_x86_64.whl .whl/*.whl 2>&1 | tail -3
+        w=/tmp/${WARP_WHEEL:-warp_lang-1.20.0-py3-none-manylinux_2_28_x86_64.whl}
+        cat /tmp/parts/part* > $w && sha256sum $w | cut -c1-16 | tee -a "$OUT/log.txt"
+        python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --target /tmp/site $w $(ls .whl/*.whl /tmp/parts/*.whl 2>/dev/null) 2>&1 | tail -3
       fi
       [ -f .wcache/warp-cache.tgz ] && [ ! -d /tmp/warp-cache ] && tar xzf .wcache/warp-cache.tgz -C /tmp
       python3 -c "import warp, mujoco, mujoco.mjx; print('warp', warp.__version__, 'mujoco', mujoco.__version__)" 2>&1 | tail -1 | tee -a "$OUT/log.txt" ;;
@@ -50,8 +52,13 @@ for step in "$@"; do
       log "presets $PRESETS"; timeout ${PRESET_BOX:-240} python3 bench/bench_preset_cost.py --backends warp --presets $PRESETS --batches ${PRESET_BATCHES:-900,4096} --envs hills --duration 1 --repeats 2 --time-budget $((${PRESET_BOX:-240} - 40)) --out "$OUT/preset-cost.json" 2>&1 | grep -v -i "^module \|^warp " | tee -a "$OUT/log.txt" ;;
     slice)  # issue 11: a measured slice of the paper's study on one backend (SLICE_BACKEND, SLICE_S seconds)
       log "study slice ${SLICE_BACKEND:-warp} ${SLICE_S:-300} s"; rm -rf /tmp/slice
-      (echo "backend = \"${SLICE_BACKEND:-warp}\""; cat experiments/paper.toml) > /tmp/paper-slice.toml
-      timeout ${SLICE_S:-300} python3 -m mjxevo.study ${SLICE_STUDY:-/tmp/paper-slice.toml} --out /tmp/slice 2>&1 | tr '\r' '\n' | grep -v -i "^warp\|^module " > "$OUT/slice-log.txt"
+      # SLICE_DET: its gpu_determinism (default: the study's); SLICE_PYSPY=1: py-spy samples it (--nonblocking) and
+      # bench/pyspy_summary.py summarises; every MuJoCo Warp program the study builds gets a line (bench/trace_programs.py).
+      (echo "backend = \"${SLICE_BACKEND:-warp}\""; [ -n "${SLICE_DET:-}" ] && echo "gpu_determinism = \"$SLICE_DET\""; cat experiments/paper.toml) > /tmp/paper-slice.toml
+      spy=(); [ -n "${SLICE_PYSPY:-}" ] && spy=(/tmp/site/bin/py-spy record -r 20 -f raw --nonblocking -d $((${SLICE_S:-300} - 5)) -o "$OUT/slice-pyspy-raw.txt" --)
+      timeout ${SLICE_S:-300} "${spy[@]}" python3 bench/trace_programs.py -m mjxevo.study ${SLICE_STUDY:-/tmp/paper-slice.toml} --out /tmp/slice 2>&1 | tr '\r' '\n' | grep -v -i "^warp\|^module " > "$OUT/slice-log.txt"
+      [ -f "$OUT/slice-pyspy-raw.txt" ] && python3 bench/pyspy_summary.py "$OUT/slice-pyspy-raw.txt" --top 30 --out "$OUT/slice-pyspy.json" > "$OUT/slice-pyspy.txt" 2>&1
+      grep "^\[program\]" "$OUT/slice-log.txt" | tee -a "$OUT/log.txt"
       tail -25 "$OUT/slice-log.txt" | tee -a "$OUT/log.txt"
       python3 bench/slice_summary.py /tmp/slice --seconds ${SLICE_S:-300} --log "$OUT/slice-log.txt" --out "$OUT/slice.json" 2>&1 | tee -a "$OUT/log.txt" ;;
     prepare)  # issue 19: host work of the warp backend per new body and per template growth (one process, one core)
@@ -81,7 +88,9 @@ for step in "$@"; do
     learn) log learn; timeout 150 python3 bench/bench_learn.py --out "$OUT/learn.json" 2>&1 | tail -12 | tee -a "$OUT/log.txt" ;;
     resume9)  # issue 29: the smoke study on backend = "warp", uninterrupted, and killed with -9 mid-study then --resume'd: the
       # databases must be the same (bench/compare_databases.py)
-      sed 's/^backend = "mujoco"/backend = "warp"/' experiments/smoke.toml > /tmp/smoke-warp.toml
+      # RESUME_DET: the studies' gpu_determinism (default: the study's)
+      # (a top-level key: written beside the backend line, before any table)
+      sed "s/^backend = \"mujoco\"/backend = \"warp\"${RESUME_DET:+\\ngpu_determinism = \"$RESUME_DET\"}/" experiments/smoke.toml > /tmp/smoke-warp.toml
       log "resume9: uninterrupted"; timeout ${RESUME_BOX:-280} python3 -m mjxevo.study /tmp/smoke-warp.toml --out /tmp/r9-whole --quiet 2>&1 | tail -3 | tee -a "$OUT/log.txt"
       # Killed once RESUME_KILL_ROWS (2) generations are committed across its databases (the kernels are cached by then,
       # so a fixed delay could outlast the whole study), and the count at the kill is logged (it must be short of the whole).

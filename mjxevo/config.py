@@ -178,6 +178,21 @@ PHYSICS_PRESETS: dict[str, PhysicsConfig] = {
 }
 DEFAULT_PHYSICS = "euler"  # issue 14: the closest to `reference` on evolved gaits (bench/RESULTS.md)
 
+# MuJoCo Warp's determinism on a GPU (its `opt.deterministic`, a bitmask of DeterminismType):
+# the names of the flags each setting sets.  On a GPU MuJoCo Warp orders contacts and
+# constraint rows by whichever thread came first and sums some quantities with float atomics,
+# so without flags the same rollout run twice differs in the last digits, and two runs of a
+# study then part.  "on": contacts sorted and constraint rows canonical (CONTACTS|CONSTRAINT);
+# "all": float atomics order-invariant too (ATOMICS, ~10x the cost on an H100); "off": none,
+# the fastest.  MuJoCo C and MJX ignore it; on Warp's CPU device kernels run in one order
+# anyway, but "on" sorts the contacts, so its digits differ from "off"'s there too.
+GPU_DETERMINISM: dict[str, tuple[str, ...]] = {
+    "off": (),
+    "on": ("CONTACTS", "CONSTRAINT"),
+    "all": ("CONTACTS", "CONSTRAINT", "ATOMICS"),
+}
+DEFAULT_GPU_DETERMINISM = "off"
+
 
 @dataclass(frozen=True)
 class ControlConfig:

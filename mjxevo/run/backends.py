@@ -69,7 +69,7 @@ def initial_bodies(cfg: RunConfig) -> list[Body]:
 
 
 def sim_settings(cfg: RunConfig) -> SimSettings:
-    return SimSettings(cfg.body, cfg.terrain, C.physics_preset(cfg.physics), cfg.control, cfg.fitness)
+    return SimSettings(cfg.body, cfg.terrain, C.physics_preset(cfg.physics), cfg.control, cfg.fitness, cfg.gpu_determinism)
 
 
 def calibration_sample(configs: list[RunConfig], batch: int, handle_sizes: list[int]):
@@ -143,7 +143,7 @@ def shared_backends(resolved: list[str], settings: list[SimSettings]) -> list[tu
     """
     families: dict[tuple, list[int]] = {}
     for i, (r, s) in enumerate(zip(resolved, settings)):
-        common = (r, s.body, s.physics, dataclasses.replace(s.control, n_controllers=1), s.fitness)
+        common = (r, s.body, s.physics, dataclasses.replace(s.control, n_controllers=1), s.fitness, s.gpu_determinism)
         families.setdefault((common, _world_family(r, s.terrain)), []).append(i)
 
     def ridges(family) -> bool:

@@ -46,6 +46,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--lamarckian", action="store_true", default=None, help="write learned controllers back into the genotype")
     p.add_argument("--backend", help=f"simulator: {', '.join(BACKENDS)} (default auto: the one this machine measures fastest for the batch at the start; mujoco without a GPU)")
     p.add_argument("--gpu-share", type=float, help="with --backend hybrid: the share of each step's bodies on MuJoCo Warp, the rest on MuJoCo C (default: calibrated at the start and stored)")
+    p.add_argument("--gpu-determinism", help=f"MuJoCo Warp on a GPU: {', '.join(C.GPU_DETERMINISM)}: on, two runs of the same config are equal bit for bit; off, faster, and they part in the last digits (default {C.DEFAULT_GPU_DETERMINISM}; stored with the run; MuJoCo C ignores it)")
     p.add_argument("--physics", help=f"physics preset: {_presets_help()} (default {C.DEFAULT_PHYSICS})")
     p.add_argument("--hill-height", type=float, help="override the hills' height in m (paper 0.35; the authors' run simulated 0.1225)")
     p.add_argument("--max-modules", type=int, help="maximum body size, core included (default 30)")

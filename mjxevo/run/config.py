@@ -34,6 +34,9 @@ class RunConfig:
     # --backend hybrid: the share of each handle's bodies simulated on the GPU (the rest on
     # MuJoCo C); None: measured by the calibration at the start, then stored with the run.
     gpu_share: float | None = None
+    # MuJoCo Warp on a GPU: "on" makes two runs of the same config equal bit for bit, "off" is
+    # faster and they part in the last digits (mjxevo.config.GPU_DETERMINISM).  Stored with the run.
+    gpu_determinism: str = C.DEFAULT_GPU_DETERMINISM
     physics: str = C.DEFAULT_PHYSICS
     generations: int = 495
     body: C.BodyConfig = field(default_factory=C.BodyConfig)
@@ -111,6 +114,7 @@ SHORTHANDS: dict[str, tuple[str, ...]] = {
     "seed": ("seed",),
     "backend": ("backend",),
     "gpu_share": ("gpu_share",),
+    "gpu_determinism": ("gpu_determinism",),
     "physics": ("physics",),
     "audit": ("audit",),
 }
@@ -122,6 +126,7 @@ C.RULES["RunConfig"] = {
     "seed": C.Check(lo=0),
     "backend": C.Check(allowed="mjxevo.sim:BACKENDS"),
     "gpu_share": C.Check(0, 1),
+    "gpu_determinism": C.Check(allowed="mjxevo.config:GPU_DETERMINISM"),
     "physics": C.Check(allowed="mjxevo.config:PHYSICS_PRESETS"),
     "generations": C.Check(lo=0),
     "audit": C.Check(allowed="mjxevo.audit:MODES"),

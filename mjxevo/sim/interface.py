@@ -42,7 +42,7 @@ from importlib.util import find_spec
 import numpy as np
 
 from mjxevo.body.genotype import Body
-from mjxevo.config import BodyConfig, ControlConfig, FitnessConfig, PhysicsConfig, TerrainConfig
+from mjxevo.config import DEFAULT_GPU_DETERMINISM, BodyConfig, ControlConfig, FitnessConfig, PhysicsConfig, TerrainConfig
 
 BACKENDS = ("auto", "mjx", "warp", "mujoco", "hybrid")
 TEMPLATE_BACKENDS = ("mjx", "warp", "hybrid")  # many bodies in one template (`templates.template_host.TemplateHost`; hybrid: its GPU share)
@@ -84,6 +84,8 @@ class SimSettings:
     physics: PhysicsConfig
     control: ControlConfig
     fitness: FitnessConfig
+    # MuJoCo Warp on a GPU: a key of mjxevo.config.GPU_DETERMINISM (MuJoCo C and MJX ignore it).
+    gpu_determinism: str = DEFAULT_GPU_DETERMINISM
 
 
 class Backend:

@@ -197,21 +197,34 @@ def test_backend_reports_overflow_evaluates_many_and_falls_back_to_mujoco_c():
         cramped.close()
 
 
-def test_backend_warp_end_to_end(tmp_path):
-    """`python -m mjxevo.run --backend warp`: a tiny run completes and records its backend and
-    one compile per template.  Catches a backend the orchestrator cannot drive (interface,
-    resume state, timing) and per-generation recompiles."""
+def test_backend_warp_end_to_end(tmp_path, monkeypatch):
+    """`python -m mjxevo.run --backend warp --gpu-determinism on`: a tiny run completes and
+    records its backend, its determinism and one compile per template, and every program it
+    builds runs with MuJoCo Warp's CONTACTS|CONSTRAINT flags (1 | 2).  Catches a backend the
+    orchestrator cannot drive (interface, resume state, timing), per-generation recompiles,
+    and the setting lost on its way from the flag to the programs (or not stored)."""
     import json
     import sqlite3
 
     from mjxevo.run import main
+    from mjxevo.sim.backends import warp_program
     from mjxevo.store import RunDatabase
 
+    flags = []
+    build = warp_program.Program._build
+
+    def recording(self, *args):
+        flags.append(int(self.model.opt.deterministic))
+        return build(self, *args)
+
+    monkeypatch.setattr(warp_program.Program, "_build", recording)
     argv = ["--env", "flat", "--budget", "2", "--generations", "2", "--population", "4", "--offspring", "2",
-            "--duration", "0.5", "--workers", "1", "--backend", "warp", "--quiet", "--out", str(tmp_path)]
+            "--duration", "0.5", "--workers", "1", "--backend", "warp", "--gpu-determinism", "on", "--quiet", "--out", str(tmp_path)]
     assert main(argv) == 0
+    assert flags and set(flags) == {1 | 2}
     with RunDatabase(tmp_path / "c1-s0" / "run.sqlite") as db:
-        assert json.loads(db.get_meta("config"))["backend"] == "warp"
+        config = json.loads(db.get_meta("config"))
+        assert config["backend"] == "warp" and config["gpu_determinism"] == "on"
         stats = db.generation_stats()
         assert [s["generation"] for s in stats] == [0, 1, 2] and stats[-1]["evaluations"] == 2 * (4 + 2 * 2)
     with sqlite3.connect(tmp_path / "c1-s0" / "run.sqlite") as conn:
@@ -330,8 +343,9 @@ def test_a_batch_that_needs_more_pairs_than_its_program_holds_gets_a_program_tha
 def test_pair_list_needs_every_pair_live_together_somewhere_and_writes_them_first():
     """`PairList` on a hand-made list: a pair is needed iff its two geoms are live (margin not
     parked) in one same world; the list written holds the needed pairs first, in the original
-    order, then pairs that are not.  Catches live geoms of different worlds combined, and a
-    needed pair written after the capacity."""
+    order, then pairs that are not, and every parallel column of the list (MuJoCo Warp 4.2's
+    body pair per entry too) follows its geom pair.  Catches live geoms of different worlds
+    combined, a needed pair written after the capacity, and a column left in the old order."""
     import warp as wp
 
     from mjxevo.sim.backends.warp_program import PairList
@@ -350,8 +364,12 @@ def test_pair_list_needs_every_pair_live_together_somewhere_and_writes_them_firs
     pairs.written = np.arange(6)
     model.nxn_geom_pair_filtered = wp.array(geom_pair[:3], dtype=wp.vec2i, device="cpu")
     model.nxn_pairid_filtered = wp.array(np.full((3, 2), -1, np.int32), dtype=wp.vec2i, device="cpu")
+    body_pair = 10 + geom_pair  # a body pair per entry, told apart from the geom pair
+    pairs.columns["nxn_geom_pair_body"] = body_pair
+    model.nxn_geom_pair_body = wp.array(body_pair[:3], dtype=wp.vec2i, device="cpu")
     pairs.write(margins)
     assert model.nxn_geom_pair_filtered.numpy().tolist() == [[0, 1], [2, 3], [0, 2]]
+    assert model.nxn_geom_pair_body.numpy().tolist() == [[10, 11], [12, 13], [10, 12]]
     assert pairs.fits(margins) and not pairs.fits(np.zeros((1, 4), np.float32))  # every geom live: all 6 pairs
     with pytest.raises(ValueError, match="broadphase pairs"):
         pairs.write(np.zeros((1, 4), np.float32))

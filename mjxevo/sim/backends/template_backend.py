@@ -238,7 +238,7 @@ class WarpBackend(TemplateBackend):
 
         s = settings
         sim = WarpSimulator(s.body, s.terrain, s.physics, s.control, s.fitness, batch_size, max_templates=max_templates,
-                            device=device, world=world)
+                            device=device, world=world, determinism=s.gpu_determinism)
         # Up to 8 sizes between the steady width and the largest step: the programs of one template share its
         # kernels, so a size costs a capture (~7-10 s on an H200 for 900 worlds), not a kernel compile.
         super().__init__(settings, batch_size, sim, bucket_sizes(batch_size, 1, largest=largest_step, between=8), workers)

@@ -21,6 +21,7 @@ from __future__ import annotations
 import copy
 import dataclasses
 import functools
+import operator
 import time
 
 import mujoco
@@ -28,6 +29,7 @@ import numpy as np
 import warp as wp
 
 from mjxevo.body.genotype import Body
+from mjxevo.config import GPU_DETERMINISM
 from mjxevo.sim.templates.template import Template
 from mjxevo.sim.templates.template_host import RowField, TemplateHost, distinct, padded_rows
 from mjxevo.sim.templates.writer import PARKED_MARGIN
@@ -46,8 +48,10 @@ from mujoco.mjx.third_party.mujoco_warp._src import types as mjw_types  # noqa: 
 _PER_BODY_GROUPS = ("qpos", "body_", "jnt_", "dof_", "geom_", "site_", "actuator_")
 _VISUAL = ("geom_rgba",)
 # Shared fields allowed to differ between bodies of one template (checked by `verify`):
-# dof_length only weighs dofs for sleeping, which stays off.
-_UNUSED_DIFFERENCES = ("dof_length",)
+# dof_length only weighs dofs for sleeping, which stays off; the static bounding-volume tree
+# (bvh_*, new in MuJoCo Warp 4.2) is read only by the flex, SDF and IPC collision kernels, and
+# these models hold no flex and no SDF geom.
+_UNUSED_DIFFERENCES = ("dof_length", "bvh_nodeid", "bvh_aabb")
 def _world_fields() -> dict[str, object]:
     """MuJoCo Warp Model fields that may carry a world axis, with their array specs."""
     out = {}
@@ -103,11 +107,12 @@ class WarpSimulator(TemplateHost):
     that it goes on, and other programs' launches go out, while the device runs);
     ``capture=False`` launches every kernel from Python instead, ``broadphase``
     (``nxn``, ``sap_tile``, ``sap_segmented``) overrides MuJoCo Warp's choice and
-    ``cut_pairs=False`` keeps its whole NXN pair list (both for measuring).
+    ``cut_pairs=False`` keeps its whole NXN pair list (both for measuring); ``determinism``:
+    a key of mjxevo.config.GPU_DETERMINISM.
     """
 
     def __init__(self, *args, device: str | None = None, ticks_per_graph: int | None = None, capture: bool = True, broadphase: str | None = None,
-                 derive_on_device: bool | None = None, cut_pairs: bool = True, **kwargs):
+                 derive_on_device: bool | None = None, cut_pairs: bool = True, determinism: str = "off", **kwargs):
         super().__init__(*args, **kwargs)  # the template parameters: see TemplateHost
         wp.init()
         self.device = wp.get_device(device) if device is not None else wp.get_preferred_device()
@@ -128,6 +133,11 @@ class WarpSimulator(TemplateHost):
         # The NXN broadphase's pair list cut to the pairs a batch can collide (`warp_program.PairList`);
         # False: every pair MuJoCo Warp's filter keeps (for measuring).
         self.cut_pairs = cut_pairs
+        # MuJoCo Warp's opt.deterministic for every program (mjxevo.config.GPU_DETERMINISM names the flags).
+        if determinism not in GPU_DETERMINISM:
+            raise ValueError(f"gpu_determinism {determinism!r}: allowed {', '.join(GPU_DETERMINISM)}")
+        self.determinism = determinism
+        self.determinism_flags = functools.reduce(operator.or_, (int(mjw.DeterminismType[f]) for f in GPU_DETERMINISM[determinism]), 0)
         self._layouts: dict[Template, _Layout] = {}
         self._programs: dict[tuple, Program] = {}  # least recently used first
         self.max_programs = 4  # device memory: older templates' programs are rebuilt if needed

@@ -191,6 +191,7 @@ class PairList:
     captured graphs read the same arrays); a batch that needs more than ``capacity`` pairs
     needs a program built for it (`fits`)."""
 
+    COLUMNS = ("nxn_geom_pair_filtered", "nxn_pairid_filtered", "nxn_geom_pair_body")
     SLACK = 0.25  # capacity above the batch's need: the next bodies of a template need a few % more or less
     GROWTH = 1.5  # a program built again for a batch that needs more holds at least this much more than before
 
@@ -198,8 +199,10 @@ class PairList:
         """``margins``: the geom_margin rows of the first batch (None: keep the whole list);
         ``anticipated``: those of the bodies the template was grown for; ``before``: the
         capacity of the program this one replaces."""
-        self.geom_pair = model.nxn_geom_pair_filtered.numpy()
-        self.pairid = model.nxn_pairid_filtered.numpy()
+        # The list's parallel arrays, cut and rewritten together: the geom pairs, their pair ids and
+        # (MuJoCo Warp 4.2) a body pair per entry, read by its sleep culling (off here, kept consistent).
+        self.columns = {name: getattr(model, name).numpy() for name in self.COLUMNS if hasattr(model, name)}
+        self.geom_pair = self.columns["nxn_geom_pair_filtered"]
         full = len(self.geom_pair)
         # The batch's need with room, or what the template's growth anticipated (its bodies to come);
         # geometric growth: a program is built again at most a few times, however its bodies change.
@@ -211,8 +214,8 @@ class PairList:
         self.written: np.ndarray | None = None  # the entries of the full list in the program's list now
         if self.capacity < full:
             device = model.nxn_geom_pair_filtered.device
-            model.nxn_geom_pair_filtered = wp.array(self.geom_pair[: self.capacity], dtype=wp.vec2i, device=device)
-            model.nxn_pairid_filtered = wp.array(self.pairid[: self.capacity], dtype=wp.vec2i, device=device)
+            for name, column in self.columns.items():
+                setattr(model, name, wp.array(column[: self.capacity], dtype=wp.vec2i, device=device))
             self.written = np.arange(self.capacity)
         self.model = model
 
@@ -242,8 +245,8 @@ class PairList:
         entries = np.concatenate([chosen, np.flatnonzero(~need)[: self.capacity - len(chosen)]])
         if np.array_equal(entries, self.written):
             return
-        self.model.nxn_geom_pair_filtered.assign(self.geom_pair[entries])
-        self.model.nxn_pairid_filtered.assign(self.pairid[entries])
+        for name, column in self.columns.items():
+            getattr(self.model, name).assign(column[entries])
         self.written = entries
 
 
@@ -272,6 +275,7 @@ class Program:
         with self.scope():
             self.model = mjw.put_model(ref, batch_sizes={f: nworld for f in layout.fields})
             self.model.opt.warn_overflow = 0  # overflows are read from data.overflow, not printed per step
+            self.model.opt.deterministic = sim.determinism_flags  # contacts sorted, canonical rows, ... (GPU_DETERMINISM)
             # Box-box pairs (robot boxes on the hills' ridge boxes) by MuJoCo Warp's box-box
             # primitive, as MuJoCo C collides them, instead of its default GJK/EPA multi-contact:
             # this matches C to 1e-4 m where the default parted by centimetres (docs/design.md).

@@ -70,3 +70,4 @@ class ProgramHost(Protocol):
     derive_on_device: bool
     capture: bool
     cut_pairs: bool
+    determinism_flags: int  # MuJoCo Warp's opt.deterministic
