@@ -26,7 +26,7 @@ for step in "$@"; do
       if [ ! -d /tmp/site/warp ]; then
         w=/tmp/${WARP_WHEEL:-warp_lang-1.20.0-py3-none-manylinux_2_28_x86_64.whl}
         cat /tmp/parts/part* > $w && sha256sum $w | cut -c1-16 | tee -a "$OUT/log.txt"
-        python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --target /tmp/site $w $(ls .whl/*.whl /tmp/parts/*.whl 2>/dev/null) 2>&1 | tail -3
+        python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --target /tmp/site $w $(ls .whl/*.whl 2>/dev/null || ls /tmp/parts/*.whl) 2>&1 | tail -3
       fi
       [ -f .wcache/warp-cache.tgz ] && [ ! -d /tmp/warp-cache ] && tar xzf .wcache/warp-cache.tgz -C /tmp
       python3 -c "import warp, mujoco, mujoco.mjx; print('warp', warp.__version__, 'mujoco', mujoco.__version__)" 2>&1 | tail -1 | tee -a "$OUT/log.txt" ;;

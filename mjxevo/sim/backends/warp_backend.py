@@ -66,8 +66,8 @@ def per_body_fields(m: mujoco.MjModel) -> tuple[str, ...]:
     """The fields that get one row per world for models of this template."""
     names = []
     for name in _world_fields():
-        if not name.startswith(_PER_BODY_GROUPS) or name in _VISUAL:
-            continue
+        if not name.startswith(_PER_BODY_GROUPS) or name in _VISUAL + _UNUSED_DIFFERENCES:
+            continue  # (MuJoCo Warp 4.2 gives dof_length a world axis; unused here, it stays the template's)
         value = getattr(m, name, None)
         if value is not None and np.size(value) and np.issubdtype(np.asarray(value).dtype, np.floating):
             names.append(name)
