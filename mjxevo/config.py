@@ -191,7 +191,7 @@ GPU_DETERMINISM: dict[str, tuple[str, ...]] = {
     "on": ("CONTACTS", "CONSTRAINT"),
     "all": ("CONTACTS", "CONSTRAINT", "ATOMICS"),
 }
-DEFAULT_GPU_DETERMINISM = "off"
+DEFAULT_GPU_DETERMINISM = "on"  # 1.2x the step of "off" on an H100, and runs that repeat (bench/RESULTS.md, 2026-12-25)
 
 
 @dataclass(frozen=True)

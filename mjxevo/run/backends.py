@@ -16,7 +16,9 @@ reproduces its results (`backend_state`, `restore_backend`).
 from __future__ import annotations
 
 import dataclasses
+import os
 import sys
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -68,6 +70,32 @@ def initial_bodies(cfg: RunConfig) -> list[Body]:
     return initial_population(generation_rng(cfg.seed, 0), cfg.evolve.population, cfg.body, cfg.control.n_controllers)
 
 
+XLA_DETERMINISTIC = "--xla_gpu_deterministic_ops=true"
+
+
+def deterministic_learners(configs: list[RunConfig]) -> None:
+    """The learners' JAX computations on a GPU made run-to-run deterministic (XLA's deterministic
+    ops: no float atomics in its reductions and scatters) when a run asks for determinism.  MuJoCo
+    Warp's flags alone left BO runs of a study apart on the card (smoke.toml twice on an H100,
+    2026-12-25: its B=1 runs, which learn nothing, equal; B=5 runs differing in a few samples:
+    bench/RESULTS.md).  XLA reads its flags when JAX starts its backends, so this must run before
+    anything asks JAX for a device; where JAX has started already, it warns instead."""
+    if all(cfg.gpu_determinism == "off" for cfg in configs) or XLA_DETERMINISTIC.split("=")[0] in os.environ.get("XLA_FLAGS", ""):
+        return
+    if "jax" in sys.modules:
+        try:
+            from jax._src import xla_bridge  # JAX is loaded already here; its private flag is the only way to ask
+
+            started = xla_bridge.backends_are_initialized()
+        except (ImportError, AttributeError):
+            started = True
+        if started:
+            warnings.warn(f"gpu_determinism: JAX started before {XLA_DETERMINISTIC} could be set; the learners on a GPU "
+                          "may not repeat bit for bit (set XLA_FLAGS before starting)", RuntimeWarning, stacklevel=2)
+            return
+    os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {XLA_DETERMINISTIC}".strip()
+
+
 def sim_settings(cfg: RunConfig) -> SimSettings:
     return SimSettings(cfg.body, cfg.terrain, C.physics_preset(cfg.physics), cfg.control, cfg.fitness, cfg.gpu_determinism)
 
@@ -95,6 +123,7 @@ def decide_backends(configs: list[RunConfig], folders: list[Path], batch: int, h
     """Each config with its backend resolved (never auto; hybrid with its gpu_share), decided
     once per distinct request: as asked, as the runs' databases store it, or by calibrating
     this machine on the runs' own bodies (cached in ``cache_dir``); says which and why."""
+    deterministic_learners(configs)
     out = list(configs)
     requests: dict[tuple, list[int]] = {}
     for i, cfg in enumerate(configs):
@@ -181,6 +210,7 @@ def build_backends(configs: list[RunConfig], workers: int | None = None, devices
     generation of every run at once; its largest rollout holds every run's initial
     population, so that generation 0's step is one rollout too.  Configs not yet resolved are
     resolved first (`stream_configs`)."""
+    deterministic_learners(configs)
     if any(c.backend == "auto" or (c.backend == "hybrid" and c.gpu_share is None) for c in configs):
         configs = stream_configs(configs, cache_dir=cache_dir, workers=workers, quiet=quiet)
     settings = [sim_settings(c) for c in configs]

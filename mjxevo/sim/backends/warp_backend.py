@@ -29,7 +29,7 @@ import numpy as np
 import warp as wp
 
 from mjxevo.body.genotype import Body
-from mjxevo.config import GPU_DETERMINISM
+from mjxevo.config import DEFAULT_GPU_DETERMINISM, GPU_DETERMINISM
 from mjxevo.sim.templates.template import Template
 from mjxevo.sim.templates.template_host import RowField, TemplateHost, distinct, padded_rows
 from mjxevo.sim.templates.writer import PARKED_MARGIN
@@ -112,7 +112,7 @@ class WarpSimulator(TemplateHost):
     """
 
     def __init__(self, *args, device: str | None = None, ticks_per_graph: int | None = None, capture: bool = True, broadphase: str | None = None,
-                 derive_on_device: bool | None = None, cut_pairs: bool = True, determinism: str = "off", **kwargs):
+                 derive_on_device: bool | None = None, cut_pairs: bool = True, determinism: str = DEFAULT_GPU_DETERMINISM, **kwargs):
         super().__init__(*args, **kwargs)  # the template parameters: see TemplateHost
         wp.init()
         self.device = wp.get_device(device) if device is not None else wp.get_preferred_device()
