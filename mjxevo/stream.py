@@ -40,7 +40,7 @@ from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
-from mjxevo.audit import Auditor  # each finished run's physics audit, in the background on its backend's MuJoCo C pool
+from mjxevo.rescore import RunEnd  # each finished run's physics audit and re-scored populations, in the background on its backend's MuJoCo C pool
 from mjxevo.run.backends import backend_state, build_backends, restore_backend, stream_backends
 from mjxevo.run.config import RunConfig
 from mjxevo.run.generation import GenerationPlan, GenerationRecord, commit_generation, evaluations_per_body, learning_steps, plan_generation, record_generation, row_backends, write_generation
@@ -185,7 +185,7 @@ class Stream:
     never of timing, so a run computes what it computes in any stream of the same runs.
     """
 
-    auditor = None  # a `mjxevo.audit.Auditor`: audits each run as it finishes (run_stream sets it)
+    auditor = None  # a `mjxevo.rescore.RunEnd`: audits and re-scores each run as it finishes (run_stream sets it)
 
     def __init__(self, runs: list[StreamRun], progress: StreamProgress | None = None, writer: Writer | None = None,
                  overlap: bool = True):
@@ -410,7 +410,7 @@ def run_stream(entries: list[tuple[RunConfig, Path]], resume: bool = True, worke
             restore_backend(backend, max(saved, key=lambda c: int(c.get("template_growths", 0)), default=None))
         writer = Writer()
         stream = Stream([StreamRun(s, b) for s, b in zip(states, backends)], progress, writer)
-        stream.auditor = Auditor(workers, quiet)
+        stream.auditor = RunEnd(workers, quiet)  # the audit (mjxevo.audit) and the re-score (mjxevo.rescore)
         try:
             stream.run()
             stream.auditor.close()  # waits for the audits of the last runs

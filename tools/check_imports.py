@@ -51,6 +51,7 @@ FLOORS: list[tuple[str, ...]] = [
     ("mjxevo.store",),  # a run's database
     ("mjxevo.analysis",),  # read-only views of stored runs
     ("mjxevo.audit",),  # re-simulating a run's elites (reads stored runs, runs the CPU simulator)
+    ("mjxevo.rescore",),  # re-simulating whole populations under reference, beside the audit (uses its pool helpers)
     # A run's rooms (mjxevo/run/): each stands on the ones before it.
     ("mjxevo.run.config",),  # RunConfig, the flags and the --config file
     ("mjxevo.run.state", "mjxevo.run.progress"),  # a run's folder, database meta and checkpoints; progress lines

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
-from mjxevo.audit import at_end  # each finished run's physics audit, on the backend's MuJoCo C pool
+from mjxevo.rescore import at_end  # each finished run's physics audit and re-scored populations, on the backend's MuJoCo C pool
 from mjxevo.run.backends import backend_state, group_backend, restore_backend
 from mjxevo.run.config import RunConfig
 from mjxevo.run.generation import commit_generation, evaluate_group, evaluations_per_body, plan_generation, row_backends

@@ -44,6 +44,7 @@ from mjxevo.store.schema import (
     BEST_PER_GENERATION_SQL,
     DETERMINISTIC_TABLES,
     INDIVIDUAL_COLUMNS,
+    RESCORE_COLUMNS,
     SCHEMA_SQL,
     SCHEMA_VERSION,
     STATS_COLUMNS,
@@ -270,7 +271,7 @@ class RunDatabase:
             self.conn.execute(
                 "DELETE FROM samples WHERE individual_id IN (SELECT id FROM individuals WHERE generation > ?)", (g,)
             )
-            for table in ("individuals", "population", "generations", "timing", "audit", "audit_runs"):
+            for table in ("individuals", "population", "generations", "timing", "audit", "audit_runs", "rescore", "rescore_runs"):
                 self.conn.execute(f"DELETE FROM {table} WHERE generation > ?", (g,))
 
     def write_audit(self, generation: int, rows: list[dict], settings: dict, wall_s: float | None = None, workers: int | None = None) -> None:
@@ -287,6 +288,25 @@ class RunDatabase:
                 [(int(generation), int(r["individual_id"]), int(r["rank"]), *(_real(r.get(c)) for c in AUDIT_COLUMNS[2:])) for r in rows])
             self.conn.execute("INSERT INTO audit_runs(generation, settings, wall_s, workers) VALUES (?, ?, ?, ?)",
                               (int(generation), json.dumps(settings, sort_keys=True), _real(wall_s), None if workers is None else int(workers)))
+
+    def plan_rescore(self, generation: int, purpose: str, members: int, settings: dict) -> None:
+        """Record that ``generation``'s population of ``members`` is re-scored (`mjxevo.rescore`),
+        and why; kept when already there (a resumed re-score keeps its plan and rows)."""
+        with self._transaction():
+            self.conn.execute("INSERT OR IGNORE INTO rescore_runs(generation, purpose, members, settings) VALUES (?, ?, ?, ?)",
+                              (int(generation), purpose, int(members), json.dumps(settings, sort_keys=True)))
+
+    def write_rescore_rows(self, generation: int, rows: list[dict]) -> None:
+        """Store re-scored members of ``generation`` in one transaction; a member already
+        stored keeps its row (each one is simulated once)."""
+        for r in rows:
+            unknown = set(r) - set(RESCORE_COLUMNS)
+            if unknown:
+                raise ValueError(f"unknown rescore keys {sorted(unknown)}: allowed {', '.join(RESCORE_COLUMNS)}")
+        with self._transaction():
+            self.conn.executemany(
+                f"INSERT OR IGNORE INTO rescore(generation, {', '.join(RESCORE_COLUMNS)}) VALUES ({', '.join('?' * (1 + len(RESCORE_COLUMNS)))})",
+                [(int(generation), int(r["individual_id"]), int(r["position"]), *(_real(r.get(c)) for c in RESCORE_COLUMNS[2:])) for r in rows])
 
     # ---- reading ---------------------------------------------------------------------
     def last_complete_generation(self) -> int | None:

@@ -32,8 +32,19 @@ fitness per generation; mjxevo.store.database reads and writes them.
   seconds).  Added without a schema version change: ``CREATE TABLE IF NOT EXISTS`` adds
   them to an older database when it is next opened, and readers of a database opened
   read-only check that they exist.
+- ``rescore`` (issue 36, `mjxevo.rescore`): whole populations re-scored under the
+  ``reference`` preset by MuJoCo C, each member with its learned controller: per
+  (``generation``, ``individual_id``) its ``position`` in that generation's population, its
+  ``stored`` fitness (the run's physics) and its ``reference`` fitness with the CPU seconds it
+  took (``reference_cpu_s``); ``rescore_runs(generation, purpose, members, settings)``: which
+  generations are re-scored and why (``claims``: the first generation with the claims'
+  evaluation count, figure 3's; ``last``: the run's last generation), how many members the
+  population has (complete when it has as many ``rescore`` rows) and the physics (JSON).
+  Written row by row as the simulations finish, so that a killed re-score resumes with the
+  rows it lacks.  Non-deterministic (CPU seconds); added like the audit tables, without a
+  schema version change.
   Two runs with the same seed and configuration give identical rows in every other table
-  (``dump_deterministic``); only ``timing`` and the audit tables may differ.
+  (``dump_deterministic``); only ``timing``, the audit and the rescore tables may differ.
 """
 
 SCHEMA_VERSION = 1
@@ -109,9 +120,24 @@ CREATE TABLE IF NOT EXISTS audit_runs (
     wall_s     REAL,
     workers    INTEGER
 );
+CREATE TABLE IF NOT EXISTS rescore (
+    generation      INTEGER NOT NULL,
+    individual_id   INTEGER NOT NULL,
+    position        INTEGER NOT NULL,
+    stored          REAL,
+    reference       REAL,
+    reference_cpu_s REAL,
+    PRIMARY KEY (generation, individual_id)
+);
+CREATE TABLE IF NOT EXISTS rescore_runs (
+    generation INTEGER PRIMARY KEY,
+    purpose    TEXT,
+    members    INTEGER,
+    settings   TEXT
+);
 """
 
-TABLES = ("meta", "individuals", "samples", "population", "generations", "timing", "audit", "audit_runs")
+TABLES = ("meta", "individuals", "samples", "population", "generations", "timing", "audit", "audit_runs", "rescore", "rescore_runs")
 DETERMINISTIC_TABLES = ("meta", "individuals", "samples", "population", "generations")
 
 BEST_PER_GENERATION_SQL = (
@@ -140,3 +166,4 @@ STATS_COLUMNS = ("evaluations", "bodies", "best_fitness", "mean_fitness", "media
 TIMING_COLUMNS = ("wall_s", "evals_per_s", "compiles")
 AUDIT_COLUMNS = ("individual_id", "rank", "stored", "replay", "own_perturbed", "reference",
                  "replay_cpu_s", "own_perturbed_cpu_s", "reference_cpu_s")
+RESCORE_COLUMNS = ("individual_id", "position", "stored", "reference", "reference_cpu_s")
