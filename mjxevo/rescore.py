@@ -58,9 +58,10 @@ from mjxevo.sim.backends.cpu import CpuJob, CpuPool
 
 CLAIMS_EVALUATIONS = 100_000  # SPEC 7: figure 3 and the claims are taken after 100,000 function evaluations
 PURPOSES = ("claims", "last")
-# A test hook, read once per process: after this many rows stored, the process kills itself
-# with SIGKILL (what `kill -9` does), so that a test interrupts a re-score at a known row
-# instead of guessing it from timing.
+# A test hook, read once per process: when this many simulations have finished in this process
+# (their results in hand, the last one not yet stored), it kills itself with SIGKILL (what
+# `kill -9` does), so that a test interrupts a re-score at a known member instead of guessing
+# it from timing.
 KILL_AFTER_ROWS_ENV = "MJXEVO_TEST_KILL_AFTER_RESCORE_ROWS"
 DB_CATCH_UP_S = 60.0  # how long `close` waits for a stream's writer to commit a finished run's last generation
 
@@ -163,16 +164,16 @@ def load(conn: sqlite3.Connection, generation: int) -> dict | None:
 
 
 class _KillHook:
-    """`KILL_AFTER_ROWS_ENV`: SIGKILL this process once that many rows are stored (tests only)."""
+    """`KILL_AFTER_ROWS_ENV`: SIGKILL this process when that many simulations have finished (tests only)."""
 
     def __init__(self):
         value = os.environ.get(KILL_AFTER_ROWS_ENV)
         self.after = int(value) if value else None
-        self.stored = 0
+        self.finished = 0
 
-    def count(self, n: int) -> None:
-        self.stored += n
-        if self.after is not None and self.stored >= self.after:
+    def finish(self) -> None:
+        self.finished += 1
+        if self.after is not None and self.finished >= self.after:
             sys.stderr.flush()
             os.kill(os.getpid(), signal.SIGKILL)
 
@@ -237,7 +238,9 @@ class Rescorer:
         if workers is None:  # one worker: in this process, now, a row stored after each simulation
             cpu._init_worker(pool.settings)
             for generation, m in plan:
-                self._store(state, generation, m, _timed_job(reference_job(phys, m)))
+                result = _timed_job(reference_job(phys, m))
+                self._kill.finish()
+                self._store(state, generation, m, result)
             return
         for generation, m in plan:
             self.pending.append({"state": state, "generation": generation, "member": m,
@@ -246,7 +249,6 @@ class Rescorer:
     def _store(self, state, generation: int, m: Member, result: tuple) -> None:
         state.db.write_rescore_rows(generation, [row(m, result)])
         self.simulated += 1
-        self._kill.count(1)
 
     def poll(self, wait: bool = False) -> None:
         """Start the runs whose database caught up; store every simulation that is done
@@ -261,7 +263,9 @@ class Rescorer:
         left = []
         for p in self.pending:
             if wait or p["handle"].ready():
-                self._store(p["state"], p["generation"], p["member"], p["handle"].get())
+                result = p["handle"].get()
+                self._kill.finish()
+                self._store(p["state"], p["generation"], p["member"], result)
             else:
                 left.append(p)
         self.pending = left
