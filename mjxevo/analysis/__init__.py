@@ -1,5 +1,6 @@
 """Numbers of a study from its run databases (pure numpy/scipy/sqlite3; no plotting, no pandas)."""
 
+from mjxevo.analysis.claims import CLAIMS, Claim, claims_table, judge
 from mjxevo.analysis.data import RunData, best_individual, connect_ro, find_runs, load_run
 from mjxevo.analysis.stats import (
     PAPER_EVALUATIONS,
@@ -12,11 +13,12 @@ from mjxevo.analysis.stats import (
     mean_std_curve,
     rank_tests,
     run_summary,
+    smallest_p,
     terrain_description,
 )
 
 __all__ = [
-    "PAPER_EVALUATIONS", "RunData", "best_individual", "best_per_experiment", "connect_ro", "curves_by_budget",
+    "CLAIMS", "Claim", "PAPER_EVALUATIONS", "claims_table", "judge", "smallest_p", "RunData", "best_individual", "best_per_experiment", "connect_ro", "curves_by_budget",
     "curves_by_experiment", "experiment_settings", "find_runs", "fitness_at_evaluations", "generation_at_evaluations", "load_run",
     "mean_std_curve", "rank_tests", "run_summary", "terrain_description",
 ]

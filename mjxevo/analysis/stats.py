@@ -90,8 +90,22 @@ def fitness_at_evaluations(runs: list[RunData], target: float = PAPER_EVALUATION
     return {"target": float(target), "effective": effective, "note": note, "values": values}
 
 
+def mannwhitney_p(xa, xb) -> float:
+    """Two-sided Mann-Whitney U p-value (the report's rank test)."""
+    return float(sps.mannwhitneyu(np.asarray(xa, float), np.asarray(xb, float), alternative="two-sided").pvalue)
+
+
+def smallest_p(n_a: int, n_b: int) -> float:
+    """The smallest two-sided p `mannwhitney_p` can give for samples of n_a and n_b (complete
+    separation, no ties; the same method scipy picks for real samples of those sizes)."""
+    if n_a < 1 or n_b < 1:
+        return float("nan")
+    return mannwhitney_p(np.arange(n_a), np.arange(n_a, n_a + n_b))
+
+
 def rank_tests(at_evals: dict) -> list[dict]:
-    """Two-sided Mann-Whitney U and Wilcoxon rank-sum tests between every pair of budgets per terrain."""
+    """Two-sided Mann-Whitney U and Wilcoxon rank-sum tests between every pair of budgets per
+    terrain, with the smallest Mann-Whitney p their n can reach (`smallest_p`)."""
     out = []
     for env, by_budget in at_evals["values"].items():
         for a, b in combinations(sorted(by_budget), 2):
@@ -99,7 +113,8 @@ def rank_tests(at_evals: dict) -> list[dict]:
             xb = np.array([v["mean_fitness"] for v in by_budget[b]])
             row = {"env": env, "budget_a": a, "budget_b": b, "n_a": len(xa), "n_b": len(xb),
                    "median_a": float(np.median(xa)), "median_b": float(np.median(xb)),
-                   "mannwhitney_u": None, "mannwhitney_p": None, "ranksums_z": None, "ranksums_p": None}
+                   "mannwhitney_u": None, "mannwhitney_p": None, "ranksums_z": None, "ranksums_p": None,
+                   "smallest_p": smallest_p(len(xa), len(xb))}
             if len(xa) and len(xb):
                 mw = sps.mannwhitneyu(xa, xb, alternative="two-sided")
                 rs = sps.ranksums(xa, xb)
