@@ -61,7 +61,7 @@ FLOORS: list[tuple[str, ...]] = [
     ("mjxevo.run",),  # the command line (cli, __main__) and the package that re-exports the rooms
     ("mjxevo.stream_progress", "mjxevo.study_plan"),  # a stream's progress line; a study file -> its groups
     ("mjxevo.stream", "mjxevo.study"),  # many runs in one stream; a study's groups
-    ("mjxevo.audit_report", "mjxevo.report", "mjxevo.render", "mjxevo.export"),  # what people read of finished runs
+    ("mjxevo.audit_report", "mjxevo.rescore_report", "mjxevo.report", "mjxevo.render", "mjxevo.export"),  # what people read of finished runs
 ]
 
 # Pairs of modules that import each other today, each through an annotation import under
