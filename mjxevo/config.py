@@ -211,6 +211,13 @@ class LearnConfig:
         """Vectors per body its learning's first step evaluates: all its Latin-hypercube rows (SPEC 4), or 1 without any."""
         return 1 if self.learner == "evosearch" else max(1, initial_design_rows(self.budget))
 
+    @property
+    def sequential_steps(self) -> int:
+        """Sequential steps of a body's learning: its evaluations, its Latin-hypercube rows
+        counted as one step (B=30: 28, B=50: 46; B=1 and evosearch: 1)."""
+        evaluations = 1 if self.learner == "evosearch" else self.budget
+        return evaluations - (self.first_step_rows - 1)
+
 
 def initial_design_rows(budget: int) -> int:
     """SPEC 4: a BO run of ``budget`` evaluations starts with max(1, B // 10) Latin-hypercube rows (none for B = 1)."""

@@ -74,9 +74,8 @@ def bo_config(cfg: LearnConfig) -> bo.BOConfig:
 
 def learning_steps(cfg: LearnConfig) -> int:
     """Sequential steps of a body's learning: its evaluations, its Latin-hypercube rows
-    counted as one step (B=30: 28, B=50: 46; B=1 and evosearch: 1)."""
-    evaluations = 1 if cfg.learner == "evosearch" else cfg.budget
-    return evaluations - (cfg.first_step_rows - 1)
+    counted as one step (B=30: 28, B=50: 46; B=1 and evosearch: 1): `LearnConfig.sequential_steps`."""
+    return cfg.sequential_steps
 
 
 def chunk_slices(n_bodies: int, size: int) -> list[slice]:

@@ -73,6 +73,17 @@ EXIT_USAGE = 2
 
 
 SCHEDULES = ("stream", "groups")
+PAPER_STUDY = Path(__file__).resolve().parents[1] / "experiments" / "paper.toml"  # in a clone of the repository
+# The steady step of a study's stream on the card, by bodies per step: what the dry run's
+# projection multiplies a study's chain by.  900: paper.toml's 90 runs x 10 offspring on
+# MuJoCo Warp (bundled in mujoco-mjx 3.17) on one H100, bench/bench_gpu_step.py on
+# bench/paper-steady.toml, 5.57-5.86 s wall per step (the slowest taken), 2026-12-24
+# (../shared/measurements/gpu-step-h100-2026-12-24.json).  A width not measured is projected at
+# the widest measured one below it, as a lower bound ("at least"); 1,800 (paper10.toml) is
+# measured by bench_gpu_step --study bench/paper10-steady.toml.
+STEADY_STEP_S: dict[int, tuple[float, str]] = {
+    900: (5.86, "MuJoCo Warp on one H100, bench_gpu_step 2026-12-24"),
+}
 
 
 class GroupsFailed(Exception):
@@ -180,6 +191,57 @@ def describe(out: Path, groups: list[Group]) -> str:
     return "\n".join(lines)
 
 
+def chain(groups: list[Group], out: Path | None = None) -> dict:
+    """The stream's sequential chain: the most steps any unfinished run still needs (its
+    generations one after another, each its learning's sequential steps; a generation's
+    chunks run side by side), which runs have it, and the bodies per step while every
+    unfinished run is in flight.  ``out`` None: every run from the start."""
+    steps, longest, width = 0, [], 0
+    for g in groups:
+        for cfg in g.runs:
+            done = 0 if out is None else completed_generations(out / g.name / cfg.name / "run.sqlite")
+            left = max(0, cfg.generations + 1 - done) * cfg.learn.sequential_steps
+            if left == 0:
+                continue
+            width += cfg.evolve.offspring
+            if left > steps:
+                steps, longest = left, []
+            if left == steps and g.name not in longest:
+                longest.append(g.name)
+    return {"steps": steps, "groups": longest, "bodies_per_step": width}
+
+
+def projected_hours(c: dict) -> tuple[float | None, str]:
+    """(hours, how): the chain times the steady step measured at its width (`STEADY_STEP_S`),
+    or at the widest measured width below it (a lower bound, said so); None without one."""
+    widths = [w for w in sorted(STEADY_STEP_S) if w <= c["bodies_per_step"]]
+    if not c["steps"] or not widths:
+        return None, "no steady step measured at or below this width"
+    seconds, where = STEADY_STEP_S[widths[-1]]
+    exact = widths[-1] == c["bodies_per_step"]
+    how = (f"{c['steps']:,} steps x {seconds:g} s, the steady step at {widths[-1]:,} bodies ({where})" if exact else
+           f"at least {c['steps']:,} steps x {seconds:g} s, the steady step at {widths[-1]:,} bodies ({where}); "
+           f"at {c['bodies_per_step']:,} not measured yet")
+    return c["steps"] * seconds / 3600, how
+
+
+def projection_lines(study_path: Path, groups: list[Group], out: Path) -> list[str]:
+    """The dry run's chain and projected time on the card, and paper.toml's beside them."""
+    c = chain(groups, out)
+    hours, how = projected_hours(c)
+    lines = [f"chain: {c['steps']:,} sequential steps ({', '.join(c['groups']) or 'nothing left'}); "
+             f"{c['bodies_per_step']:,} bodies per step while every unfinished run is in flight",
+             "projected on the card: " + (f"{'>= ' if how.startswith('at least') else ''}{hours:.1f} h ({how}; the first generations' wider "
+                                          "steps and the last runs' narrower ones are not counted: bench/bench_stream.py replays the schedule)"
+                                          if hours is not None else how)]
+    if PAPER_STUDY.exists() and Path(study_path).resolve() != PAPER_STUDY:
+        p = chain(plan_study(load_study(PAPER_STUDY), str(PAPER_STUDY)))
+        p_hours, p_how = projected_hours(p)
+        lines.append(f"paper.toml beside it (from the start): chain {p['steps']:,} steps, {p['bodies_per_step']:,} bodies per step, "
+                     + (f"projected {'>= ' if p_how.startswith('at least') else ''}{p_hours:.1f} h" if p_hours is not None else p_how))
+    return lines
+
+
 def run_study(study_path: Path, out: Path, ray_address: str | None = None, cpus_per_group: int = 1,
               quiet: bool = False, dry_run: bool = False, schedule: str = "stream", resume: bool = False,
               audit: str | None = None) -> list[dict]:
@@ -192,6 +254,8 @@ def run_study(study_path: Path, out: Path, ray_address: str | None = None, cpus_
             todo = [cfg for g in groups for cfg in g.runs if run_status(out, g, cfg) != "done"]
             print(f"schedule stream: {len(todo)} unfinished runs in one stream, {sum(c.evolve.offspring for c in todo)} bodies per step "
                   f"while all are in flight")
+            for line in projection_lines(study_path, groups, out):
+                print(line)
         return []
     if resume and not (out / "study.toml").exists():
         raise UsageError(f"--resume: {out} holds no study (no study.toml); run without --resume to start it")

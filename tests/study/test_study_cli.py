@@ -31,6 +31,31 @@ def test_paper_study_plan():
     assert {r.seed for r in runs} == set(range(5))
 
 
+def test_paper10_is_paper_with_ten_seeds_and_its_dry_run_projects_it_beside_paper(tmp_path, capsys):
+    """paper10.toml: paper.toml's 18 experiments with seeds 0-9 (180 runs; seeds 0-4 are
+    paper.toml's runs, config for config).  Its dry run states the chain, B=50's 496
+    generations x 46 sequential steps (50 evaluations, the 5 Latin-hypercube rows in one) =
+    22,816, the same as paper.toml's, 1,800 bodies per step against paper.toml's 900, a projected
+    time, and paper.toml's beside it.
+
+    Catches: another seed range or any other difference from paper.toml; a chain counted in
+    evaluations (496 x 50 = 24,800) or over one group; the width of one run or one group; no
+    projection, or none for paper.toml beside it."""
+    paper = [r for g in study.plan_study(study.load_study(ROOT / "experiments" / "paper.toml")) for r in g.runs]
+    ten = [r for g in study.plan_study(study.load_study(ROOT / "experiments" / "paper10.toml")) for r in g.runs]
+    assert len(ten) == 180 and {r.seed for r in ten} == set(range(10))
+    assert [r for r in ten if r.seed < 5] == paper
+    assert study.main([str(ROOT / "experiments" / "paper10.toml"), "--out", str(tmp_path / "s"), "--dry-run"]) == 0
+    out = capsys.readouterr().out
+    assert "chain: 22,816 sequential steps (flat-b50, hills-b50); 1,800 bodies per step" in out
+    step_900 = study.STEADY_STEP_S[900][0]  # measured on the card (not a SPEC number); 1,800 may be measured later
+    widest = max(w for w in study.STEADY_STEP_S if w <= 1800)
+    bound = "" if widest == 1800 else ">= "
+    assert f"projected on the card: {bound}{22816 * study.STEADY_STEP_S[widest][0] / 3600:.1f} h (" in out
+    assert f"paper.toml beside it (from the start): chain 22,816 steps, 900 bodies per step, projected {22816 * step_900 / 3600:.1f} h" in out
+    assert not (tmp_path / "s").exists()
+
+
 def test_paper_as_run_plan_has_150k_evaluations():
     groups = study.plan_study(study.load_study(ROOT / "experiments" / "paper-as-run.toml"))
     runs = [r for g in groups for r in g.runs]
