@@ -62,6 +62,7 @@ the measured runs' handles where the subset has fewer).
     python bench/bench_stream.py --backends warp,mujoco --workers 16 --out /tmp/out/stream-gpu.json   # GPU host
     WARP_CACHE_PATH=/tmp/warp-cache nice -n 5 python bench/bench_stream.py --backends warp --seeds 0 --reps 1 \
         --gpu-figures bench/gpu/stream-h200-2026-12-16.json --out bench/stream-host-cpu.json   # CPU host, GPU rollouts
+    python bench/bench_stream.py --replay bench/stream-host-cpu-session6.json --out bench/stream-replay-paper10.json   # re-project only
 
 Prints tables and writes JSON.
 """
@@ -753,6 +754,68 @@ def project_stream(configs, rollout, batch_host, learn: dict, host: dict, overla
 # ---- driver ---------------------------------------------------------------------------------------
 
 
+def project_studies(studies: list[Path], planned: dict, rollouts: dict, buckets, concurrent: bool, host: dict, learn: dict,
+                    dispatch: dict, overlap: list[str], duration: float, backend: str) -> dict:
+    """Both schedules of every study replayed with one set of figures (``planned``: configs
+    already planned, by study file)."""
+    # The device part of each rollout: the GPU figures' (or this machine's) step less its
+    # measured batch-joining host part, which the projection counts as host work instead.
+    points = sorted((v["batch"], v["s30"] - v.get("host_s", 0.0)) for v in rollouts["stream"].values())
+    rollout = rollout_model(points, buckets)
+    window = rollout if concurrent else rollout_model(points, buckets, last_only=True)
+    batch_host = batch_model(host["device_batch_s"], buckets)
+    group_sim = {env: v["s30"] for env, v in rollouts["groups"].items()}
+    projections = {}
+    for study in studies:
+        configs = planned.get(study) or plan(study, None, duration, backend)
+        entry = {"runs": len(configs), "bodies_per_step": sum(c.evolve.offspring for c in configs)}
+        try:
+            entry.update(project_groups(configs, group_sim, learn, host["per_budget"]))
+        except KeyError as e:  # a lockstep group wider than the learner chunks measured (paper10: 300)
+            entry.update(groups={}, groups_hours=float("nan"), groups_missing=f"no learner figure {e} for its lockstep groups")
+        for mode in overlap:
+            entry[f"overlap {mode}"] = project_stream(configs, rollout, batch_host, learn, host, mode == "on", window, dispatch)
+        if host.get("per_budget_late"):  # every generation as costly as one of late bodies (default max-size: an upper bound)
+            late = dict(host, per_budget={b: {**v, **host["per_budget_late"].get(b, {})} for b, v in host["per_budget"].items()})
+            entry["overlap on, late bodies"] = project_stream(configs, rollout, batch_host, learn, late, True, window, dispatch)
+        projections[study.stem] = entry
+    return projections
+
+
+def replay(path: Path, studies: list[Path], overlap: list[str]) -> list[dict]:
+    """The studies projected again with the figures a bench_stream JSON stored (its rollouts,
+    learner steps and host work; nothing measured here): e.g. paper10.toml with figures
+    measured on paper.toml's runs.  Its rollouts beyond the measured batches come from the
+    model (`rollout_model`: the largest bucket's rollouts, the rest padded up; MuJoCo C: linear),
+    not from a measurement at that width."""
+    data = json.loads(Path(path).read_text())
+    out = []
+    for r in data["results"]:
+        rollouts = r["gpu_figures"]["sim"] if r.get("gpu_figures") else r["sim"]
+        buckets = tuple(sorted({v["bucket"] for v in rollouts["stream"].values() if v.get("bucket")})) or None
+        learn = r["learn_s_per_step"]
+        here = r.get("learn_s_per_step_here", {})
+        dispatch = {k: v for k, v in (learn if any(k.startswith("dispatch_") for k in learn) else here).items() if k.startswith("dispatch_")}
+        concurrent = r.get("beside_window") != "the last rollout of a step (launches do not overlap)"
+        projections = project_studies(studies, {}, rollouts, buckets, concurrent, r["host"], learn, dispatch, overlap, r["duration"], r["backend"])
+        out.append({"backend": r["backend"], "device": r["device"], "from": str(path), "measured": data.get("date"),
+                    "sources": r.get("sources"), "projections": projections})
+    return out
+
+
+def print_replay(res: dict) -> None:
+    print(f"\n## {res['backend']} ({res['device']}), figures from {res['from']} ({res['measured']}), replayed")
+    print("\n| study | runs | bodies per step | stream steps | stream h (overlap off) | stream h (overlap on) | device busy (on) "
+          "| steady step s (on) | groups in sequence h |\n|---|---|---|---|---|---|---|---|---|")
+    for study, p in res["projections"].items():
+        on, off = p.get("overlap on"), p.get("overlap off")
+        q = on or off
+        steady = next((e for e in q["phases"] if e["bodies"] == p["bodies_per_step"]), None)
+        print(f"| {study} | {p['runs']} | {p['bodies_per_step']:,} | {q['stream_steps']:,} | {off['stream_hours']:.1f} | "
+              f"{on['stream_hours']:.1f} | {on['device_busy'] * 100:.0f} % | {steady['step_s']:.2f} | {p['groups_hours']:.1f} |"
+              if on and off else f"| {study} | {p['runs']} | {p['bodies_per_step']:,} | {q['stream_steps']:,} | {q['stream_hours']:.1f} | | | | |")
+
+
 def load_gpu_figures(path: Path, backend: str) -> dict:
     """The rollouts (``sim``) and learner steps of one backend's result in a bench_stream JSON."""
     data = json.loads(Path(path).read_text())
@@ -827,24 +890,9 @@ def bench_backend(name: str, a, log) -> dict:
         if buckets and gpu_buckets and tuple(gpu_buckets) != tuple(buckets):
             log(f"  warning: the GPU figures' buckets {gpu_buckets} differ from this backend's {list(buckets)}; projecting with the GPU's")
         buckets = tuple(gpu_buckets) or None
-    # The device part of each rollout: the GPU figures' (or this machine's) step less its
-    # measured batch-joining host part, which the projection counts as host work instead.
-    points = sorted((v["batch"], v["s30"] - v.get("host_s", 0.0)) for v in rollouts["stream"].values())
-    rollout = rollout_model(points, buckets)
     concurrent = bool(getattr(getattr(backend, "sim", None), "concurrent_launches", True))
-    window = rollout if concurrent else rollout_model(points, buckets, last_only=True)
-    batch_host = batch_model(host["device_batch_s"], buckets)
-    group_sim = {env: v["s30"] for env, v in rollouts["groups"].items()}
-    projections = {}
-    for study in studies:
-        configs = full if study == studies[0] else plan(study, None, a.duration, name)
-        entry = {"runs": len(configs), **project_groups(configs, group_sim, learn, host["per_budget"])}
-        for mode in a.overlap:
-            entry[f"overlap {mode}"] = project_stream(configs, rollout, batch_host, learn, host, mode == "on", window, dispatch)
-        if host.get("per_budget_late"):  # every generation as costly as one of late bodies (default max-size: an upper bound)
-            late = dict(host, per_budget={b: {**v, **host["per_budget_late"].get(b, {})} for b, v in host["per_budget"].items()})
-            entry["overlap on, late bodies"] = project_stream(configs, rollout, batch_host, learn, late, True, window, dispatch)
-        projections[study.stem] = entry
+    projections = project_studies(studies, {studies[0]: full}, rollouts, buckets, concurrent, host, learn, dispatch, a.overlap,
+                                  a.duration, name)
     backend.close()
     sources = {
         "rollout s per step (30-s evaluations)": (f"{gpu['file']}: {gpu['backend']} on {gpu['device']}, {gpu['date']} (its sim.stream s30 less host_s)"
@@ -948,8 +996,11 @@ def print_tables(res: dict) -> None:
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--backends", default="mujoco", help="comma list of backends: mujoco, mjx, warp (any backend mjxevo.sim.make_backend knows)")
-    p.add_argument("--study", type=Path, nargs="+", default=[ROOT / "experiments" / "paper.toml", ROOT / "experiments" / "paper-claims.toml"],
-                   help="study files to project (default paper.toml and paper-claims.toml); measured with the first one's runs")
+    p.add_argument("--study", type=Path, nargs="+", default=[ROOT / "experiments" / "paper.toml", ROOT / "experiments" / "paper-claims.toml",
+                                                           ROOT / "experiments" / "paper10.toml"],
+                   help="study files to project (default paper.toml, paper-claims.toml and paper10.toml); measured with the first one's "
+                   "runs (paper10's 1,800-body steps then come from the rollout model; put it first to measure them)")
+    p.add_argument("--replay", type=Path, help="measure nothing: project the studies again with the figures of this bench_stream JSON")
     p.add_argument("--seeds", help="measure on these seeds' runs only (e.g. 0: a fifth of paper.toml's); the projection replays every run")
     p.add_argument("--duration", type=float, default=1.0, help="simulated seconds per measured rollout (default 1)")
     p.add_argument("--reps", type=int, default=2, help="timed repetitions after the warm-up call (default 2)")
@@ -968,6 +1019,13 @@ def main() -> int:
     a.overlap = [m.strip() for m in a.overlap.split(",")]
     if not a.overlap or any(m not in ("on", "off") for m in a.overlap):
         p.error(f"--overlap {','.join(a.overlap)}: allowed on, off or off,on")
+    if a.replay is not None:
+        results = replay(a.replay, a.study, a.overlap)
+        for res in results:
+            print_replay(res)
+        write_json(a.out, {"machine": platform.node(), "argv": sys.argv[1:], "date": time.strftime("%Y-%m-%d %H:%M"), "replayed": str(a.replay),
+                           "results": results}, default=str)
+        return 0
     results = []
     for name in a.backends.split(","):
         res = bench_backend(name.strip(), a, lambda msg: print(msg, file=sys.stderr, flush=True))
