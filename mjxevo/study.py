@@ -259,6 +259,8 @@ def run_study(study_path: Path, out: Path, ray_address: str | None = None, cpus_
         return []
     if resume and not (out / "study.toml").exists():
         raise UsageError(f"--resume: {out} holds no study (no study.toml); run without --resume to start it")
+    if ray_address is not None:
+        _import_ray()  # Ray missing: one line, before the study folder is written
     _prepare_out(out, study_path, groups)
     todo = []
     for g in groups:
