@@ -184,7 +184,7 @@ def boxes_figure(at: dict, at_reference: dict | None = None):
     plt = _plt()
     envs = sorted(at["values"])
     rows = [("run's physics", at)] + ([("reference (MuJoCo C, 1 ms RK4)", at_reference)] if at_reference is not None else [])
-    fig, axes = plt.subplots(len(rows), max(1, len(envs)), figsize=(5 * max(1, len(envs)), 4.5 * len(rows)), squeeze=False,
+    fig, axes = plt.subplots(len(rows), max(1, len(envs)), figsize=(max(7, 5 * len(envs)), 4.5 * len(rows)), squeeze=False,
                              sharey="col")
     for i, (physics, data) in enumerate(rows):
         for j, env in enumerate(envs):
