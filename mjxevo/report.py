@@ -355,8 +355,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", type=Path, help="report folder (default STUDY/report)")
     p.add_argument("--evaluations", type=float, default=A.PAPER_EVALUATIONS, help="function evaluations for the box plots and rank tests (default 100000)")
     p.add_argument("--audit", default="on", help="on: audit here, on MuJoCo C, the finished runs that have no stored physics audit "
-                   "(older runs, or killed during it); all: also the unfinished runs' current populations; off: only the stored "
-                   "audits (default on)")
+                   "(older runs, or killed during it), and re-score under reference the generation figure 3 uses where a finished run "
+                   "stored none; all: also the unfinished runs (their current populations; figure 3's generation); off: only what the "
+                   "runs stored (default on)")
     p.add_argument("--workers", type=int, help="MuJoCo C worker processes for that audit (default: all cores)")
     a = p.parse_args(argv)
     try:

@@ -197,6 +197,17 @@ def test_report_shows_the_physics_audit(smoke, tmp_path):
         assert x["rho_reference"] == pytest.approx(np.nanmean(rho), rel=1e-9)
         assert x["reference_cpu_s"] == pytest.approx(cpu, rel=1e-9) and cpu > 0
         assert x["not_reproduced"] == []
+    # The re-score (issue 36), on the stream's MuJoCo C pool: every run's last population, each
+    # member once, its elites' reference equal to their audit's (the same simulation); the B=5
+    # runs' figure 3 generation (0: 30 evaluations >= the B=1 runs' 18) was re-scored by the report.
+    for db in sorted(out.glob("*/*/run.sqlite")):
+        with sqlite3.connect(db) as c:
+            assert c.execute("SELECT generation, purpose, members FROM rescore_runs").fetchall() == [(3, "last", 6)]
+            rows = dict(c.execute("SELECT individual_id, reference FROM rescore WHERE generation = 3").fetchall())
+            audited = dict(c.execute("SELECT individual_id, reference FROM audit WHERE generation = 3").fetchall())
+        assert len(rows) == 6 and rows == audited
+    sources = {v["source"] for d in res["fitness_at_evaluations_reference"]["values"].values() for vals in d.values() for v in vals}
+    assert sources == {"stored by the run", "re-scored by this report"}
     section = report.markdown(res).split("## Physics audit")[1]
     assert "kept under reference (mean / median)" in section and "Spearman (stored, reference)" in section
     assert sum(line.startswith(("| flat |", "| hills |")) for line in section.splitlines()) == 8
