@@ -51,6 +51,7 @@ FLOORS: list[tuple[str, ...]] = [
     ("mjxevo.store",),  # a run's database
     ("mjxevo.analysis",),  # read-only views of stored runs
     ("mjxevo.audit",),  # re-simulating a run's elites (reads stored runs, runs the CPU simulator)
+    ("mjxevo.rescore",),  # re-simulating whole populations under reference, beside the audit (uses its pool helpers)
     # A run's rooms (mjxevo/run/): each stands on the ones before it.
     ("mjxevo.run.config",),  # RunConfig, the flags and the --config file
     ("mjxevo.run.state", "mjxevo.run.progress"),  # a run's folder, database meta and checkpoints; progress lines
@@ -60,7 +61,7 @@ FLOORS: list[tuple[str, ...]] = [
     ("mjxevo.run",),  # the command line (cli, __main__) and the package that re-exports the rooms
     ("mjxevo.stream_progress", "mjxevo.study_plan"),  # a stream's progress line; a study file -> its groups
     ("mjxevo.stream", "mjxevo.study"),  # many runs in one stream; a study's groups
-    ("mjxevo.audit_report", "mjxevo.report", "mjxevo.render", "mjxevo.export"),  # what people read of finished runs
+    ("mjxevo.audit_report", "mjxevo.rescore_report", "mjxevo.report", "mjxevo.render", "mjxevo.export"),  # what people read of finished runs
 ]
 
 # Pairs of modules that import each other today, each through an annotation import under
