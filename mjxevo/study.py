@@ -75,14 +75,15 @@ EXIT_USAGE = 2
 SCHEDULES = ("stream", "groups")
 PAPER_STUDY = Path(__file__).resolve().parents[1] / "experiments" / "paper.toml"  # in a clone of the repository
 # The steady step of a study's stream on the card, by bodies per step: what the dry run's
-# projection multiplies a study's chain by.  900: paper.toml's 90 runs x 10 offspring on
-# MuJoCo Warp (bundled in mujoco-mjx 3.17) on one H100, bench/bench_gpu_step.py on
-# bench/paper-steady.toml, 5.57-5.86 s wall per step (the slowest taken), 2026-12-24
-# (../shared/measurements/gpu-step-h100-2026-12-24.json).  A width not measured is projected at
-# the widest measured one below it, as a lower bound ("at least"); 1,800 (paper10.toml) is
-# measured by bench_gpu_step --study bench/paper10-steady.toml.
+# projection multiplies a study's chain by.  MuJoCo Warp 4.2 (bundled in mujoco-mjx 4.2) on one
+# H100 with the default gpu_determinism "on", bench/bench_gpu_step.py's steady steps 3-4 (the
+# slower taken), 2026-12-25 (bench/gpu/step-on-h100-2026-12-25-mjw42.json): 900 = paper.toml's 90
+# runs x 10 offspring (bench/paper-steady.toml), 1,800 = paper10.toml's 180 runs
+# (bench/paper10-steady.toml).  With gpu_determinism "off" the 900-body step is 3.50-3.58 s.  A
+# width not measured is projected at the widest measured one below it, as a lower bound ("at least").
 STEADY_STEP_S: dict[int, tuple[float, str]] = {
-    900: (5.86, "MuJoCo Warp on one H100, bench_gpu_step 2026-12-24"),
+    900: (4.33, "MuJoCo Warp 4.2 on one H100, gpu_determinism on, bench_gpu_step 2026-12-25"),
+    1800: (6.22, "MuJoCo Warp 4.2 on one H100, gpu_determinism on, bench_gpu_step 2026-12-25"),
 }
 
 
