@@ -322,3 +322,38 @@ def test_the_hybrids_gpu_share_runs_the_largest_step_in_one_rollout(monkeypatch)
     hybrid.HybridBackend(_sample900().settings, 900, 0.5, workers=16, handle_sizes=[10] * 90, largest_step=13500)
     hybrid.HybridBackend(_sample900().settings, 900, 0.5, workers=16, handle_sizes=[10] * 90)
     assert built == [(900, 13500), (450, 6750 + 1350), (450, None)]
+
+
+def test_gpu_determinism_asks_xla_for_deterministic_learners_before_jax_starts():
+    """A run with gpu_determinism "on" (or "all") sets XLA's deterministic GPU ops before JAX
+    starts its backends, so the learners' reductions repeat on a GPU; "off" leaves XLA_FLAGS as
+    the user set them.  In a fresh interpreter (JAX not started), through `build_backends`'s
+    first call.  Catches the flag never set, set for "off", or set after JAX started (where XLA
+    no longer reads it: the call then warns)."""
+    import os
+    import subprocess
+    import sys
+
+    script = (
+        "import os, warnings\n"
+        "from mjxevo.run.config import RunConfig\n"
+        "from mjxevo.run.backends import deterministic_learners\n"
+        "import sys\n"
+        "deterministic_learners([RunConfig(backend='mujoco', gpu_determinism=sys.argv[1])])\n"
+        "print(os.environ.get('XLA_FLAGS', ''))\n"
+        "import jax; jax.devices()\n"
+        "with warnings.catch_warnings(record=True) as w:\n"
+        "    warnings.simplefilter('always')\n"
+        "    os.environ.pop('XLA_FLAGS', None)\n"
+        "    deterministic_learners([RunConfig(backend='mujoco', gpu_determinism='on')])\n"
+        "print(len(w), os.environ.get('XLA_FLAGS', ''))\n"
+    )
+    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"} | {"XLA_FLAGS": "--xla_cpu_max_isa=AVX2"}
+    out = {}
+    for setting in ("on", "off"):
+        r = subprocess.run([sys.executable, "-c", script, setting], capture_output=True, text=True, env=env, timeout=300)
+        assert r.returncode == 0, r.stderr
+        out[setting] = r.stdout.splitlines()
+    assert out["on"][0] == "--xla_cpu_max_isa=AVX2 --xla_gpu_deterministic_ops=true"
+    assert out["off"][0] == "--xla_cpu_max_isa=AVX2"
+    assert out["on"][1].strip() == "1" and out["off"][1].strip() == "1"  # JAX started: one warning, the flag not set

@@ -149,6 +149,17 @@ def test_new_bodies_of_the_template_neither_recompile_nor_recapture(warp_run):
     assert np.allclose(f1[1:], f0[1:], atol=1e-6) and abs(f1[0] - f0[0]) > 1e-6
 
 
+def test_default_programs_sort_contacts_and_rows(warp_run):
+    """The default gpu_determinism is "on", and its programs carry MuJoCo Warp's CONTACTS (1) and
+    CONSTRAINT (2) flags, not ATOMICS (4, ~10x the cost).  Catches a default of "off", a flag
+    missing from or added to the mapping, and a simulator that does not set them."""
+    from mjxevo.config import DEFAULT_GPU_DETERMINISM
+
+    sim = warp_run["sim"]
+    assert DEFAULT_GPU_DETERMINISM == "on" and sim.determinism == "on"
+    assert int(sim.program(sim.template, N).model.opt.deterministic) == 1 | 2
+
+
 def test_nonfinite_gives_zero_and_flag(warp_run):
     """Catches: NaN controls clamped into range by the actuator (silently finite), NaN fitness."""
     r = warp_run
@@ -198,11 +209,12 @@ def test_backend_reports_overflow_evaluates_many_and_falls_back_to_mujoco_c():
 
 
 def test_backend_warp_end_to_end(tmp_path, monkeypatch):
-    """`python -m mjxevo.run --backend warp --gpu-determinism on`: a tiny run completes and
+    """`python -m mjxevo.run --backend warp --gpu-determinism off`: a tiny run completes and
     records its backend, its determinism and one compile per template, and every program it
-    builds runs with MuJoCo Warp's CONTACTS|CONSTRAINT flags (1 | 2).  Catches a backend the
-    orchestrator cannot drive (interface, resume state, timing), per-generation recompiles,
-    and the setting lost on its way from the flag to the programs (or not stored)."""
+    builds runs without MuJoCo Warp's determinism flags (the default, "on", sets them:
+    test_default_programs_sort_contacts_and_rows).  Catches a backend the orchestrator cannot
+    drive (interface, resume state, timing), per-generation recompiles, and the setting lost on
+    its way from the flag to the programs (the default would reach them) or not stored."""
     import json
     import sqlite3
 
@@ -219,12 +231,12 @@ def test_backend_warp_end_to_end(tmp_path, monkeypatch):
 
     monkeypatch.setattr(warp_program.Program, "_build", recording)
     argv = ["--env", "flat", "--budget", "2", "--generations", "2", "--population", "4", "--offspring", "2",
-            "--duration", "0.5", "--workers", "1", "--backend", "warp", "--gpu-determinism", "on", "--quiet", "--out", str(tmp_path)]
+            "--duration", "0.5", "--workers", "1", "--backend", "warp", "--gpu-determinism", "off", "--quiet", "--out", str(tmp_path)]
     assert main(argv) == 0
-    assert flags and set(flags) == {1 | 2}
+    assert flags and set(flags) == {0}
     with RunDatabase(tmp_path / "c1-s0" / "run.sqlite") as db:
         config = json.loads(db.get_meta("config"))
-        assert config["backend"] == "warp" and config["gpu_determinism"] == "on"
+        assert config["backend"] == "warp" and config["gpu_determinism"] == "off"
         stats = db.generation_stats()
         assert [s["generation"] for s in stats] == [0, 1, 2] and stats[-1]["evaluations"] == 2 * (4 + 2 * 2)
     with sqlite3.connect(tmp_path / "c1-s0" / "run.sqlite") as conn:
