@@ -44,6 +44,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from mjxevo import config as C
+from mjxevo import killpoints
 from mjxevo.body.genotype import Body
 from mjxevo.body.mjcf import body_to_mjcf
 from mjxevo.control import hinge_genes
@@ -317,6 +318,12 @@ def load(conn: sqlite3.Connection, generation: int | None = None) -> dict | None
     return {"generation": generation, "rows": rows, "settings": json.loads(head[0]), "wall_s": head[1], "workers": head[2]}
 
 
+def owed(conn: sqlite3.Connection, audit_mode: str) -> bool:
+    """Whether a run whose generations are all committed still owes its audit: ``audit_mode``
+    (its config's ``audit``) is on and its last generation has none stored."""
+    return audit_mode == "on" and last_generation(conn) is not None and load(conn) is None
+
+
 def line(name: str, m: dict, settings: dict) -> str:
     """One line of what an audit says, for the end of a run."""
     own = settings["own_physics"]["name"]
@@ -357,19 +364,28 @@ class Auditor:
     GPU backend the fallback pool is idle, so the audit is nearly free there), and stores
     each result in its run's database once it is done.
 
-    ``start(state, backend)`` when a run has finished; ``poll()`` now and then stores the
-    audits that are done; ``close()`` waits for the rest and stores them.  A run whose config
-    has ``audit = "off"``, or whose final generation has a stored audit, is skipped."""
+    ``start(state, backend)`` when a run has finished (``due(state)`` says whether it has);
+    ``poll()`` now and then stores the audits that are done; ``close()`` waits for the rest and
+    stores them.  A run whose config has ``audit = "off"``, or whose final generation has a
+    stored audit, is skipped, so an audit a kill left undone is done by the resume and one it
+    left stored is never done again.  ``write(state, fn)`` writes ``fn(db)`` into the run's
+    database (default: at once, through ``state.db``; a stream: through its writer thread, after
+    the run's last generation, so that no audit is on disk before the generation it audits)."""
 
-    def __init__(self, workers: int | None = None, quiet: bool = True, top: int = TOP):
+    def __init__(self, workers: int | None = None, quiet: bool = True, top: int = TOP, write=None):
         self.workers, self.quiet, self.top = workers, quiet, top
+        self.write = write or (lambda state, fn: fn(state.db))
         self.pending: list[dict] = []
         self.started: set[int] = set()
         self.own_pools: dict[tuple, object] = {}
         self.done: list[Audit] = []
 
+    def due(self, state) -> bool:
+        """Whether ``state`` is a finished run this auditor has not started (cheap: no database read)."""
+        return state.done and getattr(state.cfg, "audit", "on") == "on" and id(state) not in self.started
+
     def start(self, state, backend) -> None:
-        if not state.done or getattr(state.cfg, "audit", "on") != "on" or id(state) in self.started:
+        if not self.due(state):
             return
         self.started.add(id(state))
         generation, elites = elites_of(state, self.top)
@@ -388,9 +404,13 @@ class Auditor:
         workers = pool._ensure()
         if workers is None:  # one worker: in this process, now
             cpu._init_worker(pool.settings)
-            handle = [_timed_job(j) for j in joblist]
+            handle = []
+            for j in joblist:
+                handle.append(_timed_job(j))
+                killpoints.reached("audit-job")
         else:
             handle = workers.map_async(_timed_job, joblist, chunksize=1)
+        killpoints.reached("audit-started")
         self.pending.append({"state": state, "generation": generation, "elites": elites, "settings": audit_settings(phys, self.top),
                              "order": order, "handle": handle, "t0": t0, "workers": pool.workers})
 
@@ -411,7 +431,12 @@ class Auditor:
         cpu_s = {c: np.array([o[2] for o in out[k * n : (k + 1) * n]], dtype=float) for k, c in enumerate(p["order"])}
         a = Audit(p["generation"], p["elites"], fitness, cpu_s, p["settings"], time.perf_counter() - p["t0"], p["workers"])
         state = p["state"]
-        state.db.write_audit(a.generation, a.rows(), a.settings, a.wall_s, a.workers)
+
+        def write(db):
+            db.write_audit(a.generation, a.rows(), a.settings, a.wall_s, a.workers)
+            killpoints.reached("audit-stored")
+
+        self.write(state, write)
         self.done.append(a)
         if not self.quiet:
             print(line(f"{state.folder.parent.name}/{state.folder.name}", metrics(a.rows()), a.settings), file=sys.stderr, flush=True)

@@ -40,10 +40,12 @@ from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
+from mjxevo import killpoints
 from mjxevo.audit import Auditor  # each finished run's physics audit, in the background on its backend's MuJoCo C pool
-from mjxevo.run.backends import backend_state, build_backends, restore_backend, stream_backends
+from mjxevo.run.backends import build_backends, restore_backend, stream_backends
 from mjxevo.run.config import RunConfig
 from mjxevo.run.generation import GenerationPlan, GenerationRecord, commit_generation, evaluations_per_body, learning_steps, plan_generation, record_generation, row_backends, write_generation
+from mjxevo.run.growths import GrowthLog
 from mjxevo.run.progress import hms
 from mjxevo.run.state import RunState
 from mjxevo.store import RunDatabase
@@ -61,13 +63,14 @@ class _Chunk:
     outcomes: list | None = None
     steps: int = 0  # steps done
     evaluated: int = 0  # evaluations done per body (an LHS step does several)
+    replayed: bool = False  # of a committed generation: it only takes its steps (see `Stream`, "Resume")
 
 
 @dataclass
 class _Flight:
     """A run's generation in flight."""
 
-    plan: GenerationPlan
+    plan: GenerationPlan | None  # None: a committed generation, replayed
     chunks: list[_Chunk]
     started: float
     evaluations0: int  # the stream's evaluation count when it started
@@ -82,6 +85,11 @@ class StreamRun:
     backend: object
     flight: _Flight | None = None
     deferred: bool = False  # its next generation starts beside the next rollout (`Stream._slack`)
+    held: int = -1  # the generation whose population ``state`` holds (a replay reads them back only when needed)
+
+    def replays(self, generation: int) -> bool:
+        """Whether ``generation`` is committed (a resume takes its steps, never computes it)."""
+        return generation <= self.state.committed
 
     @property
     def evals_per_body(self) -> int:
@@ -124,17 +132,16 @@ class StreamRun:
 
 
 class Writer:
-    """Writes each committed generation (database transaction, then checkpoint) on one
-    background thread, in order, while the main thread goes on with the next steps.
+    """Writes each committed generation (one database transaction) on one background thread,
+    in order, while the main thread goes on with the next steps.
 
-    A stream commits dozens of generations per step (every B=1 run, every step); an orbax
-    save alone costs ~40-130 ms and a `synchronous=FULL` transaction a few ms more
-    (bench/RESULTS.md), which in the main thread would add seconds to each step.  Here they
-    overlap the next rollouts.  Per run the order is the lockstep path's (the transaction,
-    then the checkpoint), so a kill leaves what it leaves there: the last committed
-    generation, with or without its checkpoint, which a resume handles (it truncates the
-    database back to the newest checkpoint and recomputes the rest: the same rows).  The
-    thread writes through its own connection to each database.
+    A stream commits dozens of generations per step (every B=1 run, every step); a
+    `synchronous=FULL` transaction costs a few ms (bench/RESULTS.md), which in the main thread
+    would add up each step.  Here they overlap the next rollouts.  A kill leaves the
+    generations whose transactions were done committed and the rest uncommitted; a resume
+    computes only those (`Stream`, "Resume").  What a run writes after a generation (its
+    audit: `call`) goes through the same queue, so it is never on disk before that
+    generation.  The thread writes through its own connection to each database.
     """
 
     def __init__(self, max_pending: int = 256):
@@ -144,17 +151,22 @@ class Writer:
         self.max_pending = max_pending
         self.busy_seconds = 0.0  # time the thread spent writing
 
-    def submit(self, run: RunState, record: GenerationRecord, timing: dict, checkpoint_state: dict) -> None:
+    def submit(self, run: RunState, record: GenerationRecord, timing: dict) -> None:
+        self.call(run, lambda db: write_generation(db, record, timing))
+
+    def call(self, run: RunState, write) -> None:
+        """``write(db)`` on the thread, with its connection to ``run``'s database, after every
+        write submitted before it."""
         while self._pending and (self._pending[0].done() or len(self._pending) >= self.max_pending):
             self._pending.popleft().result()  # re-raises a failed write here, in the main thread
-        self._pending.append(self._pool.submit(self._write, run.db_path, run.checkpoint_dir, record, timing, checkpoint_state))
+        self._pending.append(self._pool.submit(self._write, run.db_path, write))
 
-    def _write(self, db_path: Path, checkpoint_dir: Path, record: GenerationRecord, timing: dict, state: dict) -> None:
+    def _write(self, db_path: Path, write) -> None:
         t0 = time.perf_counter()
         db = self._dbs.get(db_path)
         if db is None:
             db = self._dbs[db_path] = RunDatabase(db_path)
-        write_generation(db, checkpoint_dir, record, timing, state)
+        write(db)
         self.busy_seconds += time.perf_counter() - t0
 
     def close(self) -> None:
@@ -183,17 +195,36 @@ class Stream:
     for: they compute on the device while the host commits and plans, and the next step
     waits for them only when it submits (`lifetime.Proposal`).  Which run starts when is a function of the runs' states alone,
     never of timing, so a run computes what it computes in any stream of the same runs.
+
+    Resume.  A resumed stream runs the study's schedule again from its first step, every run
+    from generation 0, and computes only what no database holds.  A committed generation is
+    *replayed*: it takes the steps it took (the schedule is a function of the runs' step
+    counts, so every run stands where it stood at every step), submits nothing, and at its
+    end the run reads its population back from its database, only when something needs it
+    (a computed generation's planning, or the context a template grows for).  So:
+    - no committed generation is computed again, and none of its rows is written again;
+    - every computed generation starts at the step it started at in the uninterrupted study,
+      beside the same runs, which stand where they stood;
+    - a template backend's template grows exactly as it grew there: the growths the replayed
+      generations made are read from its growth log (`growth_logs`, `mjxevo.run.growths`) at
+      the moment they were made, the computed generations grow it themselves.
+    Replayed steps cost a few loops over the runs; nothing is simulated or learned in them.
+
+    What a run owes after its generations (`stages`: its audit; any stage with ``due(state)``,
+    ``start(state, backend)``, ``poll()`` and ``close()``) is asked after every commit, replayed
+    ones included: a stage that finds its work not yet stored does it, so a resume pays what
+    a kill left owed.
     """
 
-    auditor = None  # a `mjxevo.audit.Auditor`: audits each run as it finishes (run_stream sets it)
-
     def __init__(self, runs: list[StreamRun], progress: StreamProgress | None = None, writer: Writer | None = None,
-                 overlap: bool = True):
+                 overlap: bool = True, growth_logs: dict | None = None, stages: tuple = ()):
         self.runs = runs
         self.backends = _distinct([r.backend for r in runs])
         self.progress = progress
         self.writer = writer  # None: write in the main thread (`run.commit_generation`)
         self.overlap = overlap  # runs with slack start their generations beside the rollouts
+        self.growth_logs = growth_logs or {}  # id(backend) -> its template's `GrowthLog`
+        self.stages = tuple(stages)  # what a run owes after a generation (see the class docstring)
         self.steps = 0
         self.evaluations = 0
         self.last_rows = 0
@@ -201,6 +232,7 @@ class Stream:
         self.load_seconds = 0.0  # of which the devices spent loading rows (MuJoCo Warp: set_const included)
         self._phase = "starting"
         self._in_flight: list = []  # the submissions of the step under way
+        self._submitted = False  # a rollout was handed to a backend in this process
         # Seconds by kind, reported at the end: planning (EA), preparing bodies, learning (BO
         # propose/tell), evaluating (waiting for the backends), committing (recording; the
         # writer's time is its own); "beside" is planning and preparing while a rollout ran.
@@ -221,7 +253,7 @@ class Stream:
         from mjxevo.lifetime import joined  # JAX (via mjxevo.lifetime, ~2 s): loaded late on purpose, so that a study's --help and its Ray driver never import it
 
         t_step = time.perf_counter()
-        self._start_generations([r for r in self.runs if r.flight is None and not r.state.done and not r.deferred])
+        self._start_generations([r for r in self.runs if r.flight is None and not r.state.done and not r.deferred], phase=0)
         live = [r for r in self.runs if r.flight is not None]
         if not live:
             if any(r.deferred and not r.state.done for r in self.runs):  # only deferred runs are left
@@ -241,11 +273,14 @@ class Stream:
                 requests = [req for c in pending for req in c.request.requests(c.handle)]
                 self.seconds["learn"] += time.perf_counter() - t_wait
                 submitted.append((pending, backend.submit(requests)))
+                if not self._submitted:
+                    self._submitted = True
+                    killpoints.reached("first-step")
         self._in_flight = [s for _, s in submitted]
         t1 = time.perf_counter()
         beside = [r for r in self.runs if r.flight is None and not r.state.done and r.deferred]
         if beside:  # host work while the devices run
-            self._start_generations(beside)
+            self._start_generations(beside, phase=1)
             for r in beside:
                 r.deferred = False
         t2 = time.perf_counter()
@@ -269,24 +304,34 @@ class Stream:
             self.seconds["learn"] += time.perf_counter() - t4
         self.seconds["evaluate"] += t1 - t0
         self._in_flight = []
+        for r in live:  # a replayed generation takes its step as it did (see "Resume")
+            for c in r.flight.chunks:
+                if c.replayed:
+                    c.steps += 1
+                    c.outcomes = [] if c.steps >= c.last_step else None
         self.steps += 1
         self.evaluations += rows
         self.last_rows = rows
         finished = [r for r in live if all(c.outcomes is not None for c in r.flight.chunks)]
         for r in finished:
             self._commit(r)
+        chain = self._chain()  # the same for every run below: a deferral changes no run's remaining steps
         for r in finished:
-            r.deferred = self.overlap and not r.state.done and self._slack(r)
+            r.deferred = self.overlap and not r.state.done and self._slack(r, chain)
         self._phase = "between steps"
-        if self.progress is not None:
+        if self.progress is not None and submitted:  # a step that only replays is no step's cost
             self.progress.step_done(self, rows, time.perf_counter() - t_step)
         return True
 
-    def _slack(self, run: StreamRun) -> bool:
+    def _chain(self) -> int:
+        """The stream's longest remaining chain of steps (`_slack`)."""
+        return max((r.remaining_steps() for r in self.runs if not r.state.done), default=0)
+
+    def _slack(self, run: StreamRun, chain: int | None = None) -> bool:
         """Whether ``run`` can start its next generations one step late (planned and prepared
         beside a rollout) without becoming the stream's longest chain: its remaining steps,
         one more per remaining generation, stay within the longest remaining chain."""
-        chain = max((r.remaining_steps() for r in self.runs if not r.state.done), default=0)
+        chain = self._chain() if chain is None else chain
         return run.remaining_steps() + run.remaining_generations() <= chain
 
     def run(self) -> None:
@@ -297,26 +342,50 @@ class Stream:
             pass
 
     # ---- pieces -----------------------------------------------------------------------------
-    def _start_generations(self, starting: list[StreamRun]) -> None:
+    def _start_generations(self, starting: list[StreamRun], phase: int) -> None:
+        """Start the next generation of each of ``starting`` (at ``phase`` 0 of this step: before
+        its rollout; 1: beside it): a committed one is replayed, the others are planned, their
+        bodies prepared (a template grows for them) and their learners started."""
         from mjxevo.lifetime import chunk_learning, chunk_slices  # JAX (via mjxevo.lifetime, ~2 s): loaded late on purpose, so that a study's --help and its Ray driver never import it
 
         if not starting:
             return
         t0 = time.perf_counter()
-        plans = []
+        computed = [r for r in starting if not r.replays(r.state.next_generation)]
+        computing = {id(r) for r in computed}
         for r in starting:
-            self._phase = f"planning generations: {len(plans)}/{len(starting)} runs"
-            plans.append(plan_generation(r.state))
+            if r.replays(r.state.next_generation):
+                r.flight = _Flight(None, [_Chunk([], None, None, learning_steps(r.state.cfg.learn), replayed=True)], t0,
+                                   self.evaluations, 0)
+        if not computed:
+            return
+        at = (self.steps, phase)  # when, in the study's schedule (the growth log's clock)
+        backends = _distinct([r.backend for r in computed])
+        grown = {}
+        for b in backends:
+            log = self.growth_logs.get(id(b))
+            if log is not None:
+                grown[id(b)] = log.sim.template_growths
+                log.replay(at)  # what the replayed generations grew it to by now
+        for r in self.runs:  # the populations a template grows for, and the computed runs' own
+            if any(r.backend is b for b in backends):
+                self._hold(r)
+        plans = {}
+        for r in starting:
+            self._phase = f"planning generations: {len(plans)}/{len(computed)} runs"
+            if id(r) in computing or (r.state.next_generation == 0 and any(r.backend is b for b in backends)):
+                plans[id(r)] = plan_generation(r.state)  # a replayed generation 0's bodies: context only
         t1 = time.perf_counter()
         self.seconds["plan"] += t1 - t0
         # What a template backend grows for: every population it serves, and the initial
         # populations starting now (so that all generation-0 chunks grow it once).
-        context = {id(b): [m.body for r in self.runs if r.backend is b for m in r.state.population] for b in self.backends}
-        for r, plan in zip(starting, plans):
-            if plan.generation == 0:
-                context[id(r.backend)].extend(plan.bodies)
-        for k, (r, plan) in enumerate(zip(starting, plans)):
-            self._phase = f"preparing bodies: {k}/{len(starting)} runs"
+        context = {id(b): [m.body for r in self.runs if r.backend is b for m in r.state.population] for b in backends}
+        for r in starting:
+            if id(r) in plans and plans[id(r)].generation == 0:
+                context[id(r.backend)].extend(plans[id(r)].bodies)
+        for k, r in enumerate(computed):
+            plan = plans[id(r)]
+            self._phase = f"preparing bodies: {k}/{len(computed)} runs"
             size = r.state.cfg.evolve.offspring  # the chunk a run has alone: see the module docstring
             chunks = []
             for part in chunk_slices(len(plan.bodies), size):
@@ -325,12 +394,23 @@ class Stream:
                 chunks.append(_Chunk(bodies, handle, chunk_learning(bodies, plan.keys[part], r.state.cfg.learn, size),
                                      learning_steps(r.state.cfg.learn)))
             r.flight = _Flight(plan, chunks, time.perf_counter(), self.evaluations, _compiles(r.backend))
+        for b in backends:
+            if id(b) in grown:
+                self.growth_logs[id(b)].record(at, grown[id(b)])  # on disk before any rollout uses it
         t2 = time.perf_counter()
-        for r in starting:
+        for r in computed:
             for c in r.flight.chunks:
                 self._advance(c, None)
         self.seconds["prepare"] += t2 - t1
         self.seconds["learn"] += time.perf_counter() - t2
+
+    @staticmethod
+    def _hold(r: StreamRun) -> None:
+        """Have ``r.state`` hold the population it stands at (a replayed run's is read back)."""
+        current = r.state.next_generation - 1
+        if r.held != current:
+            r.state.load(current)
+            r.held = current
 
     @staticmethod
     def _advance(chunk: _Chunk, result) -> None:
@@ -346,22 +426,27 @@ class Stream:
     def _commit(self, r: StreamRun) -> None:
         t0 = time.perf_counter()
         f = r.flight
-        wall = time.perf_counter() - f.started
-        timing = {"wall_s": wall, "evals_per_s": (self.evaluations - f.evaluations0) / max(wall, 1e-9),
-                  "compiles": _compiles(r.backend) - f.compiles0}
-        outcomes = [o for c in f.chunks for o in c.outcomes]
-        names = [n for c in f.chunks for n in _names(row_backends(r.backend, c.bodies, len(c.bodies)), len(c.bodies))]
-        state = backend_state(r.backend, f.plan.generation)  # a snapshot now, if written later
-        if self.writer is None:
-            commit_generation(r.state, f.plan, outcomes, names, timing, state)
-        else:
-            self.writer.submit(r.state, record_generation(r.state, f.plan, outcomes, names), timing, state)
         r.flight = None
-        if self.auditor is not None:  # mjxevo.audit: a finished run's audit starts; those done are stored
-            self.auditor.start(r.state, r.backend)
-            self.auditor.poll()
+        if f.plan is None:  # replayed: its rows are in the database, read back when needed (`_hold`)
+            r.state.next_generation += 1
+        else:
+            wall = time.perf_counter() - f.started
+            timing = {"wall_s": wall, "evals_per_s": (self.evaluations - f.evaluations0) / max(wall, 1e-9),
+                      "compiles": _compiles(r.backend) - f.compiles0}
+            outcomes = [o for c in f.chunks for o in c.outcomes]
+            names = [n for c in f.chunks for n in _names(row_backends(r.backend, c.bodies, len(c.bodies)), len(c.bodies))]
+            if self.writer is None:
+                commit_generation(r.state, f.plan, outcomes, names, timing)
+            else:
+                self.writer.submit(r.state, record_generation(r.state, f.plan, outcomes, names), timing)
+            r.held = f.plan.generation
+        for stage in self.stages:  # what the run owes now (mjxevo.audit: a finished run's audit)
+            if stage.due(r.state):
+                self._hold(r)
+                stage.start(r.state, r.backend)
+            stage.poll()
         self.seconds["commit"] += time.perf_counter() - t0
-        if r.state.done and self.progress is not None:
+        if r.state.done and self.progress is not None and f.plan is not None:
             self.progress.update(self, force=True)
 
 
@@ -388,6 +473,23 @@ def make_stream_backends(configs: list[RunConfig], workers: int | None = None, d
     return build_backends(configs, workers, devices, quiet, cache_dir)
 
 
+def growth_logs(runs: list[StreamRun], quiet: bool = True) -> dict:
+    """The growth log of each template backend of ``runs`` (id(backend) -> `GrowthLog`), kept in
+    every one of its runs' folders.  A backend whose runs were written before the log (orbax
+    checkpoints, no log) starts from their newest checkpoint's template instead."""
+    logs = {}
+    for backend in _distinct([r.backend for r in runs]):
+        sim = getattr(backend, "sim", None)
+        if sim is None:
+            continue
+        mine = [r.state for r in runs if r.backend is backend]
+        logs[id(backend)] = log = GrowthLog(sim, [s.checkpoint_dir for s in mine], quiet)
+        if not log.records and any(s.committed >= 0 for s in mine):
+            saved = [c for c in (s.legacy_checkpoint() for s in mine) if c is not None]
+            restore_backend(backend, max(saved, key=lambda c: int(c.get("template_growths", 0)), default=None))
+    return logs
+
+
 def run_stream(entries: list[tuple[RunConfig, Path]], resume: bool = True, workers: int | None = None, quiet: bool = False,
                devices: int | None = None, progress_interval: float | None = None, calibration_dir: Path | None = None) -> list[RunState]:
     """Run (or resume) every run in ``entries`` (config, run folder) in one stream; a
@@ -404,19 +506,18 @@ def run_stream(entries: list[tuple[RunConfig, Path]], resume: bool = True, worke
         for cfg, (_, folder) in zip(resolved, entries):
             progress.setup = f"opening runs: {len(states)}/{len(entries)}"
             states.append(RunState(cfg, folder, resume, cfg.backend))
-        for backend in _distinct(backends):
-            # A template only grows: the newest of its runs' checkpoints holds every earlier one.
-            saved = [s.checkpoint for s, b in zip(states, backends) if b is backend and s.checkpoint is not None]
-            restore_backend(backend, max(saved, key=lambda c: int(c.get("template_growths", 0)), default=None))
+        runs = [StreamRun(s, b) for s, b in zip(states, backends)]
+        for r in runs:
+            r.state.load(-1)  # every run from the study's first step: its committed generations are replayed (`Stream`)
         writer = Writer()
-        stream = Stream([StreamRun(s, b) for s, b in zip(states, backends)], progress, writer)
-        stream.auditor = Auditor(workers, quiet)
+        auditor = Auditor(workers, quiet, write=writer.call)
+        stream = Stream(runs, progress, writer, growth_logs=growth_logs(runs, quiet), stages=(auditor,))
         try:
             stream.run()
-            stream.auditor.close()  # waits for the audits of the last runs
+            auditor.close()  # waits for the audits of the last runs
         finally:
             writer.close()
-            stream.auditor.close_pools()
+            auditor.close_pools()
         if not quiet:
             spent = ", ".join(f"{k} {v:.1f}" for k, v in stream.seconds.items())
             wall = time.perf_counter() - stream_started

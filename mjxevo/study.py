@@ -62,6 +62,7 @@ from pathlib import Path
 import numpy as np
 
 from mjxevo.audit import MODES
+from mjxevo.audit import owed as audit_owed
 from mjxevo.run.config import UsageError
 from mjxevo.run.group import run_group
 from mjxevo.run.state import make_folder
@@ -100,12 +101,25 @@ def completed_generations(db_path: Path) -> int:
 
 
 def run_status(out: Path, group: Group, cfg) -> str:
-    """'done', 'partial' or 'new'."""
+    """'done' (every generation committed and nothing owed: its audit stored, where it has one),
+    'partial' or 'new'."""
     folder = out / group.name / cfg.name
     done = completed_generations(folder / "run.sqlite")
-    if done >= cfg.generations + 1:
+    if done >= cfg.generations + 1 and not _owes(folder / "run.sqlite", cfg):
         return "done"
     return "partial" if folder.exists() else "new"
+
+
+def _owes(db_path: Path, cfg) -> bool:
+    """Whether a run with every generation committed still owes work (`mjxevo.audit.owed`)."""
+    try:
+        conn = sqlite3.connect(f"file:{db_path}?mode=ro", uri=True, timeout=5)
+        try:
+            return audit_owed(conn, getattr(cfg, "audit", "on"))
+        finally:
+            conn.close()
+    except sqlite3.Error:
+        return True
 
 
 def _run_one_group(group_name: str, runs: list, out: str, workers: int | None, quiet: bool) -> dict:
@@ -199,18 +213,23 @@ def run_study(study_path: Path, out: Path, ray_address: str | None = None, cpus_
     todo = []
     for g in groups:
         pending = [cfg for cfg in g.runs if run_status(out, g, cfg) != "done"]
-        if not pending:
-            print(f"[study] {g.name}: all {len(g.runs)} runs finished, skipped", file=sys.stderr, flush=True)
-            continue
-        todo.append((g, pending))
+        if pending:
+            todo.append((g, pending))
+    for g in groups:
+        if not any(t is g for t, _ in todo):
+            how = "replayed from their databases in the stream" if schedule == "stream" and todo else "skipped"
+            print(f"[study] {g.name}: all {len(g.runs)} runs finished, {how}", file=sys.stderr, flush=True)
     if schedule == "stream":
-        entries = [(g.name, cfg) for g, pending in todo for cfg in pending]
-        workers = next((g.workers for g, _ in todo if g.workers is not None), None)
-        if not entries:
+        if not todo:
             return []
+        # Every run of the study, the finished ones too: a resumed stream replays the study's
+        # schedule from its first step (`mjxevo.stream.Stream`, "Resume"), and which run starts
+        # when depends on every run's steps; a finished run's generations are only replayed.
+        entries = [(g.name, cfg) for g in groups for cfg in g.runs]
+        workers = next((g.workers for g in groups if g.workers is not None), None)
         if ray_address is not None:
             return _run_streams_with_ray(entries, out, ray_address, cpus_per_group, quiet)
-        print(f"[study] one stream: {len(entries)} runs of {len(todo)} groups in flight together", file=sys.stderr, flush=True)
+        print(f"[study] one stream: {len(entries)} runs of {len(groups)} groups in flight together", file=sys.stderr, flush=True)
         r = _run_one_stream("stream", entries, str(out), workers, quiet)
         print(f"[study] stream finished in {r['wall_s']:.1f} s", file=sys.stderr, flush=True)
         return [r]

@@ -33,7 +33,7 @@ from pathlib import Path
 ROOT = "mjxevo"
 FLOORS: list[tuple[str, ...]] = [
     ("mjxevo.config_checks",),  # how a user-given config value is checked (names the config classes only by name)
-    ("mjxevo", "mjxevo.config", "mjxevo.linalg"),  # the study's parameters (re-exporting their checks); plain arithmetic
+    ("mjxevo", "mjxevo.config", "mjxevo.linalg", "mjxevo.killpoints"),  # the study's parameters (re-exporting their checks); plain arithmetic; where tests kill a run
     ("mjxevo.body",),  # genotypes, their layout in space, MJCF, terrains
     ("mjxevo.control", "mjxevo.learn"),  # controllers of a body; the learners (GP, BO, evosearch)
     # Simulators of bodies with controllers (mjxevo/sim/): each room stands on the ones before it.
@@ -53,7 +53,7 @@ FLOORS: list[tuple[str, ...]] = [
     ("mjxevo.audit",),  # re-simulating a run's elites (reads stored runs, runs the CPU simulator)
     # A run's rooms (mjxevo/run/): each stands on the ones before it.
     ("mjxevo.run.config",),  # RunConfig, the flags and the --config file
-    ("mjxevo.run.state", "mjxevo.run.progress"),  # a run's folder, database meta and checkpoints; progress lines
+    ("mjxevo.run.state", "mjxevo.run.progress", "mjxevo.run.growths"),  # a run's folder, database meta and checkpoints; progress lines; a template's growth log
     ("mjxevo.run.generation",),  # one generation: plan, evaluate, record, commit
     ("mjxevo.run.backends",),  # the room that decides and builds the simulators (reads stored runs), and their checkpointed state
     ("mjxevo.run.group", "mjxevo.run.resume"),  # the lockstep group; --resume

@@ -1,6 +1,6 @@
 """One generation of a run: plan it (new bodies and their learning keys), evaluate it
 (every body learns, batched with the other runs'), record it (survivor selection, rows),
-and commit it (one database transaction, then the checkpoint).
+and commit it (one database transaction: the run's whole state).
 
 A generation is determined by the run's config and seed: its EA random numbers come from
 (seed, generation), each body's learning key from (seed, generation, index).
@@ -10,14 +10,14 @@ from __future__ import annotations
 
 import functools
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 
 from mjxevo import config as C
 from mjxevo.body.genotype import Body
 from mjxevo.evolve import initial_population, make_offspring, select_survivors
-from mjxevo.run.state import Member, RunState, save_checkpoint
+from mjxevo import killpoints
+from mjxevo.run.state import Member, RunState
 
 
 def generation_rng(seed: int, generation: int) -> np.random.Generator:
@@ -133,19 +133,17 @@ def record_generation(run: RunState, plan: GenerationPlan, outcomes: list, backe
     return GenerationRecord(generation, rows, [m.id for m in population], stats)
 
 
-def commit_generation(run: RunState, plan: GenerationPlan, outcomes: list, backend_name: str | list[str], timing: dict, checkpoint_state: dict) -> None:
-    """Record the generation, write it in one transaction, then checkpoint.
-
-    The checkpoint (`backend_state`: the array state a resumed run needs) follows the
-    commit, so a kill in between only costs the generation, which a resume recomputes.
-    """
-    write_generation(run.db, run.checkpoint_dir, record_generation(run, plan, outcomes, backend_name), timing, checkpoint_state)
+def commit_generation(run: RunState, plan: GenerationPlan, outcomes: list, backend_name: str | list[str], timing: dict) -> None:
+    """Record the generation and write it in one transaction (`write_generation`)."""
+    write_generation(run.db, record_generation(run, plan, outcomes, backend_name), timing)
 
 
-def write_generation(db, checkpoint_dir: Path, record: GenerationRecord, timing: dict, checkpoint_state: dict) -> None:
-    """The generation's transaction, then its checkpoint (in this order: see `commit_generation`)."""
+def write_generation(db, record: GenerationRecord, timing: dict) -> None:
+    """The generation's one transaction.  It is the only write a generation makes: a kill
+    before it leaves the generation uncommitted (a resume computes it), a kill after it leaves
+    it committed (a resume never computes it again), and nothing stands between the two."""
     db.commit_generation(record.generation, record.rows, record.population_ids, record.stats, timing)
-    save_checkpoint(checkpoint_dir, record.generation, checkpoint_state)
+    killpoints.reached("commit")
 
 
 def row_backends(backend, bodies: list[Body], chunk: int) -> str | list[str]:

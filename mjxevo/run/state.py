@@ -2,8 +2,9 @@
 checkpoints, and the checks that decide whether a folder may be started or resumed.
 
 `RunState` opens (or creates) a run's database, refuses a folder that holds another run,
-and on --resume restores the population of the last generation that both the database and
-a checkpoint hold.  The folder helpers give one-line `UsageError`s for the other commands
+and on --resume restores the population of the last generation the database holds (the
+database is a run's whole state; orbax checkpoints, which runs wrote before the growth log
+of `mjxevo.run.growths`, are read only for the template of such an older run).  The folder helpers give one-line `UsageError`s for the other commands
 too (mjxevo.study, mjxevo.report, mjxevo.render).
 """
 
@@ -63,7 +64,7 @@ class RunState:
         self.next_id = 0
         self.evaluations = 0
         self.bodies = 0
-        self.checkpoint: dict | None = None
+        self.committed = -1  # the last generation the database holds (-1: none): a resume never computes it again
         previous = self.db.get_meta("config") if exists else None
         if previous is None:
             # The physics a run was simulated with, readable without parsing the config.
@@ -75,33 +76,34 @@ class RunState:
         diff = config_differences(old, stored)
         if diff:
             raise UsageError(f"--resume: {folder} was run with a different config ({'; '.join(diff)}); use the same flags or another --out")
-        self._restore()
+        last = self.db.last_complete_generation()
+        if last is not None:
+            # The database is the run's whole state: a generation is one transaction, so the
+            # last one it holds is complete, and everything a resume needs is in its rows (the
+            # template a template backend grew is in its growth log, `mjxevo.run.growths`).
+            # Nothing committed is deleted or computed again.
+            self.committed = last
+            self.load(last)
 
-    def _restore(self) -> None:
-        last_db = self.db.last_complete_generation()
-        if last_db is None:
+    def load(self, generation: int) -> None:
+        """Hold the run as it stood after its committed ``generation`` (-1: before its first):
+        that generation's population, the evaluations and bodies so far, the next id."""
+        if generation < 0:
+            self.population, self.next_generation, self.next_id, self.evaluations, self.bodies = [], 0, 0, 0, 0
             return
-        ckpt = latest_checkpoint(self.checkpoint_dir)
-        if ckpt is None and last_db == 0:
-            # Killed between generation 0's transaction and its checkpoint (the order a commit
-            # writes them in): nothing to resume from, and generation 0 recomputes the same rows.
-            self.db.truncate_after(None)
-            return
-        if ckpt is None:
-            raise UsageError(f"--resume: {self.checkpoint_dir} holds no readable checkpoint for a run with {last_db + 1} generations in its database")
-        gen, state = ckpt
-        last = min(gen, last_db)
-        if gen > last_db:
-            raise UsageError(f"--resume: checkpoint generation {gen} is newer than the database ({last_db}); the run folder is inconsistent")
-        self.db.truncate_after(last)
-        self.checkpoint = state
-        rows = self.db.load_population(last)
+        rows = self.db.load_population(generation)
         self.population = [Member(int(r["id"]), Body.from_json(r["genotype"]), float(r["fitness"]), tuple(r["learned_params"] or ()))
                            for r in rows]
-        stats = {s["generation"]: s for s in self.db.generation_stats()}[last]
+        stats = self.db.generation_row(generation)
         self.evaluations, self.bodies = int(stats["evaluations"]), int(stats["bodies"])
-        self.next_id = self.db.max_individual_id() + 1
-        self.next_generation = last + 1
+        self.next_id = self.db.max_individual_id(up_to=generation) + 1
+        self.next_generation = generation + 1
+
+    def legacy_checkpoint(self) -> dict | None:
+        """The array state of this run's newest orbax checkpoint, which runs written before the
+        growth log (`mjxevo.run.growths`) kept their template in; None where there is none."""
+        found = latest_checkpoint(self.checkpoint_dir) if any(self.checkpoint_dir.glob("gen-*")) else None
+        return None if found is None else found[1]
 
     @property
     def done(self) -> bool:
@@ -186,7 +188,8 @@ def _remove_run_files(folder: Path) -> None:
 
 
 def save_checkpoint(folder: Path, generation: int, state: dict) -> None:
-    """Orbax checkpoint of the run's array state, written after the generation's commit."""
+    """Orbax checkpoint of an array state (runs no longer write one: the database and the growth
+    log hold what a resume needs; bench_stream times it)."""
     import orbax.checkpoint as ocp  # heavy (orbax, JAX): loaded late on purpose, only where a checkpoint is written or read
 
     folder.mkdir(parents=True, exist_ok=True)

@@ -328,9 +328,15 @@ class RunDatabase:
     def generation_stats(self) -> list[dict]:
         return self._rows("SELECT * FROM generations ORDER BY generation")
 
-    def max_individual_id(self) -> int | None:
-        row = self.conn.execute("SELECT MAX(id) FROM individuals").fetchone()
+    def max_individual_id(self, up_to: int | None = None) -> int | None:
+        """The largest individual id (``up_to``: of generations up to that one)."""
+        row = self.conn.execute("SELECT MAX(id) FROM individuals WHERE generation <= ?", (1 << 62 if up_to is None else int(up_to),)).fetchone()
         return None if row[0] is None else int(row[0])
+
+    def generation_row(self, generation: int) -> dict | None:
+        """The ``generations`` row of one generation (None: not committed)."""
+        rows = self._rows("SELECT * FROM generations WHERE generation = ?", (int(generation),))
+        return rows[0] if rows else None
 
     def best_per_generation(self, from_population: bool = False) -> list[tuple[int, float | None]]:
         """(generation, best fitness): from ``generations``, or recomputed over population/individuals."""
