@@ -18,8 +18,9 @@ lookup.  The points, and what has just happened when they are reached:
 - ``audit-job``: one simulation of a run's end-of-run audit (mid-audit);
 - ``audit-stored``: a run's audit is stored;
 - ``calibration``: one timing of a calibration (`mjxevo.sim.calibrate`);
-- ``first-step``: a stream's first rollout was handed to its backend (a template backend
-  compiles or loads its kernels there).
+- ``first-step``: a stream's first rollout was handed to its backend;
+- ``compile``: a MuJoCo Warp program was built (its kernels compiled or loaded), before it
+  ran (the first step's compile).
 """
 
 from __future__ import annotations

@@ -27,6 +27,7 @@ import mujoco
 import numpy as np
 import warp as wp
 
+from mjxevo import killpoints
 from mjxevo.body.genotype import Body
 from mjxevo.sim.templates.template import Template
 from mjxevo.sim.templates.template_host import RowField, TemplateHost, distinct, padded_rows
@@ -218,6 +219,7 @@ class WarpSimulator(TemplateHost):
                 del self._programs[next(iter(self._programs))]
             anticipated = self.anticipated_margins(template) if margins is not None else None  # room for the bodies to come
             program = Program(self._layouts[template], template.n_hinges, nworld, self, record, margins, anticipated, before)
+            killpoints.reached("compile")  # its kernels compiled (or loaded) and its program built, nothing run on it yet
         self._programs[key] = program
         return program
 
