@@ -49,6 +49,7 @@ from pathlib import Path
 
 import numpy as np
 
+from mjxevo import killpoints
 from mjxevo.body.genotype import Body
 from mjxevo.config import TerrainConfig
 from mjxevo.sim.backends import make_backend
@@ -422,6 +423,7 @@ def calibrated(request: str, sample: Sample, *, cache_dir: Path | None = None, w
     log(f"calibrating --backend {request} for {sample.batch} bodies per step ({gpu or 'no GPU backend'} and MuJoCo C, "
         f"{CALIBRATION_DURATION:g}-s rollouts of the run's own bodies)")
     measured = measure(sample, gpu, hybrid, log=log, cpu_workers_alone=alone)
+    killpoints.reached("calibration")  # measured, nothing cached or decided yet
     decision, predicted = choose(measured, gpu, sample.batch, alone, hybrid, request)
     seconds = time.perf_counter() - t0
     summary = _summary(decision, predicted, gpu, sample.batch, alone, hybrid)

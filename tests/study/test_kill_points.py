@@ -132,25 +132,23 @@ def _chain(backend: str, tmp_path: Path) -> tuple[Path, list[Path]]:
     assert all(g == GENERATIONS for g in at.values()) and _audited(out) < len(RUNS), (at, _audited(out))
     kill("audit-job:2")  # mid-audit: the second simulation of the first audit the resume owes
     assert _audited(out) < len(RUNS)  # premise: an audit was still owed at this kill
-    preamble = _preamble(backend)
-    script = f"import sys; {preamble}\nfrom mjxevo import study\nsys.exit(study.main({[str(toml), '--out', str(out), '--resume', '--quiet']!r}))"
-    p = subprocess.run([sys.executable, "-c", script], cwd=ROOT, env=dict(os.environ), capture_output=True, text=True, timeout=600)
-    assert p.returncode == 0, p.stderr[-3000:]
+    assert study.main([str(toml), "--out", str(out), "--resume", "--quiet"]) == 0
     return out, copies
 
 
-def _uninterrupted(backend: str, root: Path) -> Path:
-    toml = root / "kills.toml"
-    toml.write_text(STUDY.replace("BACKEND", backend))
-    out = root / "whole"
-    script = f"import sys; {_preamble(backend)}\nfrom mjxevo import study\nsys.exit(study.main({[str(toml), '--out', str(out), '--quiet']!r}))"
-    p = subprocess.run([sys.executable, "-c", script], cwd=ROOT, capture_output=True, text=True, timeout=600)
-    assert p.returncode == 0, p.stderr[-3000:]
-    return out
+def _patch(backend: str, monkeypatch) -> None:
+    """In this process, what `_preamble` does in the killed ones."""
+    if backend == "mujoco":
+        return
+    from mjxevo.sim import calibrate
+    from mjxevo.sim.templates.template_host import TemplateHost
+
+    monkeypatch.setattr(TemplateHost, "lookahead_adds", property(lambda self: 0, lambda self, value: None), raising=False)
+    monkeypatch.setattr(calibrate, "measure", lambda *a, **k: FIGURES)
 
 
 @pytest.mark.parametrize("backend", ["mujoco", "warp", "hybrid"])
-def test_a_study_killed_at_every_point_resumes_to_the_uninterrupted_one(backend, tmp_path):
+def test_a_study_killed_at_every_point_resumes_to_the_uninterrupted_one(backend, tmp_path, monkeypatch):
     """Catches (each mutant run, each fails here): a resume that computes a committed
     generation again (today's resume from an older checkpoint: a kill between a commit and its
     checkpoint rewrote that generation's rows); a finished run's audit not paid by the resume
@@ -159,7 +157,11 @@ def test_a_study_killed_at_every_point_resumes_to_the_uninterrupted_one(backend,
     template that does not grow as it grew (Warp's rows then differ in the last digits)."""
     if backend != "mujoco":
         pytest.importorskip("warp")
-    whole = _uninterrupted(backend, tmp_path)
+    _patch(backend, monkeypatch)
+    toml = tmp_path / "kills.toml"
+    toml.write_text(STUDY.replace("BACKEND", backend))
+    whole = tmp_path / "whole"
+    assert study.main([str(toml), "--out", str(whole), "--quiet"]) == 0
     out, copies = _chain(backend, tmp_path)
     for name in RUNS:
         got = _rows(out / name / "run.sqlite", timing=False)
