@@ -514,6 +514,8 @@ def run_stream(entries: list[tuple[RunConfig, Path]], resume: bool = True, worke
         stream = Stream(runs, progress, writer, growth_logs=growth_logs(runs, quiet), stages=(auditor,))
         try:
             stream.run()
+            for r in runs:  # a run whose last generations were replayed holds its final population again
+                Stream._hold(r)
             auditor.close()  # waits for the audits of the last runs
         finally:
             writer.close()

@@ -3,6 +3,7 @@
 import dataclasses
 import json
 import os
+import shutil
 import signal
 import sqlite3
 import subprocess
@@ -217,18 +218,27 @@ def test_existing_output_needs_resume_and_same_config(tmp_path, capsys):
     assert (tmp_path / "c1-s0" / "run.sqlite").read_bytes() == before
 
 
-def test_corrupt_database_and_missing_checkpoint(tmp_path, capsys):
-    base = ["--env", "flat", "--budget", "1", "--generations", "1", "--out", str(tmp_path), *SMALL]
-    assert main(base) == 0
-    ckpt = tmp_path / "c1-s0" / "checkpoint"
-    for p in sorted(ckpt.iterdir()):
-        import shutil
+def test_corrupt_database_and_a_run_without_checkpoints(tmp_path, capsys):
+    """The database is a run's whole state: a resume needs no checkpoint folder (older runs
+    wrote orbax checkpoints; one deleted used to refuse the resume) and continues from the
+    database's last generation without writing any committed row again.  A corrupt database
+    is one line, exit 2.
 
-        shutil.rmtree(p)
-    assert main([*base, "--resume"]) == 2
-    assert "checkpoint" in capsys.readouterr().err
+    Catches a resume that still reads its state from a checkpoint (refused here, or back to an
+    older generation, whose rows it would compute and write again: the timing rows differ)."""
+    base = ["--env", "flat", "--budget", "1", "--out", str(tmp_path), *SMALL]
+    assert main([*base, "--generations", "1"]) == 0
+    shutil.rmtree(tmp_path / "c1-s0" / "checkpoint", ignore_errors=True)
+    with RunDatabase(tmp_path / "c1-s0" / "run.sqlite") as db:
+        before = {t: sorted(db.conn.execute(f"SELECT * FROM {t}").fetchall(), key=repr) for t in ("individuals", "timing", "generations")}
+    assert main([*base, "--generations", "2", "--resume"]) == 0
+    with RunDatabase(tmp_path / "c1-s0" / "run.sqlite") as db:
+        after = {t: sorted(db.conn.execute(f"SELECT * FROM {t}").fetchall(), key=repr) for t in before}
+        assert db.last_complete_generation() == 2
+    for table, rows in before.items():
+        assert set(rows) <= set(after[table]), table
     (tmp_path / "c1-s0" / "run.sqlite").write_bytes(b"not a database at all" * 100)
-    assert main([*base, "--resume"]) == 2
+    assert main([*base, "--generations", "2", "--resume"]) == 2
     assert "run database" in capsys.readouterr().err
 
 

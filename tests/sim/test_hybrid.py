@@ -3,15 +3,9 @@ device here) and MuJoCo C by a stored share, both at once.
 
 Each body's result is exactly what the backend it ran on gives; the split depends on the
 handle's bodies and the stored share only; a hybrid study's databases are reproducible:
-two runs write the same rows, and a study killed with kill -9 resumes to them.
+two runs write the same rows (a killed one resumes to them: tests/study/test_kill_points.py).
 """
 
-import os
-import signal
-import sqlite3
-import subprocess
-import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -27,7 +21,6 @@ from mjxevo.sim import MujocoBackend, SimSettings, WarpBackend, make_backend  # 
 from mjxevo.sim.backends.hybrid import gpu_capacity, gpu_count  # noqa: E402
 from mjxevo.store import RunDatabase  # noqa: E402
 
-ROOT = Path(__file__).resolve().parents[2]
 FLAT = TerrainConfig("flat")
 HILLS = TerrainConfig("hills", first_ridge=0.3)  # a ridge under the spawn: the terrain matters at once
 SETTINGS = SimSettings(BodyConfig(), HILLS, physics_preset("euler"), ControlConfig(duration=0.5), FitnessConfig())
@@ -51,24 +44,13 @@ first_ridge = 0.3
 RUNS = ["flat-b1/c1-s0", "hills-b1/c1-s0"]
 # What the calibration "measures" in these tests (instead of timing this shared machine): C
 # 1 s per body on its 1 worker, Warp 7/3 s per body per step, so that 30 % of each step's
-# bodies go to Warp: a handle of 2 puts floor(0.6 + u) of them there, 0 or 1 by its bodies;
-# `OTHER_FIGURES` (a slow GPU) would put every body on C.
+# bodies go to Warp: a handle of 2 puts floor(0.6 + u) of them there, 0 or 1 by its bodies.
 FIGURES = {"mujoco": {"s_per_body": 1.0}, "warp": {"a": 0.0, "b": 7 / 3}}
-OTHER_FIGURES = {"mujoco": {"s_per_body": 1.0}, "warp": {"a": 100.0, "b": 1.0}}
-CALIBRATED = f"from mjxevo.sim import calibrate; calibrate.measure = lambda *a, **k: {FIGURES!r}"
 
 
 def _dump(db: Path) -> dict:
     with RunDatabase(db) as d:
         return d.dump_deterministic()
-
-
-def _gens(db: Path) -> int:
-    try:
-        with sqlite3.connect(f"file:{db}?mode=ro", uri=True, timeout=1) as c:
-            return c.execute("SELECT COUNT(*) FROM generations").fetchone()[0]
-    except sqlite3.Error:
-        return 0
 
 
 def test_each_body_is_what_its_backend_gives():
@@ -175,38 +157,6 @@ def test_two_runs_of_a_hybrid_study_write_the_same_databases(hybrid_study):
     assert (root / "a" / "calibration.json").exists()
 
 
-def test_a_killed_hybrid_study_resumes_to_the_same_databases(hybrid_study, tmp_path):
-    """kill -9 of a running hybrid study (C workers, the Warp template and the writer thread
-    in flight), then `mjxevo.study --resume` on a machine that would now calibrate another
-    split (and with the calibration cache gone): the same databases as the uninterrupted
-    study, because the resumed study uses the split stored with its runs.
-
-    Catches a resumed study that calibrates again instead of reading the stored split back
-    (its config then differs: refused, or bodies placed elsewhere), restores another
-    template (other Warp rows), or restarts its runs from generation 0."""
-    from mjxevo.sim import calibrate
-
-    root, toml, mp = hybrid_study
-    out = tmp_path / "killed"
-    script = f"import sys; {CALIBRATED}; from mjxevo import study; sys.exit(study.main([{str(toml)!r}, '--out', {str(out)!r}, '--quiet']))"
-    proc = subprocess.Popen([sys.executable, "-c", script], cwd=ROOT, env=dict(os.environ, PYTHONUNBUFFERED="1"),
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    dbs = [out / name / "run.sqlite" for name in RUNS]
-    deadline = time.time() + 240
-    while max(_gens(d) for d in dbs) < 1 and proc.poll() is None and time.time() < deadline:
-        time.sleep(0.02)
-    assert proc.poll() is None, "the study finished before it could be killed"
-    proc.send_signal(signal.SIGKILL)
-    proc.wait()
-    assert min(_gens(d) for d in dbs) < 9
-    (out / calibrate.CALIBRATION_FILE).unlink()
-    mp.setattr(calibrate, "measure", lambda *a, **k: OTHER_FIGURES)
-    try:
-        assert study.main([str(toml), "--out", str(out), "--resume", "--quiet"]) == 0
-    finally:
-        mp.setattr(calibrate, "measure", lambda *a, **k: FIGURES)
-    for name in RUNS:
-        a, b = _dump(out / name / "run.sqlite"), _dump(root / "a" / name / "run.sqlite")
-        for table in a:
-            assert a[table] == b[table], (name, table)
-        assert len(a["generations"]) == 9
+# A hybrid study killed with SIGKILL at every point that hurts (the calibration, the first
+# compile, commits with its runs at different generations, the audit) and resumed to the
+# uninterrupted study: tests/study/test_kill_points.py.

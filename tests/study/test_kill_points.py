@@ -63,6 +63,7 @@ NO_LOOKAHEAD = ("from mjxevo.sim.templates.template_host import TemplateHost; "
                 "TemplateHost.lookahead_adds = property(lambda self: 0, lambda self, value: None)")
 # The hybrid's calibration "measures" fixed figures (tests/sim/test_hybrid.py): 30 % of each handle on Warp.
 FIGURES = {"mujoco": {"s_per_body": 1.0}, "warp": {"a": 0.0, "b": 7 / 3}}
+OTHER_FIGURES = {"mujoco": {"s_per_body": 1.0}, "warp": {"a": 100.0, "b": 1.0}}  # a slow GPU: every body on C
 CALIBRATED = f"from mjxevo.sim import calibrate; calibrate.measure = lambda *a, **k: {FIGURES!r}"
 TIMING = {"wall_s", "evals_per_s", "compiles", "replay_cpu_s", "own_perturbed_cpu_s", "reference_cpu_s"}
 
@@ -107,7 +108,7 @@ def _kill_at(backend: str, toml: Path, out: Path, point: str, resume: bool) -> N
     assert p.returncode == -signal.SIGKILL, f"{backend} {point}: exit {p.returncode}, the kill point was not reached\n{p.stderr[-3000:]}"
 
 
-def _chain(backend: str, tmp_path: Path) -> tuple[Path, list[Path]]:
+def _chain(backend: str, tmp_path: Path, monkeypatch) -> tuple[Path, list[Path]]:
     """The study killed at every point of the chain, resumed after each kill, and resumed to
     its end; returns its folder and the copies taken at the kills."""
     toml = tmp_path / "kills.toml"
@@ -132,6 +133,13 @@ def _chain(backend: str, tmp_path: Path) -> tuple[Path, list[Path]]:
     assert all(g == GENERATIONS for g in at.values()) and _audited(out) < len(RUNS), (at, _audited(out))
     kill("audit-job:2")  # mid-audit: the second simulation of the first audit the resume owes
     assert _audited(out) < len(RUNS)  # premise: an audit was still owed at this kill
+    if backend == "hybrid":
+        # The last resume on a machine that would calibrate another split (every body on C),
+        # with the calibration cache gone: it must use the split stored with its runs.
+        from mjxevo.sim import calibrate
+
+        (out / calibrate.CALIBRATION_FILE).unlink()
+        monkeypatch.setattr(calibrate, "measure", lambda *a, **k: OTHER_FIGURES)
     assert study.main([str(toml), "--out", str(out), "--resume", "--quiet"]) == 0
     return out, copies
 
@@ -154,7 +162,8 @@ def test_a_study_killed_at_every_point_resumes_to_the_uninterrupted_one(backend,
     checkpoint rewrote that generation's rows); a finished run's audit not paid by the resume
     (a kill between the last commit and the audit left the audit tables empty); runs of one
     template resumed each at its own generation instead of in the study's phase, and a
-    template that does not grow as it grew (Warp's rows then differ in the last digits)."""
+    template that does not grow as it grew (Warp's rows then differ in the last digits); a
+    resumed hybrid study that calibrates again instead of reading its stored split back."""
     if backend != "mujoco":
         pytest.importorskip("warp")
     _patch(backend, monkeypatch)
@@ -162,7 +171,9 @@ def test_a_study_killed_at_every_point_resumes_to_the_uninterrupted_one(backend,
     toml.write_text(STUDY.replace("BACKEND", backend))
     whole = tmp_path / "whole"
     assert study.main([str(toml), "--out", str(whole), "--quiet"]) == 0
-    out, copies = _chain(backend, tmp_path)
+    if backend == "hybrid":  # premise: the calibrated split puts bodies on both sides
+        assert {r[0] for n in RUNS for r in sqlite3.connect(whole / n / "run.sqlite").execute("SELECT backend FROM individuals")} == {"warp", "mujoco"}
+    out, copies = _chain(backend, tmp_path, monkeypatch)
     for name in RUNS:
         got = _rows(out / name / "run.sqlite", timing=False)
         want = _rows(whole / name / "run.sqlite", timing=False)
