@@ -162,7 +162,8 @@ def test_a_study_killed_at_every_point_resumes_to_the_uninterrupted_one(backend,
     checkpoint rewrote that generation's rows); a finished run's audit not paid by the resume
     (a kill between the last commit and the audit left the audit tables empty); runs of one
     template resumed each at its own generation instead of in the study's phase, and a
-    template that does not grow as it grew (Warp's rows then differ in the last digits); a
+    template that does not grow as it grew (its growth log differs; Warp's rows may differ in
+    the last digits); a
     resumed hybrid study that calibrates again instead of reading its stored split back."""
     if backend != "mujoco":
         pytest.importorskip("warp")
@@ -174,6 +175,11 @@ def test_a_study_killed_at_every_point_resumes_to_the_uninterrupted_one(backend,
     if backend == "hybrid":  # premise: the calibrated split puts bodies on both sides
         assert {r[0] for n in RUNS for r in sqlite3.connect(whole / n / "run.sqlite").execute("SELECT backend FROM individuals")} == {"warp", "mujoco"}
     out, copies = _chain(backend, tmp_path, monkeypatch)
+    if backend != "mujoco":  # the template grew as it grew uninterrupted: the same growths, at the same steps
+        from mjxevo.run import growths
+
+        logged = [growths.read([d / n / "checkpoint" for n in RUNS]) for d in (out, whole)]
+        assert logged[0] == logged[1] and len(logged[1]) >= (2 if backend == "warp" else 1), logged  # premise (warp): it grew after the first step too
     for name in RUNS:
         got = _rows(out / name / "run.sqlite", timing=False)
         want = _rows(whole / name / "run.sqlite", timing=False)
