@@ -1,0 +1,70 @@
+"""The lockstep path (`mjxevo.run`: runs of one group share every rollout) killed between two
+runs' commits of one generation, on a template backend (MuJoCo Warp, its CPU device), resumes
+to the uninterrupted runs, and keeps every row it had committed (issue 35).
+
+The kill (`mjxevo.killpoints`: the third commit) leaves seed 0 at generation 1 and seed 1 at
+generation 0.  Uninterrupted, seed 1's generation 1 was learned in chunks beside seed 0's
+bodies and in a template grown for both populations; resumed, it must be too.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import signal
+import sqlite3
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+pytest.importorskip("warp")
+
+from mjxevo.run import main  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[2]
+ARGS = ["--env", "hills", "--budget", "1", "--seeds", "0-1", "--generations", "3", "--population", "4", "--offspring", "2",
+        "--duration", "0.5", "--backend", "warp", "--workers", "1", "--quiet"]
+RUNS = ["c1-s0", "c1-s1"]
+# The template grows for the bodies it must hold only (no look-ahead), so that it grows at later generations too.
+NO_LOOKAHEAD = ("from mjxevo.sim.templates.template_host import TemplateHost; "
+                "TemplateHost.lookahead_adds = property(lambda self: 0, lambda self, value: None)")
+TIMING = {"wall_s", "evals_per_s", "compiles", "replay_cpu_s", "own_perturbed_cpu_s", "reference_cpu_s"}
+
+
+def _rows(db: Path, timing: bool) -> dict[str, list[tuple]]:
+    conn = sqlite3.connect(db)
+    try:
+        out = {}
+        for (table,) in conn.execute("SELECT name FROM sqlite_master WHERE type = 'table' ORDER BY name"):
+            cols = [r[1] for r in conn.execute(f"PRAGMA table_info({table})") if timing or r[1] not in TIMING]
+            out[table] = sorted(conn.execute(f"SELECT {', '.join(cols)} FROM {table}").fetchall(), key=repr)
+        return out
+    finally:
+        conn.close()
+
+
+def test_a_group_killed_between_two_runs_commits_resumes_in_phase(tmp_path, monkeypatch):
+    """Catches a resume that learns the runs behind alone (its chunks and its template's
+    context without the runs ahead: other rows), and one that computes a committed generation
+    of the runs ahead again and writes it (their rows at the kill changed)."""
+    from mjxevo.sim.templates.template_host import TemplateHost
+
+    monkeypatch.setattr(TemplateHost, "lookahead_adds", property(lambda self: 0, lambda self, value: None), raising=False)
+    whole, killed = tmp_path / "whole", tmp_path / "killed"
+    assert main([*ARGS, "--out", str(whole)]) == 0
+    script = f"import sys; {NO_LOOKAHEAD}\nfrom mjxevo.run import main\nsys.exit(main({[*ARGS, '--out', str(killed)]!r}))"
+    p = subprocess.run([sys.executable, "-c", script], cwd=ROOT, env=dict(os.environ, MJXEVO_KILL_AT="commit:3"), capture_output=True,
+                       text=True, timeout=600)
+    assert p.returncode == -signal.SIGKILL, p.stderr[-3000:]
+    at_kill = shutil.copytree(killed, tmp_path / "at-kill")
+    assert [len(_rows(at_kill / n / "run.sqlite", True)["generations"]) for n in RUNS] == [2, 1]  # premise: two phases
+    assert main(["--out", str(killed), "--resume", "--workers", "1", "--quiet"]) == 0
+    for name in RUNS:
+        got, want = _rows(killed / name / "run.sqlite", False), _rows(whole / name / "run.sqlite", False)
+        for table in want:
+            assert got[table] == want[table], (name, table)
+        after = _rows(killed / name / "run.sqlite", True)
+        for table, rows in _rows(at_kill / name / "run.sqlite", True).items():
+            assert set(rows) <= set(after[table]), (name, table)
