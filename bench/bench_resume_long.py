@@ -22,19 +22,8 @@ import sys
 import time
 from pathlib import Path
 
-TIMING = {"wall_s", "evals_per_s", "compiles", "replay_cpu_s", "own_perturbed_cpu_s", "reference_cpu_s"}
+from mjxevo.store import table_rows as rows
 
-
-def rows(db: Path, timing: bool) -> dict[str, list[tuple]]:
-    conn = sqlite3.connect(db)
-    try:
-        out = {}
-        for (table,) in conn.execute("SELECT name FROM sqlite_master WHERE type = 'table' ORDER BY name"):
-            cols = [r[1] for r in conn.execute(f"PRAGMA table_info({table})") if timing or r[1] not in TIMING]
-            out[table] = sorted(conn.execute(f"SELECT {', '.join(cols)} FROM {table}").fetchall(), key=repr)
-        return out
-    finally:
-        conn.close()
 
 
 def digest(db: Path) -> str:

@@ -6,5 +6,7 @@ from mjxevo.store.database import (  # noqa: F401
     SCHEMA_SQL,
     SCHEMA_VERSION,
     TABLES,
+    TIMED_COLUMNS,
     RunDatabase,
+    table_rows,
 )

@@ -367,11 +367,33 @@ class RunDatabase:
         return {t: sorted(self.conn.execute(f"SELECT * FROM {t}").fetchall(), key=repr) for t in DETERMINISTIC_TABLES}
 
 
+# Columns that measure the machine, not the study: left out where databases are compared.
+TIMED_COLUMNS = frozenset(TIMING_COLUMNS) | {c for c in AUDIT_COLUMNS if c.endswith("_cpu_s")} | {"wall_s"}
+
+
+def table_rows(path: str | os.PathLike, timing: bool = True) -> dict[str, list[tuple]]:
+    """Every table of a database file, its rows sorted (``timing=False``: without
+    `TIMED_COLUMNS`): two runs of one config and seed give equal dicts without timing, and a
+    row a resume kept is in both with it.  Opened read-write, so that SQLite rolls back the
+    hot journal a kill -9 mid-transaction left, as a resume would."""
+    conn = sqlite3.connect(str(path))
+    try:
+        out = {}
+        for (table,) in conn.execute("SELECT name FROM sqlite_master WHERE type = 'table' ORDER BY name"):
+            cols = [r[1] for r in conn.execute(f"PRAGMA table_info({table})") if timing or r[1] not in TIMED_COLUMNS]
+            out[table] = sorted(conn.execute(f"SELECT {', '.join(cols)} FROM {table}").fetchall(), key=repr)
+        return out
+    finally:
+        conn.close()
+
+
 __all__ = [
+    "TIMED_COLUMNS",
     "BEST_PER_GENERATION_SQL",
     "DETERMINISTIC_TABLES",
     "SCHEMA_SQL",
     "SCHEMA_VERSION",
     "TABLES",
     "RunDatabase",
+    "table_rows",
 ]

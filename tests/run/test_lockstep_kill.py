@@ -12,7 +12,6 @@ from __future__ import annotations
 import os
 import shutil
 import signal
-import sqlite3
 import subprocess
 import sys
 from pathlib import Path
@@ -22,6 +21,7 @@ import pytest
 pytest.importorskip("warp")
 
 from mjxevo.run import main  # noqa: E402
+from mjxevo.store import table_rows as _rows  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[2]
 ARGS = ["--env", "hills", "--budget", "1", "--seeds", "0-1", "--generations", "3", "--population", "4", "--offspring", "2",
@@ -30,19 +30,6 @@ RUNS = ["c1-s0", "c1-s1"]
 # The template grows for the bodies it must hold only (no look-ahead), so that it grows at later generations too.
 NO_LOOKAHEAD = ("from mjxevo.sim.templates.template_host import TemplateHost; "
                 "TemplateHost.lookahead_adds = property(lambda self: 0, lambda self, value: None)")
-TIMING = {"wall_s", "evals_per_s", "compiles", "replay_cpu_s", "own_perturbed_cpu_s", "reference_cpu_s"}
-
-
-def _rows(db: Path, timing: bool) -> dict[str, list[tuple]]:
-    conn = sqlite3.connect(db)
-    try:
-        out = {}
-        for (table,) in conn.execute("SELECT name FROM sqlite_master WHERE type = 'table' ORDER BY name"):
-            cols = [r[1] for r in conn.execute(f"PRAGMA table_info({table})") if timing or r[1] not in TIMING]
-            out[table] = sorted(conn.execute(f"SELECT {', '.join(cols)} FROM {table}").fetchall(), key=repr)
-        return out
-    finally:
-        conn.close()
 
 
 def test_a_group_killed_between_two_runs_commits_resumes_in_phase(tmp_path, monkeypatch):

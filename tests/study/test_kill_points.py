@@ -37,6 +37,7 @@ from pathlib import Path
 import pytest
 
 from mjxevo import study
+from mjxevo.store import table_rows as _rows
 
 ROOT = Path(__file__).resolve().parents[2]
 RUNS = [f"{env}-b{b}/c1-s0" for env in ("flat", "hills") for b in (1, 3)]
@@ -65,25 +66,10 @@ NO_LOOKAHEAD = ("from mjxevo.sim.templates.template_host import TemplateHost; "
 FIGURES = {"mujoco": {"s_per_body": 1.0}, "warp": {"a": 0.0, "b": 7 / 3}}
 OTHER_FIGURES = {"mujoco": {"s_per_body": 1.0}, "warp": {"a": 100.0, "b": 1.0}}  # a slow GPU: every body on C
 CALIBRATED = f"from mjxevo.sim import calibrate; calibrate.measure = lambda *a, **k: {FIGURES!r}"
-TIMING = {"wall_s", "evals_per_s", "compiles", "replay_cpu_s", "own_perturbed_cpu_s", "reference_cpu_s"}
 
 
 def _preamble(backend: str) -> str:
     return {"mujoco": "", "warp": NO_LOOKAHEAD, "hybrid": f"{NO_LOOKAHEAD}; {CALIBRATED}"}[backend]
-
-
-def _rows(db: Path, timing: bool) -> dict[str, list[tuple]]:
-    """Every table's rows, sorted (``timing``: with the timing columns, else without)."""
-    conn = sqlite3.connect(db)  # read-write: a hot journal a kill left is rolled back, as a resume would
-    try:
-        out = {}
-        for (table,) in conn.execute("SELECT name FROM sqlite_master WHERE type = 'table' ORDER BY name"):
-            cols = [r[1] for r in conn.execute(f"PRAGMA table_info({table})")]
-            keep = [c for c in cols if timing or c not in TIMING]
-            out[table] = sorted(conn.execute(f"SELECT {', '.join(keep)} FROM {table}").fetchall(), key=repr)
-        return out
-    finally:
-        conn.close()
 
 
 def _committed(out: Path) -> dict[str, int]:
@@ -91,7 +77,7 @@ def _committed(out: Path) -> dict[str, int]:
     got = {}
     for name in RUNS:
         db = out / name / "run.sqlite"
-        got[name] = len(_rows(db, True).get("generations", [])) - 1 if db.exists() else -1
+        got[name] = len(_rows(db, timing=True).get("generations", [])) - 1 if db.exists() else -1
     return got
 
 
