@@ -55,10 +55,7 @@ def step_generation(backend, runs: list[RunState], progress: Progress | None, lo
     start = 0
     for run, plan, outs in zip(runs, plans, outcomes):
         n = len(plan.bodies)
-        if generation <= run.committed:  # in the batch for the others' sake only (`run_group`): its rows stand
-            run.load(run.committed)
-        else:
-            commit_generation(run, plan, outs, names if isinstance(names, str) else names[start : start + n], timing)
+        commit_generation(run, plan, outs, names if isinstance(names, str) else names[start : start + n], timing)
         start += n
     if progress is not None:
         best = max(max(m.fitness for m in r.population) for r in runs)
@@ -99,14 +96,6 @@ def run_group(runs_cfg: list[RunConfig], out: Path, resume: bool, workers: int |
     try:
         while not all(r.done for r in runs):
             g = min(r.next_generation for r in runs if not r.done)
-            if log is not None:
-                # A kill between two runs' commits of one generation left some runs a generation
-                # ahead.  A template backend's batch held every run's bodies, so the runs behind
-                # are computed beside the ones ahead, as then: those are computed again, in their
-                # old chunks and template, and their committed rows kept (`step_generation`).
-                for r in runs:
-                    if r.next_generation > g and g <= r.committed and g <= r.cfg.generations:
-                        r.load(g - 1)
             step_generation(backend, [r for r in runs if r.next_generation == g and not r.done], progress, log)
         at_end(runs, [backend] * len(runs), workers, quiet)
     finally:

@@ -3,8 +3,11 @@ runs' commits of one generation, on a template backend (MuJoCo Warp, its CPU dev
 to the uninterrupted runs, and keeps every row it had committed (issue 35).
 
 The kill (`mjxevo.killpoints`: the third commit) leaves seed 0 at generation 1 and seed 1 at
-generation 0.  Uninterrupted, seed 1's generation 1 was learned in chunks beside seed 0's
-bodies and in a template grown for both populations; resumed, it must be too.
+generation 0.  The resume computes seed 1's generation 1 alone, in the template the growth
+log gives it (grown at the same (generation, chunk) as uninterrupted), and never computes a
+committed generation again.  (Where seed 1's own bodies had grown the template in that
+generation, its template's context, seed 0's population with them, would be missing: the
+one case the lockstep resume is not in phase; the stream has none.)
 """
 
 from __future__ import annotations
@@ -33,9 +36,9 @@ NO_LOOKAHEAD = ("from mjxevo.sim.templates.template_host import TemplateHost; "
 
 
 def test_a_group_killed_between_two_runs_commits_resumes_in_phase(tmp_path, monkeypatch):
-    """Catches a resume that learns the runs behind alone (its chunks and its template's
-    context without the runs ahead: other rows), and one that computes a committed generation
-    of the runs ahead again and writes it (their rows at the kill changed)."""
+    """Catches a resume whose template does not start from the growths its generations made
+    (the log not replayed: the template regrows for other populations, its log differs), and
+    one that computes a committed generation of the run ahead again (its rows rewritten)."""
     from mjxevo.sim.templates.template_host import TemplateHost
 
     monkeypatch.setattr(TemplateHost, "lookahead_adds", property(lambda self: 0, lambda self, value: None), raising=False)
@@ -48,6 +51,10 @@ def test_a_group_killed_between_two_runs_commits_resumes_in_phase(tmp_path, monk
     at_kill = shutil.copytree(killed, tmp_path / "at-kill")
     assert [len(_rows(at_kill / n / "run.sqlite", True)["generations"]) for n in RUNS] == [2, 1]  # premise: two phases
     assert main(["--out", str(killed), "--resume", "--workers", "1", "--quiet"]) == 0
+    from mjxevo.run import growths
+
+    logged = [growths.read([d / n / "checkpoint" for n in RUNS]) for d in (killed, whole)]
+    assert logged[0] == logged[1], logged  # the template grew as it grew uninterrupted, at the same (generation, chunk)
     for name in RUNS:
         got, want = _rows(killed / name / "run.sqlite", False), _rows(whole / name / "run.sqlite", False)
         for table in want:
