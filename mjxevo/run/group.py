@@ -89,8 +89,6 @@ def run_group(runs_cfg: list[RunConfig], out: Path, resume: bool, workers: int |
         log = GrowthLog(backend.sim, [r.checkpoint_dir for r in runs], quiet)
         if not log.records and any(r.committed >= 0 for r in runs):  # written before the growth log: its checkpoint
             restore_backend(backend, next((c for c in (r.legacy_checkpoint() for r in runs) if c is not None), None))
-        else:
-            log.replay((min(r.next_generation for r in runs), -1))  # the template as the generations before grew it
     label = f"{first.terrain.name} B{first.learn.budget} {len(runs)} run{'s' if len(runs) > 1 else ''}"
     progress = Progress(label, first.generations, quiet, batch_size)
     try:
