@@ -34,6 +34,7 @@ def test_replay_gives_each_moment_its_template_and_record_logs_growths_only(tmp_
     assert growths.read(folders) == []
     sim.grow(2)
     log.record((0, 0), 0)
+    log.record((1, 0), 1)  # nothing grew at step 1
     sim.grow(3)
     log.record((4, 1), 1)
     assert [(g.growths, g.at) for g in growths.read(folders)] == [(1, (0, 0)), (2, (4, 1))]
