@@ -166,7 +166,9 @@ def test_report_on_partial_study(smoke, tmp_path):
     drop = lambda xs: [{k: v for k, v in x.items() if k != "sources"} for x in xs]  # noqa: E731
     assert drop(again["audit"]["experiments"]) == drop(res["audit"]["experiments"])
     d = _study(part / "study.toml", "--out", part, "--dry-run")
-    assert "14 done, 1 partial, 1 new" in d.stdout
+    # hills-b1/c1-s0 has every generation but no stored audit (its tables dropped above): it still
+    # owes its audit, which a resume pays, so it is not done (issue 35).
+    assert "13 done, 2 partial, 1 new" in d.stdout and "c1-s0(partial)" in d.stdout.split("hills-b1:")[1].splitlines()[0]
 
 
 def test_report_shows_the_physics_audit(smoke, tmp_path):
