@@ -197,8 +197,12 @@ class Rescorer:
         self.simulated = 0  # members simulated by this process
         self._kill = _KillHook()
 
+    def due(self, state) -> bool:
+        """Whether ``state`` is a finished run this re-scorer has not started (cheap: no database read)."""
+        return state.done and getattr(state.cfg, "audit", "on") == "on" and id(state) not in self.started
+
     def start(self, state, backend) -> None:
-        if not state.done or getattr(state.cfg, "audit", "on") != "on" or id(state) in self.started:
+        if not self.due(state):
             return
         self.started.add(id(state))
         if not self._caught_up(state):
@@ -292,11 +296,17 @@ def _name(state) -> str:
 class RunEnd:
     """What a finished run owes before it is done with: its physics audit
     (`mjxevo.audit.Auditor`) and its populations re-scored (`Rescorer`), on the same MuJoCo C
-    pools; the Auditor's protocol.  The audit's jobs go first (they are the shorter)."""
+    pools; the stage protocol of `mjxevo.stream.Stream` (``due``, ``start``, ``poll``,
+    ``close``).  The audit's jobs go first (they are the shorter).  ``write``: how the audit
+    reaches the database (a stream: through its writer, after the generation it audits); the
+    re-score reads the database and waits until the run's last generation is in it."""
 
-    def __init__(self, workers: int | None = None, quiet: bool = True):
-        self.auditor = Auditor(workers, quiet)
+    def __init__(self, workers: int | None = None, quiet: bool = True, write=None):
+        self.auditor = Auditor(workers, quiet, write=write)
         self.rescorer = Rescorer(workers, quiet, pools=self.auditor.own_pools)
+
+    def due(self, state) -> bool:
+        return self.auditor.due(state) or self.rescorer.due(state)
 
     def start(self, state, backend) -> None:
         self.auditor.start(state, backend)
@@ -316,6 +326,19 @@ class RunEnd:
 
     def close_pools(self) -> None:
         self.auditor.close_pools()
+
+
+def owed(conn: sqlite3.Connection, audit_mode: str) -> bool:
+    """Whether a run whose generations are all committed still owes re-scored members: with
+    ``audit_mode`` on, a member of a target generation (`targets`) without its row."""
+    if audit_mode != "on":
+        return False
+    evaluations = conn.execute("SELECT generation, evaluations FROM generations ORDER BY generation").fetchall()
+    if not evaluations:
+        return False
+    if not has_tables(conn):
+        return True
+    return any(missing(conn, g, population(conn, g)) for g in targets(evaluations))
 
 
 def at_end(states: list, backends: list, workers: int | None = None, quiet: bool = True) -> list:

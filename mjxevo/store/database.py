@@ -348,9 +348,15 @@ class RunDatabase:
     def generation_stats(self) -> list[dict]:
         return self._rows("SELECT * FROM generations ORDER BY generation")
 
-    def max_individual_id(self) -> int | None:
-        row = self.conn.execute("SELECT MAX(id) FROM individuals").fetchone()
+    def max_individual_id(self, up_to: int | None = None) -> int | None:
+        """The largest individual id (``up_to``: of generations up to that one)."""
+        row = self.conn.execute("SELECT MAX(id) FROM individuals WHERE generation <= ?", (1 << 62 if up_to is None else int(up_to),)).fetchone()
         return None if row[0] is None else int(row[0])
+
+    def generation_row(self, generation: int) -> dict | None:
+        """The ``generations`` row of one generation (None: not committed)."""
+        rows = self._rows("SELECT * FROM generations WHERE generation = ?", (int(generation),))
+        return rows[0] if rows else None
 
     def best_per_generation(self, from_population: bool = False) -> list[tuple[int, float | None]]:
         """(generation, best fitness): from ``generations``, or recomputed over population/individuals."""
@@ -381,11 +387,33 @@ class RunDatabase:
         return {t: sorted(self.conn.execute(f"SELECT * FROM {t}").fetchall(), key=repr) for t in DETERMINISTIC_TABLES}
 
 
+# Columns that measure the machine, not the study: left out where databases are compared.
+TIMED_COLUMNS = frozenset(TIMING_COLUMNS) | {c for c in AUDIT_COLUMNS if c.endswith("_cpu_s")} | {"wall_s"}
+
+
+def table_rows(path: str | os.PathLike, timing: bool = True) -> dict[str, list[tuple]]:
+    """Every table of a database file, its rows sorted (``timing=False``: without
+    `TIMED_COLUMNS`): two runs of one config and seed give equal dicts without timing, and a
+    row a resume kept is in both with it.  Opened read-write, so that SQLite rolls back the
+    hot journal a kill -9 mid-transaction left, as a resume would."""
+    conn = sqlite3.connect(str(path))
+    try:
+        out = {}
+        for (table,) in conn.execute("SELECT name FROM sqlite_master WHERE type = 'table' ORDER BY name"):
+            cols = [r[1] for r in conn.execute(f"PRAGMA table_info({table})") if timing or r[1] not in TIMED_COLUMNS]
+            out[table] = sorted(conn.execute(f"SELECT {', '.join(cols)} FROM {table}").fetchall(), key=repr)
+        return out
+    finally:
+        conn.close()
+
+
 __all__ = [
+    "TIMED_COLUMNS",
     "BEST_PER_GENERATION_SQL",
     "DETERMINISTIC_TABLES",
     "SCHEMA_SQL",
     "SCHEMA_VERSION",
     "TABLES",
     "RunDatabase",
+    "table_rows",
 ]
