@@ -91,7 +91,9 @@ for step in "$@"; do
       # RESUME_DET: the studies' gpu_determinism (default: the study's)
       # (a top-level key: written beside the backend line, before any table)
       sed "s/^backend = \"mujoco\"/backend = \"warp\"${RESUME_DET:+\\ngpu_determinism = \"$RESUME_DET\"}/" experiments/smoke.toml > /tmp/smoke-warp.toml
-      log "resume9: uninterrupted"; timeout ${RESUME_BOX:-280} python3 -m mjxevo.study /tmp/smoke-warp.toml --out /tmp/r9-whole --quiet 2>&1 | tail -3 | tee -a "$OUT/log.txt"
+      if [ ! -d /tmp/r9-whole ]; then  # (the twice step leaves one)
+        log "resume9: uninterrupted"; timeout ${RESUME_BOX:-280} python3 -m mjxevo.study /tmp/smoke-warp.toml --out /tmp/r9-whole --quiet 2>&1 | tail -3 | tee -a "$OUT/log.txt"
+      fi
       # Killed once RESUME_KILL_ROWS (2) generations are committed across its databases (the kernels are cached by then,
       # so a fixed delay could outlast the whole study), and the count at the kill is logged (it must be short of the whole).
       log "resume9: killed after ${RESUME_KILL_ROWS:-2} committed generations"; python3 -m mjxevo.study /tmp/smoke-warp.toml --out /tmp/r9-killed --quiet > /tmp/r9.log 2>&1 &
@@ -123,6 +125,11 @@ PY
         timeout ${RESUME_BOX:-280} python3 -m mjxevo.study /tmp/smoke-warp.toml --out /tmp/r9-whole2 --quiet > /dev/null 2>&1
         python3 bench/compare_databases.py /tmp/r9-whole /tmp/r9-whole2 2>&1 | tail -1 | sed 's/^/twice uninterrupted: /' | tee -a "$OUT/log.txt" "$OUT/resume9.txt"
       fi ;;
+    twice)  # the smoke study on backend = "warp" twice, uninterrupted: are the databases equal (RESUME_DET: gpu_determinism)?
+      sed "s/^backend = \"mujoco\"/backend = \"warp\"${RESUME_DET:+\\ngpu_determinism = \"$RESUME_DET\"}/" experiments/smoke.toml > /tmp/smoke-warp.toml
+      for k in 1 2; do log "twice: run $k"; timeout ${RESUME_BOX:-280} python3 -m mjxevo.study /tmp/smoke-warp.toml --out /tmp/r9-whole$k --quiet > /dev/null 2>&1; done
+      rm -rf /tmp/r9-whole; cp -r /tmp/r9-whole1 /tmp/r9-whole  # resume9's uninterrupted study, if it follows
+      python3 bench/compare_databases.py /tmp/r9-whole1 /tmp/r9-whole2 2>&1 | tee "$OUT/twice.txt" | tail -1 | sed 's/^/twice uninterrupted: /' | tee -a "$OUT/log.txt" ;;
     runs)
       for seeds in 0-4 0; do
         log "run hills B30 seeds $seeds"
