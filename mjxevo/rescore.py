@@ -264,15 +264,18 @@ class Rescorer:
             else:
                 still.append((state, backend))
         self.waiting = still
-        left = []
+        # In the order submitted, up to the first not yet done: the pool's workers finish in any
+        # order, and rows stored as they finish would leave two runs' tables in different row
+        # orders (seen on a 16-core card machine, 2026-12-25: the only difference of two studies).
+        done = 0
         for p in self.pending:
-            if wait or p["handle"].ready():
-                result = p["handle"].get()
-                self._kill.finish()
-                self._store(p["state"], p["generation"], p["member"], result)
-            else:
-                left.append(p)
-        self.pending = left
+            if not (wait or p["handle"].ready()):
+                break
+            result = p["handle"].get()
+            self._kill.finish()
+            self._store(p["state"], p["generation"], p["member"], result)
+            done += 1
+        self.pending = self.pending[done:]
 
     def close(self) -> None:
         """Wait for the runs still behind (a stream's writer; at most `DB_CATCH_UP_S`) and for

@@ -82,3 +82,35 @@ def test_a_rescore_killed_mid_way_resumes_with_the_missing_rows_only(tmp_path, c
     after = _rows(killed / "c1-s0" / "run.sqlite")
     assert [r for r in after if r[1] in {b[1] for b in before}] == before  # kept, CPU seconds included: not simulated again
     assert [r[:5] for r in after] == [r[:5] for r in expected]
+
+
+def test_rows_are_stored_in_the_order_submitted_whatever_order_the_pool_finishes():
+    """The pool's workers finish a re-score's simulations in any order; its rows are stored in
+    the order they were submitted (each as soon as every one before it is done), so two runs of a
+    study hold the same table row for row.  Catches rows stored as they finish (on a 16-core
+    machine two runs' `rescore` tables then differed in row order)."""
+    from mjxevo.rescore import Rescorer
+
+    class Handle:
+        def __init__(self, value):
+            self.value, self.done = value, False
+
+        def ready(self):
+            return self.done
+
+        def get(self):
+            return self.value
+
+    handles = [Handle(k) for k in range(4)]
+    rescorer = Rescorer()
+    stored = []
+    rescorer._store = lambda state, generation, member, result: stored.append(result)
+    rescorer.pending = [{"state": None, "generation": 0, "member": None, "handle": h} for h in handles]
+    handles[2].done = handles[1].done = True  # finished out of order, the first still running
+    rescorer.poll()
+    assert stored == []
+    handles[0].done = True
+    rescorer.poll()
+    assert stored == [0, 1, 2] and len(rescorer.pending) == 1
+    rescorer.poll(wait=True)
+    assert stored == [0, 1, 2, 3] and rescorer.pending == []
