@@ -358,7 +358,25 @@ def elites_of(state, top: int = TOP) -> tuple[int, list[Elite]]:
                                        for rank, k in enumerate(order)]
 
 
-class Auditor:
+class RunEndStage:
+    """What the stages a run owes at its end share (`Auditor`, `mjxevo.rescore.Rescorer`): each
+    finished run with ``audit = "on"`` is started once (``started``: the ids of its states)."""
+
+    started: set[int]
+
+    def due(self, state) -> bool:
+        """Whether ``state`` is a finished run this stage has not started (cheap: no database read)."""
+        return state.done and getattr(state.cfg, "audit", "on") == "on" and id(state) not in self.started
+
+    def claim(self, state) -> bool:
+        """`due`, and if so ``state`` is started from now on."""
+        if not self.due(state):
+            return False
+        self.started.add(id(state))
+        return True
+
+
+class Auditor(RunEndStage):
     """Audits finished runs on the MuJoCo C pools of their backends, in the background where
     the pool has worker processes (its jobs queue behind and between the backend's own: on a
     GPU backend the fallback pool is idle, so the audit is nearly free there), and stores
@@ -380,14 +398,9 @@ class Auditor:
         self.own_pools: dict[tuple, object] = {}
         self.done: list[Audit] = []
 
-    def due(self, state) -> bool:
-        """Whether ``state`` is a finished run this auditor has not started (cheap: no database read)."""
-        return state.done and getattr(state.cfg, "audit", "on") == "on" and id(state) not in self.started
-
     def start(self, state, backend) -> None:
-        if not self.due(state):
+        if not self.claim(state):
             return
-        self.started.add(id(state))
         generation, elites = elites_of(state, self.top)
         if not elites or load(state.db.conn, generation) is not None:
             return

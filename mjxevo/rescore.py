@@ -49,7 +49,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from mjxevo.audit import Auditor, RunPhysics, _settings_key, _timed_job, physics_of, pool_of
+from mjxevo.audit import Auditor, RunEndStage, RunPhysics, _settings_key, _timed_job, physics_of, pool_of
 from mjxevo.body.genotype import Body
 from mjxevo.body.mjcf import body_to_mjcf
 from mjxevo.control import hinge_genes
@@ -178,7 +178,7 @@ class _KillHook:
             os.kill(os.getpid(), signal.SIGKILL)
 
 
-class Rescorer:
+class Rescorer(RunEndStage):
     """Re-scores finished runs' populations (`targets`) under ``reference`` on MuJoCo C pools,
     in the background where the pool has worker processes, storing each member's row as its
     simulation finishes.  The protocol of `mjxevo.audit.Auditor`: ``start(state, backend)``
@@ -197,14 +197,9 @@ class Rescorer:
         self.simulated = 0  # members simulated by this process
         self._kill = _KillHook()
 
-    def due(self, state) -> bool:
-        """Whether ``state`` is a finished run this re-scorer has not started (cheap: no database read)."""
-        return state.done and getattr(state.cfg, "audit", "on") == "on" and id(state) not in self.started
-
     def start(self, state, backend) -> None:
-        if not self.due(state):
+        if not self.claim(state):
             return
-        self.started.add(id(state))
         if not self._caught_up(state):
             self.waiting.append((state, backend))
             return
