@@ -385,3 +385,25 @@ def test_pair_list_needs_every_pair_live_together_somewhere_and_writes_them_firs
     assert pairs.fits(margins) and not pairs.fits(np.zeros((1, 4), np.float32))  # every geom live: all 6 pairs
     with pytest.raises(ValueError, match="broadphase pairs"):
         pairs.write(np.zeros((1, 4), np.float32))
+
+
+def test_a_grown_template_compiles_its_kernels_where_its_rows_are_written():
+    """A template that grows gets new MuJoCo Warp kernels (some are specialised on nv, njmax):
+    they are compiled where the grown template's first rows are written (`WarpSimulator.warm`,
+    during a study's prepare, beside a rollout on a GPU), so its first launch loads no kernel
+    module; the warm-up is no program (`compile_count`).  Catches the compile left to the first
+    launch (the stall of paper.toml's real command at its first growth) and a warm-up counted
+    as a compile."""
+    rng = np.random.default_rng(5)
+    small = [random_body(rng, int(rng.integers(5, 8)), 4) for _ in range(4)]
+    big = [random_body(rng, int(rng.integers(14, 20)), 4) for _ in range(4)]
+    sim = WarpSimulator(BODY, _terrain("flat"), CONVERGED, CONTROL, FIT, batch_size=4, device="cpu", geom_headroom=0, lookahead_adds=0)
+    learned = rng.random((4, 40)).astype(np.float32)
+    sim.rollout(sim.stack(small), learned)
+    nv_before, compiles, loads = sim._layouts[sim.template].reference.nv, compile_count(), module_loads()
+    batch = sim.stack(big)
+    assert sim._layouts[sim.template].reference.nv > nv_before  # premise: the template grew its dofs
+    assert module_loads() > loads and compile_count() == compiles  # compiled here, no program counted
+    loads = module_loads()
+    sim.rollout(batch, learned)
+    assert module_loads() == loads and compile_count() == compiles + 1

@@ -171,7 +171,10 @@ class WarpSimulator(TemplateHost):
         every field the batch shares equals the template's, and every per-body row equals
         that model's and the written one."""
         if self.template not in self._layouts:
+            grown = bool(self._layouts)
             self._layouts[self.template] = self._make_layout(self.written_model(bodies[0], terrain)[0])
+            if grown:
+                self.warm(self.template)
         layout = self._layouts[self.template]
         derive = compiled or not self.derive_on_device
         columns, (set_slot, active, nb) = self.body_rows(bodies, terrain, layout.row_fields, compiled, keys, derive=derive)
@@ -213,6 +216,19 @@ class WarpSimulator(TemplateHost):
         )
 
     # ---- device side --------------------------------------------------------------------
+    def warm(self, template: Template) -> None:
+        """Load (compile) the kernels of a grown template now, where its first rows are written.
+
+        MuJoCo Warp specialises some of its solver kernels on the model's sizes (nv, nv_pad,
+        njmax: the tile Cholesky, the solve megakernel, JTDAJ, the contact Jacobian), so a
+        template that grows needs them compiled again: 10 kernel modules, 12.6 s of a program's
+        build on an H100 in paper.toml's real command, a ~30-s step where its neighbours took ~10 s
+        (bench/RESULTS.md, 2026-12-25).  Rows are written while runs with slack prepare beside a
+        step's rollout, so compiling here (a one-world program, dropped at once; kernels are cached
+        per process, whatever the number of worlds) overlaps the device's work instead of
+        stalling the next launch, which then only captures its graphs."""
+        Program(self._layouts[template], template.n_hinges, 1, self, False, warm=True)
+
     def program(self, template: Template, nworld: int, record: bool = False, batch: WarpBatch | None = None) -> Program:
         """The program of ``template`` at ``nworld`` worlds, built on first use; ``batch``: the
         batch it will run next (a program whose broadphase list cannot hold that batch's pairs

@@ -257,7 +257,9 @@ class Program:
     """Model, data and captured graphs of one template at ``nworld`` worlds."""
 
     def __init__(self, layout: _Layout, n_hinges: int, nworld: int, sim: ProgramHost, record: bool, margins: np.ndarray | None = None,
-                 anticipated_margins: np.ndarray | None = None, pair_capacity_before: int = 0):
+                 anticipated_margins: np.ndarray | None = None, pair_capacity_before: int = 0, warm: bool = False):
+        """``warm``: only load (compile) every kernel the template's programs run, then stop: no
+        graphs, not counted in `compile_count` (`WarpSimulator.warm`)."""
         ref = layout.reference
         if ref.actuator_damping.any():  # MuJoCo Warp folds it into dof_damping: not read per body here
             raise NotImplementedError("actuator damping is not supported by the warp backend")
@@ -313,7 +315,7 @@ class Program:
         self._fall_z = float(sim.fitness.fall_z)
         self.loaded: tuple | None = None
         self.graphs = None
-        self._build(sim.capture, ticks)
+        self._build(sim.capture, ticks, warm)
 
     def scope(self):
         """The program's device and stream: every copy, launch and capture of it goes there."""
@@ -347,14 +349,19 @@ class Program:
     def _score(self):
         wp.launch(_score, dim=self.nworld, inputs=[self.data.qpos, self.model.qpos0, self.bad, self._fall_z], outputs=[self.fitness, self.nonfinite])
 
-    def _build(self, capture: bool, ticks: int):
-        _COMPILES["count"] += 1
+    def _build(self, capture: bool, ticks: int, warm: bool = False):
+        if not warm:
+            _COMPILES["count"] += 1
         self._ticks_per_launch = ticks
         with self.scope():
             # One uncaptured pass loads (compiles) every kernel before anything is captured.
             self._reset()
             self._ticks(1)
             self._score()
+            if warm:  # its own work done (not the device's: a rollout may be running beside it), then dropped
+                if self.stream is not None:
+                    wp.synchronize_stream(self.stream)
+                return
             wp.synchronize_device()
             if not capture:
                 return
