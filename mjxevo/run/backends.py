@@ -165,10 +165,11 @@ def shared_backends(resolved: list[str], settings: list[SimSettings]) -> list[tu
     vector is always D_MAX long): MuJoCo C builds each body on its own terrain; MJX (and
     the hybrid's GPU share) puts flat runs into the template world of box hills (ridges
     parked, `MjxSimulator.world`) when the study has such hills, since a template costs
-    MJX a compile.  MuJoCo Warp keeps flat runs in a template of their own: parked ridges
-    cost every flat world 8x the broadphase pairs, and the two templates' rollouts run side
-    by side on their own CUDA streams (bench/RESULTS.md, bench_classes).  Returns (run
-    indices, settings of the backend, world).
+    MJX a compile.  MuJoCo Warp does the same unless `OWN_FLAT_TEMPLATE` names it: two
+    templates' rollouts alone run side by side on their own CUDA streams (12 % faster at 900
+    worlds on MuJoCo Warp 4.2, bench_classes), but as two backends of a stream they run one
+    after the other (the step 1.5x slower on an H100, 2026-12-25, bench/RESULTS.md).  Returns
+    (run indices, settings of the backend, world).
     """
     families: dict[tuple, list[int]] = {}
     for i, (r, s) in enumerate(zip(resolved, settings)):
