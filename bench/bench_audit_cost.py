@@ -13,7 +13,6 @@ each check as measured in the process that ran it.
 from __future__ import annotations
 
 import argparse
-import json
 import platform
 import sys
 import time
@@ -28,25 +27,18 @@ from mjxevo import audit  # noqa: E402
 from mjxevo import config as C  # noqa: E402
 from mjxevo.run import RunConfig  # noqa: E402
 from mjxevo.sim.backends.cpu import CpuPool  # noqa: E402
-from harness import write_json  # noqa: E402  (bench/ on the path)
+from harness import add_evolved_source_args, evolved_runs, write_json  # noqa: E402  (bench/ on the path)
 
 
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--source", type=Path, default=ROOT / "bench" / "evolved-fidelity.json")
-    p.add_argument("--preset", default="f5-euler", help="the runs' preset in --source (f5-euler = euler)")
-    p.add_argument("--seed", type=int, default=1)
-    p.add_argument("--envs", default="hills,flat")
-    p.add_argument("--out", type=Path, default=ROOT / "bench" / "audit-cost-cpu.json")
+    add_evolved_source_args(p, ROOT, "audit-cost-cpu.json")
     a = p.parse_args()
-    d = json.loads(a.source.read_text())
     out = []
-    for env in a.envs.split(","):
-        r = next(r for r in d["runs"] if r["preset"] == a.preset and r["env"] == env and r["seed"] == a.seed)
+    for env, r, physics in evolved_runs(a):
         cand = np.array(r["cand"])
         top = np.argsort(-cand, kind="stable")[: audit.TOP]
         elites = [audit.Elite(int(i), k, r["genotypes"][i], tuple(r["params"][i]), float(cand[i])) for k, i in enumerate(top)]
-        physics = d["presets"][a.preset]
         cfg = dict(RunConfig(terrain=C.TerrainConfig(env)).deterministic_dict(), physics_settings=physics)
         phys = audit.physics_of(cfg)
         jobs = audit.jobs(phys, elites)

@@ -21,7 +21,6 @@ Prints a table and writes JSON.
 from __future__ import annotations
 
 import argparse
-import json
 import platform
 import sys
 import time
@@ -36,7 +35,7 @@ from mjxevo import audit, rescore  # noqa: E402
 from mjxevo import config as C  # noqa: E402
 from mjxevo.run import RunConfig  # noqa: E402
 from mjxevo.sim.backends.cpu import CpuPool  # noqa: E402
-from harness import Table, write_json  # noqa: E402  (bench/ on the path)
+from harness import Table, add_evolved_source_args, evolved_runs, write_json  # noqa: E402  (bench/ on the path)
 
 # paper.toml (SPEC 7): population 50, offspring 10; B=1 9995 generations, B=30/B=50 495.
 POPULATION = 50
@@ -56,21 +55,15 @@ def run_evaluations(budget: int) -> int:
 
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--source", type=Path, default=ROOT / "bench" / "evolved-fidelity.json")
-    p.add_argument("--preset", default="f5-euler", help="the runs' preset in --source (f5-euler = euler)")
-    p.add_argument("--seed", type=int, default=1)
-    p.add_argument("--envs", default="hills,flat")
+    add_evolved_source_args(p, ROOT, "rescore-cost-cpu.json")
     p.add_argument("--per-env", type=int, default=10, help="bodies sampled per terrain (default 10 of 40)")
-    p.add_argument("--out", type=Path, default=ROOT / "bench" / "rescore-cost-cpu.json")
     a = p.parse_args()
-    d = json.loads(a.source.read_text())
     sample = []
-    for env in a.envs.split(","):
-        r = next(r for r in d["runs"] if r["preset"] == a.preset and r["env"] == env and r["seed"] == a.seed)
+    for env, r, physics in evolved_runs(a):
         cand = np.array(r["cand"])
         order = np.argsort(-cand, kind="stable")
         picked = order[np.linspace(0, len(order) - 1, a.per_env).round().astype(int)]
-        cfg = dict(RunConfig(terrain=C.TerrainConfig(env)).deterministic_dict(), physics_settings=d["presets"][a.preset])
+        cfg = dict(RunConfig(terrain=C.TerrainConfig(env)).deterministic_dict(), physics_settings=physics)
         phys = audit.physics_of(cfg)
         pool = CpuPool(phys.control, phys.fitness, phys.body.geometry.joint_range, workers=1)
         members = [rescore.Member(int(i), k, r["genotypes"][i], tuple(r["params"][i]), float(cand[i])) for k, i in enumerate(picked)]

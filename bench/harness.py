@@ -32,6 +32,25 @@ def first_and_best(fn, repeats: int) -> tuple[float, float]:
     return first, best
 
 
+def add_evolved_source_args(p, root: Path, out: str) -> None:
+    """The flags of a bench that reads evolved runs from bench_evolved_fidelity's JSON
+    (bench_audit_cost, bench_rescore_cost): the file, the runs' preset, seed and terrains, and
+    ``--out`` (``out``: its default, a file name under bench/)."""
+    p.add_argument("--source", type=Path, default=root / "bench" / "evolved-fidelity.json")
+    p.add_argument("--preset", default="f5-euler", help="the runs' preset in --source (f5-euler = euler)")
+    p.add_argument("--seed", type=int, default=1)
+    p.add_argument("--envs", default="hills,flat")
+    p.add_argument("--out", type=Path, default=root / "bench" / out)
+
+
+def evolved_runs(a) -> list[tuple[str, dict, dict]]:
+    """(terrain, run, the preset's physics settings) of each of ``a.envs``: the run of ``a.preset``
+    and ``a.seed`` in ``a.source`` (`add_evolved_source_args`)."""
+    d = json.loads(a.source.read_text())
+    return [(env, next(r for r in d["runs"] if r["preset"] == a.preset and r["env"] == env and r["seed"] == a.seed), d["presets"][a.preset])
+            for env in a.envs.split(",")]
+
+
 def write_json(path: Path, result: dict, default=None) -> None:
     """``result`` as indented JSON at ``path`` (its folder made); ``default``: as json.dumps's."""
     path.parent.mkdir(parents=True, exist_ok=True)
