@@ -48,6 +48,7 @@ from mjxevo.run.generation import GenerationPlan, GenerationRecord, commit_gener
 from mjxevo.run.growths import GrowthLog
 from mjxevo.run.progress import hms
 from mjxevo.run.state import RunState
+from mjxevo.sim.backends.template_backend import submit_together
 from mjxevo.store import RunDatabase
 from mjxevo.stream_progress import PROGRESS_INTERVAL, StreamProgress  # run_stream reads PROGRESS_INTERVAL here (tests set it)
 
@@ -264,7 +265,7 @@ class Stream:
         rows = 0
         self._phase = f"step {self.steps + 1:,}"
         t0 = time.perf_counter()
-        submitted = []
+        asked = []
         for backend in self.backends:
             pending = [c for r in live if r.backend is backend for c in r.flight.chunks if c.request is not None]
             if pending:
@@ -272,10 +273,12 @@ class Stream:
                 # Waits for the learners' proposals; a chunk's LHS step is one request per row.
                 requests = [req for c in pending for req in c.request.requests(c.handle)]
                 self.seconds["learn"] += time.perf_counter() - t_wait
-                submitted.append((pending, backend.submit(requests)))
-                if not self._submitted:
-                    self._submitted = True
-                    killpoints.reached("first-step")
+                asked.append((pending, backend, requests))
+        # Every backend's rollout started at once (MuJoCo Warp's programs side by side: `submit_together`).
+        submitted = list(zip([p for p, _, _ in asked], submit_together([(b, reqs) for _, b, reqs in asked])))
+        if submitted and not self._submitted:
+            self._submitted = True
+            killpoints.reached("first-step")
         self._in_flight = [s for _, s in submitted]
         t1 = time.perf_counter()
         beside = [r for r in self.runs if r.flight is None and not r.state.done and r.deferred]
@@ -291,7 +294,7 @@ class Stream:
             results = [joined([next(flat) for _ in range(c.request.rows)]) for c in pending]  # per chunk again
             t4 = time.perf_counter()
             self.seconds["evaluate"] += t4 - t3
-            self.device_seconds += sub.device_seconds
+            self.device_seconds += device_time_added(sub)
             self.load_seconds += getattr(sub, "load_seconds", 0.0)
             # The chunks whose learning ends now first: reading their outcomes off the device
             # waits for what was dispatched before them.  The others' tell and next propose
@@ -448,6 +451,16 @@ class Stream:
         self.seconds["commit"] += time.perf_counter() - t0
         if r.state.done and self.progress is not None and f.plan is not None:
             self.progress.update(self, force=True)
+
+
+def device_time_added(sub) -> float:
+    """The device seconds a collected submission adds to the stream's: its own, or, launched
+    together with others (``sub.joint``, collected in their order), what it ran past the
+    longest of those before it, so that rollouts that ran at the same time count their longest."""
+    if not sub.joint:
+        return sub.device_seconds
+    before = sub.joint[: sub.joint.index(sub)]
+    return max(0.0, sub.device_seconds - max((o.device_seconds for o in before), default=0.0))
 
 
 def _names(names: str | list[str], n: int) -> list[str]:

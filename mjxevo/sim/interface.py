@@ -124,6 +124,7 @@ class Submitted:
         self._finish, self.bodies, self._evaluated = finish, bodies, evaluated
         self.device_seconds = 0.0
         self.load_seconds = 0.0  # of which: loading the rows onto the device (MuJoCo Warp: set_const included)
+        self.joint = None  # the submissions launched together with this one (their device time overlaps), if any
         self._out = None
 
     @staticmethod

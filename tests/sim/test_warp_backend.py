@@ -407,3 +407,45 @@ def test_a_grown_template_compiles_its_kernels_where_its_rows_are_written():
     loads = module_loads()
     sim.rollout(batch, learned)
     assert module_loads() == loads and compile_count() == compiles + 1
+
+
+def test_backends_submitted_together_launch_side_by_side_with_the_results_of_each_alone(monkeypatch):
+    """`submit_together` of two MuJoCo Warp backends (a stream whose flat runs have a template of
+    their own): one `launch_many` of both rollouts, each request's results those of its backend
+    alone, bit for bit; the stream counts their device time once (the longest).  Catches a
+    joint path that falls back to one launch after the other (the cost it exists to remove:
+    6.0-6.3 s against 4.1-4.3 s a step on an H100), that hands one backend's vectors or results
+    to the other, or device time summed over rollouts that ran at the same time."""
+    from mjxevo.sim.backends.template_backend import submit_together
+    from mjxevo.stream import device_time_added
+
+    rng = np.random.default_rng(5)
+    bodies = [random_body(rng, int(rng.integers(5, 9)), 4) for _ in range(4)]
+    learned = rng.random((4, 40)).astype(np.float32)
+    flat = WarpBackend(SimSettings(BODY, TerrainConfig("flat"), CONVERGED, ControlConfig(duration=0.3), FIT), batch_size=2, workers=1)
+    hills = WarpBackend(SimSettings(BODY, _terrain("hills"), CONVERGED, ControlConfig(duration=0.3), FIT), batch_size=2, workers=1)
+    try:
+        a, b = flat.prepare(bodies[:2]), hills.prepare(bodies[2:])
+        alone = [flat.submit([(a, learned[:2])]).result(), hills.submit([(b, learned[2:])]).result()]
+        calls = []
+        many = WarpSimulator.launch_many
+
+        def recording(jobs):
+            calls.append(len(jobs))
+            return many(jobs)
+
+        monkeypatch.setattr(WarpSimulator, "launch_many", staticmethod(recording))
+        subs = submit_together([(flat, [(a, learned[:2])]), (hills, [(b, learned[2:])])])
+        together = [s.result() for s in subs]
+        assert calls == [2]
+        for got, want in zip(together, alone):  # each: [(fitness, nonfinite)] of its one request
+            assert np.array_equal(got[0][0], want[0][0]) and np.array_equal(got[0][1], want[0][1])
+        assert not np.array_equal(together[0][0][0], together[1][0][0])  # premise: the two backends' results differ
+        assert subs[0].joint is subs[1].joint and len(subs[0].joint) == 2
+        subs[0].device_seconds, subs[1].device_seconds = 2.0, 3.0
+        assert device_time_added(subs[0]) + device_time_added(subs[1]) == 3.0
+        subs[0].device_seconds, subs[1].device_seconds = 3.0, 2.0
+        assert device_time_added(subs[0]) + device_time_added(subs[1]) == 3.0
+    finally:
+        flat.close()
+        hills.close()

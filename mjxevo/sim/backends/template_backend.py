@@ -136,7 +136,20 @@ class TemplateBackend(Backend):
         """The template rows of all requests in rollouts of the largest bucket (padded up to
         the smallest bucket that holds the last one), started on the device; fallback bodies
         in one background map over the CPU pool while the device runs."""
-        groups, rows = [[]], 0  # requests packed whole into rollouts of <= buckets[-1] rows
+        groups = self._groups(requests)
+        before = self._before()
+        launched, results = [], []
+        for group in groups:
+            batch, x = self._rollout_rows(requests, group)
+            if launched and not self.sim.concurrent_launches:  # the next launch would overwrite it
+                results.append(self.sim.collect(launched[-1][1]))
+            launched.append((group, self.sim.launch(batch, x)))  # the device runs while the host goes on
+        return self._submitted(requests, launched, results, before)
+
+    def _groups(self, requests) -> list[list[int]]:
+        """The requests (indices) packed whole into rollouts of <= buckets[-1] rows, the
+        handles' rows rewritten first where the template grew; empty rollouts left out."""
+        groups, rows = [[]], 0
         self._refresh([handle for handle, _ in requests])
         for k, (handle, _) in enumerate(requests):
             n = 0 if handle.host is None else len(handle.host)
@@ -148,19 +161,20 @@ class TemplateBackend(Backend):
             if n:
                 groups[-1].append(k)
                 rows += n
-        before = self._before()
-        launched, results = [], []
-        for group in groups:
-            if not group:
-                continue
-            n = sum(len(requests[k][0].host) for k in group)
-            size = next(b for b in self.buckets if b >= n)
-            batch = self.sim.device_batch([requests[k][0].host for k in group], size)
-            x = np.zeros((size, requests[group[0]][1].shape[1]), np.float32)
-            x[:n] = np.concatenate([requests[k][1][requests[k][0].on_mjx] for k in group])
-            if launched and not self.sim.concurrent_launches:  # the next launch would overwrite it
-                results.append(self.sim.collect(launched[-1][1]))
-            launched.append((group, self.sim.launch(batch, x)))  # the device runs while the host goes on
+        return [g for g in groups if g]
+
+    def _rollout_rows(self, requests, group: list[int]):
+        """One rollout's device batch (padded to its bucket) and controller vectors."""
+        n = sum(len(requests[k][0].host) for k in group)
+        size = next(b for b in self.buckets if b >= n)
+        batch = self.sim.device_batch([requests[k][0].host for k in group], size)
+        x = np.zeros((size, requests[group[0]][1].shape[1]), np.float32)
+        x[:n] = np.concatenate([requests[k][1][requests[k][0].on_mjx] for k in group])
+        return batch, x
+
+    def _submitted(self, requests, launched: list, results: list, before) -> Submitted:
+        """The fallback bodies started on the CPU pool, and the `Submitted` whose result
+        collects the launched rollouts (``results``: those collected already)."""
         cpu = [k for k, (handle, _) in enumerate(requests) if handle.cpu is not None]
         cpu_run = self.fallback.submit([(requests[k][0].cpu, requests[k][1][requests[k][0].on_cpu]) for k in cpu]) if cpu else None
 
@@ -197,6 +211,33 @@ class TemplateBackend(Backend):
 
     def close(self) -> None:
         self.fallback.close()
+
+
+def submit_together(pairs: list[tuple[TemplateBackend, list]]) -> list[Submitted]:
+    """`TemplateBackend.submit` of several backends' requests, one `Submitted` each, in order.
+
+    Where each backend's requests make one rollout and their simulators run rollouts side by
+    side (``launch_many``: MuJoCo Warp, each program on a stream of its own), the rollouts are
+    launched together, and the submissions share one ``joint`` list (the stream counts their
+    device time once: they ran at the same time).  Otherwise each backend submits in turn: on
+    MuJoCo Warp that runs the rollouts one after the other, since the host issues a program's
+    graphs tick by tick and waits when CUDA's queue is full (a stream with its flat runs in a
+    template of their own measured 6.0-6.3 s a step against 4.1-4.3 s in one template, H100,
+    2026-12-25)."""
+    launch_many = {getattr(type(b.sim), "launch_many", None) if isinstance(b, TemplateBackend) else None for b, _ in pairs}
+    if len(pairs) < 2 or len(launch_many) != 1 or None in launch_many:
+        return [b.submit(r) for b, r in pairs]
+    groups = [b._groups(r) for b, r in pairs]
+    if any(len(g) > 1 for g in groups):
+        return [b.submit(r) for b, r in pairs]
+    before = [b._before() for b, _ in pairs]
+    jobs = [(k, g[0], *b._rollout_rows(r, g[0])) for k, ((b, r), g) in enumerate(zip(pairs, groups)) if g]
+    launched = dict(zip([k for k, *_ in jobs], launch_many.pop()([(pairs[k][0].sim, batch, x) for k, _, batch, x in jobs])))
+    joint: list[Submitted] = []
+    for k, ((b, r), g) in enumerate(zip(pairs, groups)):
+        joint.append(b._submitted(r, [(g[0], launched[k])] if g else [], [], before[k]))
+        joint[-1].joint = joint
+    return joint
 
 
 class MjxBackend(TemplateBackend):

@@ -273,6 +273,12 @@ class WarpSimulator(TemplateHost):
 
     concurrent_launches = False  # a program's buffers hold one rollout's results at a time
 
+    @staticmethod
+    def launch_many(jobs: list) -> list["Launched"]:
+        """Rollouts of several (simulator, batch, learned) started side by side (`launch_together`):
+        what `template_backend.submit_together` uses for the backends of one stream."""
+        return launch_together(jobs)
+
     def rollout(self, batch: WarpBatch, learned, record: bool = False):
         """learned [batch_size, 5 * max_sets] -> (fitness [B], nonfinite [B]) as NumPy; with
         ``record`` also the core position [B, T, 3] and the active contact count [B, T]
