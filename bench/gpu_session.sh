@@ -85,6 +85,8 @@ for step in "$@"; do
       timeout ${RUN_BOX:-420} python3 -m mjxevo.run --backend mjx --env hills --budget 30 --seeds $seeds --generations $gens --duration $dur --population 10 --offspring 10 --out /tmp/$step 2>&1 | grep -v -i warp | tr '\r' '\n' | tail -8 | tee -a "$OUT/log.txt"
       run_timing /tmp/$step "$OUT/$step-${dur}s.json" | tee -a "$OUT/log.txt" ;;
     latency) log latency; timeout 420 python3 bench/bench_latency.py --batches ${LAT_BATCHES:-10,150} --envs ${LAT_ENVS:-hills} --variants ${LAT_VARIANTS:-default,graphs,graphs_unroll} --timeout 140 --out "$OUT/latency.json" 2>&1 | grep -v -i warp | tee -a "$OUT/log.txt" ;;
+    lbatch)  # the stream's BO chunks stepped in one vmapped call against one call each: time, and equal bit for bit?
+      log "learner batching ${LBATCH_ARGS:-}"; timeout ${LBATCH_BOX:-200} python3 bench/bench_learner_batching.py ${LBATCH_ARGS:-} --out "$OUT/learner-batching.json" 2>&1 | tail -12 | tee -a "$OUT/log.txt" ;;
     learn) log "learn ${LEARN_ARGS:-}"; timeout ${LEARN_BOX:-150} python3 bench/bench_learn.py ${LEARN_ARGS:-} --out "$OUT/learn.json" 2>&1 | tail -12 | tee -a "$OUT/log.txt" ;;
     resume9)  # issue 29: the smoke study on backend = "warp", uninterrupted, and killed with -9 mid-study then --resume'd: the
       # databases must be the same (bench/compare_databases.py)
