@@ -8,6 +8,10 @@ stream does today, and once as one ``jax.vmap`` over the K stacked states.  Repo
 wall time of each way (dispatch to ready, best of --repeats) and whether every chunk's proposal and
 state are equal bit for bit (the batched path is only worth having if they are: a chunk's
 results must not depend on what else is batched with it, or a resumed study would part).
+Then the production path (`lifetime.learn_together`: every chunk's step in stacks of exactly
+`lifetime.LEARNER_STACK`, padded, whatever it is stacked with): its time for the K chunks, and
+whether each chunk's proposal and state are equal bit for bit when the K are stacked together in
+their order, in the reverse order, and each alone (its own padded stack).
 
     python bench/bench_learner_batching.py --chunks 1,30,90 --out learner-batching.json
 
@@ -32,6 +36,7 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "bench"))
 from harness import Table, write_json  # noqa: E402
 
+from mjxevo import lifetime  # noqa: E402
 from mjxevo.learn import BOConfig, bo  # noqa: E402
 
 
@@ -50,6 +55,13 @@ def chunk_state(config: BOConfig, bodies: int, seed: int) -> bo.BOState:
                               "count": jnp.full((bodies,), n, jnp.int32)})
 
 
+class _Pending:
+    """What `lifetime.learn_together` reads of a chunk's proposal: its pending step."""
+
+    def __init__(self, step):
+        self.step = step
+
+
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--chunks", default="1,30,90", help="K values: chunks stepped together")
@@ -60,7 +72,9 @@ def main() -> int:
     a = p.parse_args()
     rows = []
     table = Table([("budget", 6, "d"), ("chunks", 6, "d"), ("alone s", 8, ".3f"), ("vmap s", 8, ".3f"), ("speedup", 7, ".1f"),
-                   ("equal", 5, "s"), ("max |dx|", 9, ".2e"), ("vmap 1st s", 10, ".1f")])
+                   ("equal", 5, "s"), ("max |dx|", 9, ".2e"), ("vmap 1st s", 10, ".1f"), ("stacked s", 9, ".3f"),
+                   ("stacked equal", 13, "s")])
+    lifetime.stacked_learners = lambda: True  # the accelerator's path (also on a CPU, to run this bench there)
     table.print_header()
     for budget in [int(b) for b in a.budgets.split(",")]:
         config = BOConfig(budget=budget)
@@ -102,10 +116,35 @@ def main() -> int:
                 equal &= np.array_equal(xv, np.asarray(x2))
                 for name in ("X", "y", "count", "best_x", "best_y"):
                     equal &= np.array_equal(np.asarray(getattr(together[0], name)[j]), np.asarray(getattr(s2, name)))
+
+            def production(order):  # each chunk's step through lifetime's stacks, the chunks in this order
+                steps = [lifetime.LearnerStep(lifetime._ChunkLearner(states[j], config), xs[j], fs[j]) for j in range(k)]
+                proposals = [_Pending(s) for s in steps]
+                if order == "alone":
+                    out = [s.value() for s in steps]
+                else:
+                    lifetime.learn_together(proposals if order == "forward" else proposals[::-1])
+                    out = [s.value() for s in steps]
+                return jax.block_until_ready([(s.learner.state, x) for s, x in zip(steps, out)])
+
+            forward = production("forward")
+            t_stacked = []
+            for _ in range(a.repeats):
+                t0 = time.perf_counter()
+                production("forward")
+                t_stacked.append(time.perf_counter() - t0)
+            stacked_equal = True
+            for other in (production("reverse"), production("alone")):
+                for (s1, x1), (s2, x2) in zip(forward, other):
+                    stacked_equal &= np.array_equal(np.asarray(x1), np.asarray(x2))
+                    for name in ("X", "y", "count", "best_x", "best_y"):
+                        stacked_equal &= np.array_equal(np.asarray(getattr(s1, name)), np.asarray(getattr(s2, name)))
             row = dict(budget=budget, chunks=k, bodies=a.bodies, alone_s=min(t_alone), vmap_s=min(t_vmap),
-                       equal=bool(equal), max_abs_dx=dx, vmap_first_s=first)
+                       equal=bool(equal), max_abs_dx=dx, vmap_first_s=first, stacked_s=min(t_stacked),
+                       stacked_equal=bool(stacked_equal), stack=lifetime.LEARNER_STACK)
             rows.append(row)
-            table.print_row(budget, k, row["alone_s"], row["vmap_s"], row["alone_s"] / row["vmap_s"], "yes" if equal else "NO", dx, first)
+            table.print_row(budget, k, row["alone_s"], row["vmap_s"], row["alone_s"] / row["vmap_s"], "yes" if equal else "NO", dx, first,
+                            row["stacked_s"], "yes" if stacked_equal else "NO")
     dev = jax.devices()[0]
     write_json(a.out, dict(bench="learner_batching", date=str(date.today()), machine=platform.node(), argv=sys.argv[1:],
                            device=dev.device_kind, backend=jax.default_backend(), jax=jax.__version__, rows=rows))

@@ -128,8 +128,13 @@ class Proposal:
     __slots__ = ("_x", "_n", "rows", "_vectors")
 
     def __init__(self, x, n_bodies: int):
-        self._x, self._n, self._vectors = x, n_bodies, None
+        self._x, self._n, self._vectors = x, n_bodies, None  # x: an array, or a `LearnerStep` not yet computed
         self.rows = int(x.shape[0]) if x.ndim == 3 else 1
+
+    @property
+    def step(self) -> "LearnerStep | None":
+        """The learner step that computes these vectors, while it has not run (`learn_together`)."""
+        return self._x if isinstance(self._x, LearnerStep) and not self._x.done else None
 
     def __len__(self) -> int:
         """Evaluations it asks for: rows x bodies."""
@@ -138,7 +143,7 @@ class Proposal:
     def vectors(self) -> np.ndarray:
         """[rows x bodies, D_MAX] float32: row j's block holds every body's j-th vector."""
         if self._vectors is None:
-            x = np.asarray(self._x, np.float32)
+            x = np.asarray(self._x.value() if isinstance(self._x, LearnerStep) else self._x, np.float32)
             self._vectors = x[: self._n] if self.rows == 1 else x[:, : self._n].reshape(-1, x.shape[-1])
             self._x = None
         return self._vectors
@@ -149,6 +154,109 @@ class Proposal:
         results back into the order `vectors` has."""
         v, n = self.vectors(), self._n
         return [(handle, v[j * n : (j + 1) * n]) for j in range(self.rows)]
+
+
+# ---- a BO chunk's tell + propose, alone or stacked with other chunks' -----------------------------
+# A steady step of a study steps ~60 BO chunks (10 bodies each); one tell and one propose per chunk
+# are ~120 jitted calls in series, ~1,000 small kernels each on a GPU: 0.35-0.6 s of every step
+# (H100/H200, 2026-12-25) against ~0.01 s for one vmapped call over 30 chunks.  On a GPU a vmapped
+# call does not give a chunk the numbers it gets alone (XLA compiles another program; up to 8e-2
+# apart in a proposal), so there every chunk's step runs in a stack of exactly LEARNER_STACK chunks
+# (padded with copies), alone or with others: its numbers then never depend on what it was stacked
+# with (bench/bench_learner_batching.py checks that on the card), in a stream, a lockstep run, a
+# resumed run.  On the CPU a step runs alone, as before (there a vmapped call costs the same).
+LEARNER_STACK = 16
+
+
+def stacked_learners() -> bool:
+    """Whether learner steps run in stacks (`LEARNER_STACK`): where JAX computes on an accelerator."""
+    return jax.default_backend() != "cpu"
+
+
+class _ChunkLearner:
+    """A chunk's BO state between its steps (a `LearnerStep` advances it)."""
+
+    __slots__ = ("state", "config")
+
+    def __init__(self, state, config):
+        self.state, self.config = state, config
+
+
+class LearnerStep:
+    """A chunk's BO step not yet computed: tell ``x``'s results ``f``, then propose the next
+    vectors.  `value` computes it (in a stack of its own on an accelerator); `learn_together`
+    computes many chunks' steps in shared stacks first."""
+
+    __slots__ = ("learner", "_x", "_f", "_next")
+    ndim = 2  # what it yields: [size, D_MAX], one vector per body
+
+    def __init__(self, learner: _ChunkLearner, x, f):
+        # x: the vectors these results are of (a step before it has run by then: its vectors were evaluated)
+        self.learner, self._x, self._f, self._next = learner, x.value() if isinstance(x, LearnerStep) else x, f, None
+
+    @property
+    def done(self) -> bool:
+        return self._next is not None
+
+    def key(self) -> tuple:
+        """What stacks with what: the same config and array shapes."""
+        st = self.learner.state
+        return (self.learner.config, st.X.shape, st.X.dtype)
+
+    def value(self):
+        """The proposed vectors [size, D_MAX] (a device array), computing the step if needed."""
+        if self._next is None:
+            if stacked_learners():
+                _run_stacked([self])
+            else:
+                self.learner.state = bo.tell_jit(self.learner.state, self._x, self._f)
+                self._next = bo.propose_jit(self.learner.state, self.learner.config)
+        return self._next
+
+
+def learn_together(proposals) -> int:
+    """Compute the pending learner steps of many chunks' proposals (``lifetime.Proposal``) at
+    once, in stacks of `LEARNER_STACK` on an accelerator; on the CPU each alone, as before.
+    Either way they are only dispatched (JAX computes them while the host goes on) and read
+    when the simulator needs the vectors.  Returns the stacked calls made."""
+    pending = [p.step for p in proposals if p is not None and p.step is not None]
+    if not stacked_learners():
+        for step in pending:
+            step.value()
+        return 0
+    groups: dict = {}
+    for step in pending:
+        groups.setdefault(step.key(), []).append(step)
+    launched = 0
+    for steps in groups.values():
+        for k in range(0, len(steps), LEARNER_STACK):
+            _run_stacked(steps[k : k + LEARNER_STACK])
+            launched += 1
+    return launched
+
+
+def _run_stacked(steps: list[LearnerStep]) -> None:
+    """One stacked call for up to LEARNER_STACK steps of one `LearnerStep.key`, padded with copies
+    of the first (their results dropped)."""
+    pad = LEARNER_STACK - len(steps)
+    inputs = [(s.learner.state, s._x, s._f) for s in steps]
+    inputs += [inputs[0]] * pad
+    states, xs = _tell_propose_stacked(steps[0].learner.config, *map(tuple, zip(*inputs)))
+    for s, state, x in zip(steps, states, xs):
+        s.learner.state, s._next = state, x
+
+
+@functools.partial(jax.jit, static_argnums=0)
+def _tell_propose_stacked(config, states, xs, fs):
+    stacked = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *states)
+
+    def one(state, x, f):
+        state = bo.tell(state, x, f)
+        return state, bo.propose(state, config)
+
+    out, nxt = jax.vmap(one)(stacked, jnp.stack(xs), jnp.stack(fs))
+    n = len(states)
+    return tuple(jax.tree_util.tree_map(lambda a: a[j], out) for j in range(n)), tuple(nxt[j] for j in range(n))
 
 
 def joined(results: list[tuple[np.ndarray, np.ndarray]]) -> tuple[np.ndarray, np.ndarray]:
@@ -227,10 +335,16 @@ def chunk_learning(bodies: list[Body], keys: np.ndarray, cfg: LearnConfig, size:
             for j in range(config.n_init):
                 state = bo.tell_jit(state, x[j], jnp.asarray(f[j], state.y.dtype))
             steps -= config.n_init
-        for _ in range(steps):
-            x = bo.propose_jit(state, config)
+        learner = _ChunkLearner(state, config)
+        x = bo.propose_jit(state, config) if steps else None
+        for i in range(steps):
             f = yield from objective(x)  # read off the device when the simulator needs it
-            state = bo.tell_jit(state, x, jnp.asarray(f, state.y.dtype))
+            f = jnp.asarray(f, state.y.dtype)
+            if i + 1 < steps:  # tell these results and propose the next vectors: later, maybe with other chunks
+                x = LearnerStep(learner, x, f)
+            else:
+                learner.state = bo.tell_jit(learner.state, x.value() if isinstance(x, LearnerStep) else x, f)
+        state = learner.state
         xs, ys = np.asarray(state.X, float), np.asarray(state.y, float)
         best_x, best_y = np.asarray(state.best_x, float), np.asarray(state.best_y, float)
     outcomes = []

@@ -251,7 +251,7 @@ class Stream:
     def step(self) -> bool:
         """Start what must start, evaluate everything pending once (starting the runs with
         slack meanwhile), commit what finished.  Returns False when every run is done."""
-        from mjxevo.lifetime import joined  # JAX (via mjxevo.lifetime, ~2 s): loaded late on purpose, so that a study's --help and its Ray driver never import it
+        from mjxevo.lifetime import joined, learn_together  # JAX (via mjxevo.lifetime, ~2 s): loaded late on purpose, so that a study's --help and its Ray driver never import it
 
         t_step = time.perf_counter()
         self._start_generations([r for r in self.runs if r.flight is None and not r.state.done and not r.deferred], phase=0)
@@ -305,6 +305,11 @@ class Stream:
                 rows += len(pending[k].request)
                 self._advance(pending[k], results[k])
             self.seconds["learn"] += time.perf_counter() - t4
+        # Every chunk's next tell + propose dispatched at once (stacked on an accelerator), computing
+        # while the host commits, plans and prepares.
+        t5 = time.perf_counter()
+        learn_together([c.request for r in live if r.flight is not None for c in r.flight.chunks])
+        self.seconds["learn"] += time.perf_counter() - t5
         self.seconds["evaluate"] += t1 - t0
         self._in_flight = []
         for r in live:  # a replayed generation takes its step as it did (see "Resume")

@@ -125,3 +125,50 @@ def test_the_lhs_rows_are_one_step_told_in_their_order(monkeypatch, budget, lama
         if lamarckian:
             np.testing.assert_allclose(o.samples_x[0], lifetime._inherited(bodies[i])[:d], atol=1e-6)
         assert o.nonfinite == int((o.samples_x[:, 0] > 0.5).sum())
+
+
+def test_stacked_learner_steps_give_each_chunk_the_numbers_it_gets_alone(monkeypatch):
+    """Learner steps in stacks (an accelerator's path, forced here on the CPU): three chunks
+    learning side by side, each step of all three computed by `learn_together` in ONE stacked
+    call, give every chunk the samples and outcome it gets driven alone (in stacks of its own,
+    padded with copies of itself), bit for bit; the stream's step then costs one call where it
+    cost one per chunk.  Catches: a stack handing one chunk's state or proposal to another
+    (shifted, reversed), padding rows leaking into a chunk, a step still computed chunk by
+    chunk, and the last tell lost (the outcome's samples one short)."""
+    from mjxevo import lifetime
+
+    monkeypatch.setattr(lifetime, "stacked_learners", lambda: True)
+    calls = []
+    run_stacked = lifetime._run_stacked
+    monkeypatch.setattr(lifetime, "_run_stacked", lambda steps: (calls.append(len(steps)), run_stacked(steps))[1])
+    cfg = LearnConfig(budget=5, n_random=64, n_perturb=64)
+    rng = np.random.default_rng(11)
+    chunks = [[random_body(rng, int(rng.integers(5, 9)), 4) for _ in range(2)] for _ in range(3)]
+    keys = [body_keys(3, 1, 6)[2 * j : 2 * j + 2] for j in range(3)]
+
+    def fitness(x):  # of a chunk's vectors, [n, D_MAX] -> [n]
+        return np.sin(9 * x).sum(axis=1), np.zeros(len(x), bool)
+
+    alone = [lifetime.drive(lifetime.chunk_learning(b, k, cfg, 3), lambda p: fitness(p.vectors())) for b, k in zip(chunks, keys)]
+    steps_alone = list(calls)
+    calls.clear()
+    learnings = [lifetime.chunk_learning(b, k, cfg, 3) for b, k in zip(chunks, keys)]
+    proposals = [next(g) for g in learnings]
+    together = [None] * 3
+    while any(t is None for t in together):
+        results = [fitness(p.vectors()) for p in proposals]
+        for j, g in enumerate(learnings):
+            try:
+                proposals[j] = g.send(results[j])
+            except StopIteration as done:
+                together[j], proposals[j] = done.value, None
+        lifetime.learn_together(proposals)
+    # budget 5 (one design row, proposed as the first step): the first proposal alone, then 4 tell +
+    # propose steps, the last tell alone
+    assert steps_alone == [1] * 12 and calls == [3] * 4
+    for a, t in zip(alone, together):
+        for oa, ot in zip(a, t):
+            assert oa.fitness == ot.fitness and len(ot.samples_y) == 5 and np.any(ot.samples_x[-1] != 0)  # the 5th told
+            np.testing.assert_array_equal(oa.samples_x, ot.samples_x)
+            np.testing.assert_array_equal(oa.params, ot.params)
+    assert not np.array_equal(together[0][0].samples_x, together[1][0].samples_x)  # premise: the chunks differ
