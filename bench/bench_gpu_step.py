@@ -179,7 +179,8 @@ def main() -> int:
             print(f"raw: the median live body of the largest program in {worlds} worlds: {res['raw']['wall_s']:.3f} s", flush=True)
             # The same body with the step's distinct controllers: its worlds no longer move alike, so its
             # solver loop waits for the slowest gait, as a study's step (and a BO step of one body) does.
-            xd = np.asarray(learned0, np.float32)[:worlds]
+            # (every program's controllers: with several templates, --own-flat, the step's worlds are theirs together)
+            xd = np.concatenate([np.asarray(learned, np.float32) for _, _, learned in jobs])[:worlds]
             res["raw_distinct"] = dict(worlds=worlds, terrain=sim0.terrain.name, wall_s=raw_rollout(body, xd))
             print(f"raw-distinct: that body with the step's {worlds} distinct controllers: {res['raw_distinct']['wall_s']:.3f} s", flush=True)
             write_json(a.out, res)
@@ -187,7 +188,8 @@ def main() -> int:
             # waits for its deepest chain and widest solve, whatever template (or templates) host the batch.
             from mjxevo.sim.templates.template import body_cluster_tree
 
-            big = max(live, key=lambda b: (len(body_cluster_tree(b).parents), b.n_modules))
+            everyone = [m.body for r in stream.runs for m in r.state.population]  # of every template
+            big = max(everyone, key=lambda b: (len(body_cluster_tree(b).parents), b.n_modules))
             res["raw_largest"] = dict(worlds=worlds, terrain=sim0.terrain.name, hinges=len(body_cluster_tree(big).parents) - 1,
                                       modules=big.n_modules, wall_s=raw_rollout(big, xd))
             print(f"raw-largest: the live body with the most hinges ({res['raw_largest']['hinges']}) with those controllers: "
