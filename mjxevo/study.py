@@ -44,8 +44,9 @@ stream's MuJoCo C pool; ``--audit off`` (or ``audit = "off"`` in the file) skips
 
 Running again (or with ``--resume``, which also insists that DIR holds a study) skips
 finished runs (a database with every generation) and resumes interrupted ones from their
-last complete generation.  ``--ray-address`` splits the unfinished runs into one stream
-per GPU of the cluster (``num_gpus=1`` each; on a CPU cluster one per ``--cpus-per-group``
+last complete generation, on the MuJoCo versions they were started with (stored in each
+database; other ones are refused: exit 2).  ``--ray-address`` splits the unfinished runs
+into one stream per GPU of the cluster (``num_gpus=1`` each; on a CPU cluster one per ``--cpus-per-group``
 CPUs), or with ``--schedule groups`` runs one Ray task per group; DIR must then be on a
 file system that every Ray node sees.
 """
@@ -66,7 +67,7 @@ from mjxevo.audit import owed as audit_owed
 from mjxevo.rescore import owed as rescore_owed
 from mjxevo.run.config import UsageError
 from mjxevo.run.group import run_group
-from mjxevo.run.state import make_folder
+from mjxevo.run.state import StoredRun, check_versions, make_folder, stored_run
 from mjxevo.stream import run_stream
 from mjxevo.study_plan import Group, load_study, plan_study, to_toml
 
@@ -135,6 +136,15 @@ def _owes(db_path: Path, cfg) -> bool:
             conn.close()
     except sqlite3.Error:
         return True
+
+
+def _stored(folder: Path):
+    """A run's stored config and versions; an unreadable database as one with none (RunState
+    gives its error when it opens it)."""
+    try:
+        return stored_run(folder)
+    except UsageError:
+        return StoredRun(folder, None, 0)
 
 
 def _run_one_group(group_name: str, runs: list, out: str, workers: int | None, quiet: bool) -> dict:
@@ -279,12 +289,15 @@ def run_study(study_path: Path, out: Path, ray_address: str | None = None, cpus_
         raise UsageError(f"--resume: {out} holds no study (no study.toml); run without --resume to start it")
     if ray_address is not None:
         _import_ray()  # Ray missing: one line, before the study folder is written
-    _prepare_out(out, study_path, groups)
     todo = []
     for g in groups:
         pending = [cfg for cfg in g.runs if run_status(out, g, cfg) != "done"]
         if pending:
             todo.append((g, pending))
+    if todo:  # the MuJoCo the runs to be opened were run with, before anything is written (RunState checks it again)
+        opened = [(g, cfg) for g in groups for cfg in g.runs] if schedule == "stream" else [(g, cfg) for g, pending in todo for cfg in pending]
+        check_versions([_stored(out / g.name / cfg.name) for g, cfg in opened if (out / g.name / cfg.name / "run.sqlite").exists()], quiet)
+    _prepare_out(out, study_path, groups)
     for g in groups:
         if not any(t is g for t, _ in todo):
             how = "replayed from their databases in the stream" if schedule == "stream" and todo else "skipped"

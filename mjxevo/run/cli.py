@@ -70,7 +70,8 @@ values) before anything is written; a wrong one is a one-line error and exit cod
 --resume: `--resume --out DIR` continues every run in DIR with its stored config; --seed,
 --seeds and --controllers pick some of them; any other flag must agree with the stored
 config (all differences are listed), except a larger --generations, which extends a run.
---resume never starts a run.
+--resume never starts a run, and refuses runs started on another mujoco or mujoco-mjx
+version than this Python has (stored in each database).
 """
 
 

@@ -1,6 +1,7 @@
 """--resume: the runs an output folder holds, each with its stored config, checked against
-what the command line asks (only a larger --generations, or --audit, may change), and
-grouped again into lockstep groups.  --resume never starts a run.
+what the command line asks (only a larger --generations, or --audit, may change) and its
+stored MuJoCo versions against the installed ones (they must be equal), and grouped again
+into lockstep groups.  --resume never starts a run.
 """
 
 from __future__ import annotations
@@ -10,7 +11,7 @@ import json
 
 from mjxevo import config as C
 from mjxevo.run.config import DERIVED_CONFIG_KEYS, RunConfig, UsageError, build_config, read_request, with_values
-from mjxevo.run.state import config_differences, stored_run
+from mjxevo.run.state import check_versions, config_differences, stored_run
 
 
 def resume_configs(a: argparse.Namespace) -> tuple[list[RunConfig], dict]:
@@ -58,6 +59,7 @@ def resume_configs(a: argparse.Namespace) -> tuple[list[RunConfig], dict]:
         listed = "; ".join(f"{d}" + (f" [{', '.join(names)}]" if len(names) < len(chosen) else "") for d, names in differences.items())
         raise UsageError(f"--resume: {out} holds runs with a different config: {listed}; "
                          "leave these flags out (--resume --out DIR alone continues with the stored config) or choose another --out")
+    check_versions(chosen, quiet=a.quiet)  # the MuJoCo it was run with (RunState checks it again)
     return configs, req.host
 
 

@@ -14,7 +14,7 @@ import json
 import shutil
 import sqlite3
 import sys
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -22,7 +22,7 @@ import numpy as np
 from mjxevo import config as C
 from mjxevo.body.genotype import Body
 from mjxevo.run.config import RunConfig, UsageError
-from mjxevo.store import RunDatabase
+from mjxevo.store import RunDatabase, library_versions, version_key
 
 
 @dataclass
@@ -76,6 +76,9 @@ class RunState:
         diff = config_differences(old, stored)
         if diff:
             raise UsageError(f"--resume: {folder} was run with a different config ({'; '.join(diff)}); use the same flags or another --out")
+        refused = version_change(folder, {version_key(lib): self.db.get_meta(version_key(lib)) for lib in CHECKED_LIBRARIES})
+        if refused is not None:
+            raise UsageError(refused)
         last = self.db.last_complete_generation()
         if last is not None:
             # The database is the run's whole state: a generation is one transaction, so the
@@ -111,6 +114,54 @@ class RunState:
 
 
 RESUMABLE_CHANGES = {"generations", "audit"}  # a resumed run may be extended, and audited or not
+
+# A run resumed on another MuJoCo C or MJX (MuJoCo Warp is bundled in mujoco-mjx) is not the
+# uninterrupted run: 30-s evolved gaits are chaotic, and 4.2 against 4.0.1 moves their fitness by
+# up to 0.24 m (bench/RESULTS.md).  warp-lang's version is stored, not checked.
+CHECKED_LIBRARIES = ("mujoco", "mujoco-mjx")
+
+
+def version_change(folder: Path, stored: dict[str, str | None]) -> str | None:
+    """The one-line refusal of a resume whose stored MuJoCo versions (meta keys, as
+    ``stored_run`` reads them) differ from this process's; None when they agree, or when the
+    database stores none (written before they were stored: `unknown_versions`)."""
+    running = library_versions()
+    keys = [version_key(lib) for lib in CHECKED_LIBRARIES]
+    if all(stored.get(k) is None for k in keys):
+        return None
+    changed = [(lib, stored.get(k), running.get(k)) for lib, k in zip(CHECKED_LIBRARIES, keys) if stored.get(k) != running.get(k)]
+    if not changed:
+        return None
+    was = ", ".join(f"{lib} {old}" for lib, old, _ in changed)
+    now = ", ".join(f"{lib} {new or '(not installed)'}" for lib, _, new in changed)
+    pins = " ".join(f"{lib}=={old}" for lib, old, _ in changed if old is not None)
+    return (f"--resume: {folder} was run with {was}, this Python has {now} (a run continued on another MuJoCo is not the "
+            f"uninterrupted run): install the stored version{'s' if len(changed) > 1 else ''} (pip install {pins}) to resume it, "
+            "or start a new run in another --out")
+
+
+def unknown_versions(stored: dict[str, str | None]) -> bool:
+    """Whether a database stores no MuJoCo version (written before they were stored)."""
+    return all(stored.get(version_key(lib)) is None for lib in CHECKED_LIBRARIES)
+
+
+def check_versions(states: list["StoredRun"], quiet: bool = False) -> None:
+    """Before a resume opens anything: the first run whose stored MuJoCo versions differ from
+    this process's is a UsageError (`version_change`); a run that stores none resumes, with a
+    one-line note (unless ``quiet``).  Runs that completed no generation start again anyway."""
+    for st in states:
+        if st.config is None or st.generations == 0:
+            continue
+        refused = version_change(st.folder, st.versions)
+        if refused is not None:
+            raise UsageError(refused)
+    old = [st for st in states if st.config is not None and st.generations > 0 and unknown_versions(st.versions)]
+    if old and not quiet:
+        running = library_versions()
+        names = ", ".join(str(st.folder) for st in old[:3]) + (f" and {len(old) - 3} more" if len(old) > 3 else "")
+        print(f"warning: {names} store{'s' if len(old) == 1 else ''} no MuJoCo version (written before runs stored it): resuming on "
+              + ", ".join(f"{lib} {running.get(version_key(lib))}" for lib in CHECKED_LIBRARIES)
+              + "; whether the run began on these is not known", file=sys.stderr)
 
 
 def config_differences(stored, asked, path: str = "") -> list[str]:
@@ -160,6 +211,7 @@ class StoredRun:
     folder: Path
     config: dict | None  # meta 'config' (None: never written)
     generations: int  # completed generations
+    versions: dict[str, str | None] = field(default_factory=dict)  # meta's mujoco_version, mujoco_mjx_version (None: not stored)
 
 
 def stored_run(folder: Path) -> StoredRun:
@@ -172,13 +224,17 @@ def stored_run(folder: Path) -> StoredRun:
         try:
             tables = {r[0] for r in conn.execute("SELECT name FROM sqlite_master WHERE type = 'table'")}
             meta = conn.execute("SELECT value FROM meta WHERE key = 'config'").fetchone() if "meta" in tables else None
+            keys = [version_key(lib) for lib in CHECKED_LIBRARIES]
+            versions = dict.fromkeys(keys)
+            if "meta" in tables:
+                versions.update(conn.execute(f"SELECT key, value FROM meta WHERE key IN ({', '.join('?' * len(keys))})", keys).fetchall())
             done = conn.execute("SELECT COUNT(*) FROM generations").fetchone()[0] if "generations" in tables else 0
         finally:
             conn.close()
         config = json.loads(meta[0]) if meta is not None else None
     except (sqlite3.Error, json.JSONDecodeError) as e:
         raise UsageError(f"{db} is not a readable run database ({e})") from None
-    return StoredRun(folder, config, int(done))
+    return StoredRun(folder, config, int(done), versions)
 
 
 def _remove_run_files(folder: Path) -> None:

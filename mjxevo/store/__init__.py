@@ -8,5 +8,7 @@ from mjxevo.store.database import (  # noqa: F401
     TABLES,
     TIMED_COLUMNS,
     RunDatabase,
+    library_versions,
     table_rows,
+    version_key,
 )

@@ -32,7 +32,7 @@ import json
 import math
 import os
 import sqlite3
-from importlib.metadata import version
+from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
 from typing import Any, Iterable
 
@@ -57,6 +57,31 @@ def _mjxevo_version() -> str:
         return version("mjxevo")
     except Exception:  # not installed (source checkout)
         return str(getattr(mjxevo, "__version__", "unknown"))
+
+
+# The simulators whose versions a run's meta records (``mujoco_version``, ``mujoco_mjx_version``,
+# ``warp_lang_version``): on 30-s evolved gaits MuJoCo 4.2 against 4.0.1 moves a fitness by up to
+# 0.24 m (bench/RESULTS.md), so a run resumed on another version is not the uninterrupted one
+# (mjxevo.run.state refuses that).  Read from the installed distributions' metadata: nothing is
+# imported (warp-lang takes seconds to import and only the warp backend needs it).
+LIBRARIES = ("mujoco", "mujoco-mjx", "warp-lang")
+
+
+def version_key(library: str) -> str:
+    """The meta key of a library's version: 'mujoco-mjx' -> 'mujoco_mjx_version'."""
+    return library.replace("-", "_") + "_version"
+
+
+def library_versions() -> dict[str, str]:
+    """The meta keys and installed versions of ``LIBRARIES``; a library not installed (warp-lang
+    is optional) has no key."""
+    found = {}
+    for library in LIBRARIES:
+        try:
+            found[version_key(library)] = version(library)
+        except PackageNotFoundError:
+            continue
+    return found
 
 
 def _json_floats(values: Any) -> str | None:
@@ -129,8 +154,10 @@ class RunDatabase:
 
     # ---- meta ------------------------------------------------------------------------
     def write_meta(self, config: str | dict | None = None, seed: int | None = None, **extra: Any) -> None:
-        """Record the run's configuration, seed, mjxevo version (and any extra keys) in one transaction."""
-        items: dict[str, str] = {"mjxevo_version": _mjxevo_version()}
+        """Record the run's configuration, seed, the versions of mjxevo and of the simulators
+        (`library_versions`; what this process has installed), and any extra keys, in one
+        transaction."""
+        items: dict[str, str] = {"mjxevo_version": _mjxevo_version(), **library_versions()}
         if config is not None:
             items["config"] = config if isinstance(config, str) else json.dumps(config, sort_keys=True)
         if seed is not None:

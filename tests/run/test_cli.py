@@ -312,3 +312,62 @@ def test_auto_backend_says_in_one_line_what_it_picked_and_why(tmp_path, capsys):
     assert lines == ["--backend auto -> mujoco: no GPU/TPU: MuJoCo C on the CPU cores"]  # this machine has none
     with RunDatabase(tmp_path / "c1-s0" / "run.sqlite") as db:
         assert json.loads(db.get_meta("config"))["backend"] == "mujoco"
+
+
+def _set_meta(db_path: Path, **values) -> None:
+    """Set (a value) or delete (None) meta keys of a run database, as another version would have left them."""
+    with sqlite3.connect(db_path) as conn:
+        for key, value in values.items():
+            conn.execute("DELETE FROM meta WHERE key = ?", (key,))
+            if value is not None:
+                conn.execute("INSERT INTO meta(key, value) VALUES (?, ?)", (key, value))
+
+
+def test_resume_on_another_mujoco_version_is_refused(tmp_path, capsys):
+    """A run stores the mujoco and mujoco-mjx it was started with; --resume on another version
+    of either is one line naming the stored and the running version and the pip command that
+    installs the stored one, exit 2, and the database untouched.  The same version resumes; a
+    database written before the versions were stored resumes too, with a one-line warning.
+
+    Catches: no check (a 4.0.1 run resumed on this MuJoCo); mujoco-mjx not checked; a check
+    that refuses the run's own version, or a database without the keys; no warning for one."""
+    from importlib.metadata import version
+
+    running, running_mjx = version("mujoco"), version("mujoco-mjx")
+    base = ["--env", "flat", "--budget", "1", "--out", str(tmp_path), *SMALL]
+    assert main([*base, "--generations", "1"]) == 0
+    db_path = tmp_path / "c1-s0" / "run.sqlite"
+    for key, old, line in [("mujoco_version", "4.0.1", f"mujoco 4.0.1, this Python has mujoco {running} "),
+                           ("mujoco_mjx_version", "3.17.0", f"mujoco-mjx 3.17.0, this Python has mujoco-mjx {running_mjx} ")]:
+        _set_meta(db_path, **{key: old})
+        before = db_path.read_bytes()
+        assert main([*base, "--generations", "2", "--resume"]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and err[0].startswith("error: --resume: ") and line in err[0], err
+        assert f"pip install {key.removesuffix('_version').replace('_', '-')}=={old}" in err[0], err
+        assert db_path.read_bytes() == before
+        _set_meta(db_path, **{key: running if key == "mujoco_version" else running_mjx})
+    assert main([*base, "--generations", "2", "--resume"]) == 0
+    assert _generations(db_path) == 3 and capsys.readouterr().err == ""
+    _set_meta(db_path, mujoco_version=None, mujoco_mjx_version=None)  # as written before 2026-12-25
+    assert main([*[a for a in base if a != "--quiet"], "--generations", "3", "--resume"]) == 0
+    assert _generations(db_path) == 4
+    warning = [line for line in capsys.readouterr().err.splitlines() if line.startswith("warning: ")]
+    assert len(warning) == 1 and "no MuJoCo version" in warning[0] and f"mujoco {running}" in warning[0], warning
+
+
+def test_a_lockstep_group_refuses_another_mujoco_version_too(tmp_path):
+    """RunState checks the stored versions itself, whoever resumes (`run_group` as the study's
+    groups schedule and the benches call it, not only the command line).
+
+    Catches a check made by the command line only."""
+    from mjxevo.run.config import UsageError, configs_from_args
+    from mjxevo.run.cli import build_parser
+    from mjxevo.run.group import run_group
+
+    argv = ["--env", "flat", "--budget", "1", "--generations", "1", "--out", str(tmp_path), *SMALL]
+    assert main(argv) == 0
+    _set_meta(tmp_path / "c1-s0" / "run.sqlite", mujoco_mjx_version="3.17.0")
+    configs, host = configs_from_args(build_parser().parse_args(argv))
+    with pytest.raises(UsageError, match="was run with mujoco-mjx 3.17.0"):
+        run_group(configs, tmp_path, resume=True, workers=1, quiet=True)

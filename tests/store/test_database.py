@@ -270,3 +270,30 @@ def test_kill_mid_commit_keeps_previous_generations(tmp_path, journal_mode):
         assert db.dump_deterministic() == before
         assert db.conn.execute("SELECT COUNT(*) FROM individuals WHERE generation = 99").fetchone()[0] == 0
         assert len(db.load_population(2)) == POP
+
+
+def test_meta_stores_the_simulators_versions_without_importing_them(tmp_path):
+    """write_meta records mujoco's, mujoco-mjx's and (installed here with the dev extra)
+    warp-lang's versions as installed, read from their metadata: no simulator is imported for
+    it (warp takes seconds to import, and only its backend needs it).
+
+    Catches: a write_meta without the versions, versions taken from another place than the
+    installed distributions, and versions read by importing the libraries."""
+    import subprocess
+    import sys
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        warp = version("warp-lang")
+    except PackageNotFoundError:  # an install without the warp extra: no key
+        warp = None
+    with RunDatabase(tmp_path / "run.sqlite") as db:
+        db.write_meta(config={"x": 1}, seed=0)
+        assert db.get_meta("mujoco_version") == version("mujoco")
+        assert db.get_meta("mujoco_mjx_version") == version("mujoco-mjx")
+        assert db.get_meta("warp_lang_version") == warp
+    probe = ("import sys; from mjxevo.store import library_versions; v = library_versions(); "
+             "print(sorted(v), [m for m in ('mujoco', 'warp', 'jax') if m in sys.modules])")
+    out = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, check=True).stdout.strip()
+    keys = ["mujoco_mjx_version", "mujoco_version"] + (["warp_lang_version"] if warp else [])
+    assert out == f"{keys} []", out

@@ -133,3 +133,28 @@ def test_ray_missing_is_a_usage_error(tmp_path, monkeypatch, capsys):
     monkeypatch.setitem(sys.modules, "ray", None)
     assert study.main([str(TINY), "--out", str(tmp_path / "o"), "--ray-address", "auto"]) == 2
     assert "pip install 'mjxevo[ray]'" in capsys.readouterr().err
+
+
+def test_resume_on_another_mujoco_version_is_refused(tmp_path, capsys):
+    """A study whose runs were started on another MuJoCo (here one run's stored mujoco
+    altered to 4.0.1) is refused as a whole, one line naming both versions, exit 2, before
+    anything is written (not even the study file's copy); `test_resume_extends_and_continues`
+    resumes one on its own version.
+
+    Catches: no check in the study; a check that comes after the study folder is written (or
+    only in the runs the stream opens)."""
+    from importlib.metadata import version
+
+    out = tmp_path / "s"
+    assert study.main([str(TINY), "--out", str(out), "--quiet"]) == 0
+    dbs = sorted(out.glob("*/*/run.sqlite"))
+    with sqlite3.connect(dbs[-1]) as c:
+        c.execute("UPDATE meta SET value = '4.0.1' WHERE key = 'mujoco_version'")
+    longer = tmp_path / "longer.toml"
+    longer.write_text(TINY.read_text().replace("generations = 1", "generations = 2"))
+    capsys.readouterr()
+    before = {p: p.read_bytes() for p in out.rglob("*") if p.is_file()}
+    assert study.main([str(longer), "--out", str(out), "--resume", "--quiet"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "\n" not in err and err.startswith(f"error: --resume: {dbs[-1].parent} was run with mujoco 4.0.1, this Python has mujoco {version('mujoco')} "), err
+    assert {p: p.read_bytes() for p in out.rglob("*") if p.is_file()} == before
