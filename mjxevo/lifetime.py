@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import threading
 from dataclasses import dataclass
 from typing import Generator
 
@@ -214,6 +215,29 @@ class LearnerStep:
         return self._next
 
 
+_warming: dict = {}  # LearnerStep.key-like (config, shapes) -> the thread compiling its stacked step
+
+
+def warm_stacked(state, config) -> threading.Thread | None:
+    """On an accelerator, compile the stacked learner step of a state like ``state`` in a thread
+    of its own (once per config and shapes), so that its first use does not wait for it: the
+    compile (~7 s per config on an H100) then runs beside the first rollouts instead of
+    stalling the first BO step (13-16 s of step 2 for B=30 and B=50, H100, 2026-12-25)."""
+    if not stacked_learners():
+        return None
+    key = (config, state.X.shape, state.X.dtype)
+    if key in _warming:
+        return _warming[key]
+    x = jnp.zeros(state.best_x.shape, state.X.dtype)
+    f = jnp.zeros(state.best_y.shape, state.y.dtype)
+    n = LEARNER_STACK
+    thread = threading.Thread(target=lambda: _tell_propose_stacked(config, (state,) * n, (x,) * n, (f,) * n),
+                              name="warm-learner-stack", daemon=True)
+    _warming[key] = thread
+    thread.start()
+    return thread
+
+
 def learn_together(proposals) -> int:
     """Compute the pending learner steps of many chunks' proposals (``lifetime.Proposal``) at
     once, in stacks of `LEARNER_STACK` on an accelerator; on the CPU each alone, as before.
@@ -327,6 +351,8 @@ def chunk_learning(bodies: list[Body], keys: np.ndarray, cfg: LearnConfig, size:
             design = state.initial_design.at[:, 0].set(jnp.asarray(first, state.initial_design.dtype))
             state = dataclasses.replace(state, initial_design=design)
         steps = config.budget
+        if steps > 1:
+            warm_stacked(state, config)
         if config.n_init > 1:
             # The LHS rows depend on nothing learned: every row of every body in one step, then
             # told one by one in their order, as `propose` hands them out (the same GP data).

@@ -134,10 +134,15 @@ def test_stacked_learner_steps_give_each_chunk_the_numbers_it_gets_alone(monkeyp
     padded with copies of itself), bit for bit; the stream's step then costs one call where it
     cost one per chunk.  Catches: a stack handing one chunk's state or proposal to another
     (shifted, reversed), padding rows leaking into a chunk, a step still computed chunk by
-    chunk, and the last tell lost (the outcome's samples one short)."""
+    chunk, and the last tell lost (the last sample row left empty).  The stacked step is compiled
+    by `warm_stacked` in a thread when the first chunk starts, for exactly the shapes the steps
+    then use: catches no warm-up (the first BO step of a study waiting 13-16 s for the compile on
+    an H100) and a warm-up of other shapes or types (a second compile)."""
     from mjxevo import lifetime
 
     monkeypatch.setattr(lifetime, "stacked_learners", lambda: True)
+    monkeypatch.setattr(lifetime, "_warming", {})
+    lifetime._tell_propose_stacked.clear_cache()
     calls = []
     run_stacked = lifetime._run_stacked
     monkeypatch.setattr(lifetime, "_run_stacked", lambda steps: (calls.append(len(steps)), run_stacked(steps))[1])
@@ -149,6 +154,11 @@ def test_stacked_learner_steps_give_each_chunk_the_numbers_it_gets_alone(monkeyp
     def fitness(x):  # of a chunk's vectors, [n, D_MAX] -> [n]
         return np.sin(9 * x).sum(axis=1), np.zeros(len(x), bool)
 
+    first = lifetime.chunk_learning(chunks[0], keys[0], cfg, 3)
+    next(first)
+    (warming,) = lifetime._warming.values()
+    warming.join()
+    assert lifetime._tell_propose_stacked._cache_size() == 1
     alone = [lifetime.drive(lifetime.chunk_learning(b, k, cfg, 3), lambda p: fitness(p.vectors())) for b, k in zip(chunks, keys)]
     steps_alone = list(calls)
     calls.clear()
@@ -172,3 +182,4 @@ def test_stacked_learner_steps_give_each_chunk_the_numbers_it_gets_alone(monkeyp
             np.testing.assert_array_equal(oa.samples_x, ot.samples_x)
             np.testing.assert_array_equal(oa.params, ot.params)
     assert not np.array_equal(together[0][0].samples_x, together[1][0].samples_x)  # premise: the chunks differ
+    assert lifetime._tell_propose_stacked._cache_size() == 1  # the warm-up's compile served every stacked step
