@@ -119,6 +119,10 @@ RESUMABLE_CHANGES = {"generations", "audit"}  # a resumed run may be extended, a
 # uninterrupted run: 30-s evolved gaits are chaotic, and 4.2 against 4.0.1 moves their fitness by
 # up to 0.24 m (bench/RESULTS.md).  warp-lang's version is stored, not checked.
 CHECKED_LIBRARIES = ("mujoco", "mujoco-mjx")
+# Libraries whose change a resume only warns about: the learners' numbers (JAX, jaxlib) and MuJoCo
+# Warp's (warp-lang, on a GPU) may part in the last digits, so the resumed run may part from the
+# uninterrupted one; a B=1 run on MuJoCo C does not depend on them at all.
+WARNED_LIBRARIES = ("jax", "jaxlib", "warp-lang")
 
 
 def version_change(folder: Path, stored: dict[str, str | None]) -> str | None:
@@ -155,13 +159,32 @@ def check_versions(states: list["StoredRun"], quiet: bool = False) -> None:
         refused = version_change(st.folder, st.versions)
         if refused is not None:
             raise UsageError(refused)
-    old = [st for st in states if st.config is not None and st.generations > 0 and unknown_versions(st.versions)]
-    if old and not quiet:
-        running = library_versions()
-        names = ", ".join(str(st.folder) for st in old[:3]) + (f" and {len(old) - 3} more" if len(old) > 3 else "")
+    if quiet:
+        return
+    running = library_versions()
+    resumed = [st for st in states if st.config is not None and st.generations > 0]
+    changes: dict[tuple, list[StoredRun]] = {}  # one line per change, however many runs share it
+    for st in resumed:
+        changed = [(lib, st.versions.get(version_key(lib)), running.get(version_key(lib))) for lib in WARNED_LIBRARIES]
+        changed = tuple((lib, was, now) for lib, was, now in changed if was is not None and was != now)
+        if changed:
+            changes.setdefault(changed, []).append(st)
+    for changed, runs in changes.items():
+        print(f"warning: {_names(runs)} {'was' if len(runs) == 1 else 'were'} run with " + ", ".join(f"{lib} {was}" for lib, was, _ in changed)
+              + ", this Python has " + ", ".join(f"{lib} {now or '(not installed)'}" for lib, _, now in changed)
+              + ": the learners' (and on a GPU MuJoCo Warp's) last digits may differ, so a resumed run may part from the "
+              "uninterrupted one", file=sys.stderr)
+    old = [st for st in resumed if unknown_versions(st.versions)]
+    if old:
+        names = _names(old)
         print(f"warning: {names} store{'s' if len(old) == 1 else ''} no MuJoCo version (written before runs stored it): resuming on "
               + ", ".join(f"{lib} {running.get(version_key(lib))}" for lib in CHECKED_LIBRARIES)
               + "; whether the run began on these is not known", file=sys.stderr)
+
+
+def _names(runs: list["StoredRun"]) -> str:
+    """The first three runs' folders, and how many more."""
+    return ", ".join(str(st.folder) for st in runs[:3]) + (f" and {len(runs) - 3} more" if len(runs) > 3 else "")
 
 
 def config_differences(stored, asked, path: str = "") -> list[str]:
@@ -224,7 +247,7 @@ def stored_run(folder: Path) -> StoredRun:
         try:
             tables = {r[0] for r in conn.execute("SELECT name FROM sqlite_master WHERE type = 'table'")}
             meta = conn.execute("SELECT value FROM meta WHERE key = 'config'").fetchone() if "meta" in tables else None
-            keys = [version_key(lib) for lib in CHECKED_LIBRARIES]
+            keys = [version_key(lib) for lib in CHECKED_LIBRARIES + WARNED_LIBRARIES]
             versions = dict.fromkeys(keys)
             if "meta" in tables:
                 versions.update(conn.execute(f"SELECT key, value FROM meta WHERE key IN ({', '.join('?' * len(keys))})", keys).fetchall())

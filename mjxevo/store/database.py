@@ -63,8 +63,9 @@ def _mjxevo_version() -> str:
 # ``warp_lang_version``): on 30-s evolved gaits MuJoCo 4.2 against 4.0.1 moves a fitness by up to
 # 0.24 m (bench/RESULTS.md), so a run resumed on another version is not the uninterrupted one
 # (mjxevo.run.state refuses that).  Read from the installed distributions' metadata: nothing is
-# imported (warp-lang takes seconds to import and only the warp backend needs it).
-LIBRARIES = ("mujoco", "mujoco-mjx", "warp-lang")
+# imported (warp-lang takes seconds to import and only the warp backend needs it).  JAX and jaxlib
+# (the BO learners' numbers; XLA's code changes with them) are recorded too: a resume on others warns.
+LIBRARIES = ("mujoco", "mujoco-mjx", "warp-lang", "jax", "jaxlib")
 
 
 def version_key(library: str) -> str:

@@ -3,7 +3,8 @@
 fitness per generation; mjxevo.store.database reads and writes them.
 
 - ``meta(key TEXT PRIMARY KEY, value TEXT)``: ``schema_version``, ``mjxevo_version``,
-  ``mujoco_version``, ``mujoco_mjx_version`` and, where installed, ``warp_lang_version`` (the
+  ``mujoco_version``, ``mujoco_mjx_version``, ``jax_version``, ``jaxlib_version`` and, where
+  installed, ``warp_lang_version`` (the
   versions the run was started with; databases written before 2026-12-25 have none),
   ``config`` (the run's configuration JSON), ``seed``; callers may add more keys.
 - ``individuals``: one row per evaluated body.  ``id`` is assigned by the caller (the

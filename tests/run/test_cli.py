@@ -330,7 +330,8 @@ def test_resume_on_another_mujoco_version_is_refused(tmp_path, capsys):
     database written before the versions were stored resumes too, with a one-line warning.
 
     Catches: no check (a 4.0.1 run resumed on this MuJoCo); mujoco-mjx not checked; a check
-    that refuses the run's own version, or a database without the keys; no warning for one."""
+    that refuses the run's own version, or a database without the keys; no warning for one;
+    another JAX (stored since, for the learners' numbers) refused, or resumed without a warning."""
     from importlib.metadata import version
 
     running, running_mjx = version("mujoco"), version("mujoco-mjx")
@@ -354,6 +355,12 @@ def test_resume_on_another_mujoco_version_is_refused(tmp_path, capsys):
     assert _generations(db_path) == 4
     warning = [line for line in capsys.readouterr().err.splitlines() if line.startswith("warning: ")]
     assert len(warning) == 1 and "no MuJoCo version" in warning[0] and f"mujoco {running}" in warning[0], warning
+    # Another JAX (the learners' numbers) resumes, with one line naming the stored and the running version.
+    _set_meta(db_path, mujoco_version=running, mujoco_mjx_version=running_mjx, jax_version="0.0.1")
+    assert main([*[a for a in base if a != "--quiet"], "--generations", "4", "--resume"]) == 0
+    assert _generations(db_path) == 5
+    warning = [line for line in capsys.readouterr().err.splitlines() if line.startswith("warning: ")]
+    assert len(warning) == 1 and f"run with jax 0.0.1, this Python has jax {version('jax')}" in warning[0], warning
 
 
 def test_a_lockstep_group_refuses_another_mujoco_version_too(tmp_path):

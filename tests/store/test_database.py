@@ -273,8 +273,8 @@ def test_kill_mid_commit_keeps_previous_generations(tmp_path, journal_mode):
 
 
 def test_meta_stores_the_simulators_versions_without_importing_them(tmp_path):
-    """write_meta records mujoco's, mujoco-mjx's and (installed here with the dev extra)
-    warp-lang's versions as installed, read from their metadata: no simulator is imported for
+    """write_meta records mujoco's, mujoco-mjx's, JAX's and jaxlib's and (installed here with the
+    dev extra) warp-lang's versions as installed, read from their metadata: no simulator is imported for
     it (warp takes seconds to import, and only its backend needs it).
 
     Catches: a write_meta without the versions, versions taken from another place than the
@@ -292,8 +292,9 @@ def test_meta_stores_the_simulators_versions_without_importing_them(tmp_path):
         assert db.get_meta("mujoco_version") == version("mujoco")
         assert db.get_meta("mujoco_mjx_version") == version("mujoco-mjx")
         assert db.get_meta("warp_lang_version") == warp
+        assert db.get_meta("jax_version") == version("jax") and db.get_meta("jaxlib_version") == version("jaxlib")
     probe = ("import sys; from mjxevo.store import library_versions; v = library_versions(); "
              "print(sorted(v), [m for m in ('mujoco', 'warp', 'jax') if m in sys.modules])")
     out = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, check=True).stdout.strip()
-    keys = ["mujoco_mjx_version", "mujoco_version"] + (["warp_lang_version"] if warp else [])
+    keys = ["jax_version", "jaxlib_version", "mujoco_mjx_version", "mujoco_version"] + (["warp_lang_version"] if warp else [])
     assert out == f"{keys} []", out
