@@ -161,11 +161,11 @@ class Proposal:
 # A steady step of a study steps ~60 BO chunks (10 bodies each); one tell and one propose per chunk
 # are ~120 jitted calls in series, ~1,000 small kernels each on a GPU: 0.35-0.6 s of every step
 # (H100/H200, 2026-12-25) against ~0.01 s for one vmapped call over 30 chunks.  On a GPU a vmapped
-# call does not give a chunk the numbers it gets alone (XLA compiles another program; up to 8e-2
+# call does not give a chunk the numbers it gets alone (XLA compiles another program; up to 0.14
 # apart in a proposal), so there every chunk's step runs in a stack of exactly LEARNER_STACK chunks
-# (padded with copies), alone or with others: its numbers then never depend on what it was stacked
-# with (bench/bench_learner_batching.py checks that on the card), in a stream, a lockstep run, a
-# resumed run.  On the CPU a step runs alone, as before (there a vmapped call costs the same).
+# (padded with copies), alone or with others: its numbers then do not depend on what it was stacked
+# with, in a stream, a lockstep run, a resumed run (bench/bench_learner_batching.py: equal bit for
+# bit stacked in order, reversed and alone, 1 and 30 chunks, H100 2026-12-25).  On the CPU a step runs alone, as before (there a vmapped call costs the same).
 LEARNER_STACK = 16
 
 
