@@ -200,9 +200,8 @@ class LearnerStep:
         return self._next is not None
 
     def key(self) -> tuple:
-        """What stacks with what: the same config and array shapes."""
-        st = self.learner.state
-        return (self.learner.config, st.X.shape, st.X.dtype)
+        """What stacks with what (`_stack_key`)."""
+        return _stack_key(self.learner.state, self.learner.config)
 
     def value(self):
         """The proposed vectors [size, D_MAX] (a device array), computing the step if needed."""
@@ -215,7 +214,12 @@ class LearnerStep:
         return self._next
 
 
-_warming: dict = {}  # LearnerStep.key-like (config, shapes) -> the thread compiling its stacked step
+def _stack_key(state, config) -> tuple:
+    """What stacks with what: the same config and array shapes (one compiled stacked step)."""
+    return (config, state.X.shape, state.X.dtype)
+
+
+_warming: dict = {}  # _stack_key -> the thread compiling its stacked step
 
 
 def warm_stacked(state, config) -> threading.Thread | None:
@@ -225,7 +229,7 @@ def warm_stacked(state, config) -> threading.Thread | None:
     stalling the first BO step (13-16 s of step 2 for B=30 and B=50, H100, 2026-12-25)."""
     if not stacked_learners():
         return None
-    key = (config, state.X.shape, state.X.dtype)
+    key = _stack_key(state, config)
     if key in _warming:
         return _warming[key]
     x = jnp.zeros(state.best_x.shape, state.X.dtype)

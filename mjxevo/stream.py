@@ -297,9 +297,9 @@ class Stream:
             self.device_seconds += device_time_added(sub)
             self.load_seconds += getattr(sub, "load_seconds", 0.0)
             # The chunks whose learning ends now first: reading their outcomes off the device
-            # waits for what was dispatched before them.  The others' tell and next propose
-            # are only dispatched: they compute while the host commits, plans and prepares,
-            # and the next step waits for them when it submits (`Proposal.vectors`).
+            # waits for what was dispatched before them.  The others keep their results in their
+            # next step (`lifetime.LearnerStep`), dispatched below for all chunks at once; the next
+            # step waits for them when it submits (`Proposal.vectors`).
             done = [k for k, c in enumerate(pending) if c.steps + 1 >= c.last_step]
             for k in done + [k for k, c in enumerate(pending) if c.steps + 1 < c.last_step]:
                 rows += len(pending[k].request)

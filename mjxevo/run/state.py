@@ -117,7 +117,7 @@ RESUMABLE_CHANGES = {"generations", "audit"}  # a resumed run may be extended, a
 
 # A run resumed on another MuJoCo C or MJX (MuJoCo Warp is bundled in mujoco-mjx) is not the
 # uninterrupted run: 30-s evolved gaits are chaotic, and 4.2 against 4.0.1 moves their fitness by
-# up to 0.24 m (bench/RESULTS.md).  warp-lang's version is stored, not checked.
+# up to 0.24 m (bench/RESULTS.md).
 CHECKED_LIBRARIES = ("mujoco", "mujoco-mjx")
 # Libraries whose change a resume only warns about: the learners' numbers (JAX, jaxlib) and MuJoCo
 # Warp's (warp-lang, on a GPU) may part in the last digits, so the resumed run may part from the
@@ -129,10 +129,10 @@ def version_change(folder: Path, stored: dict[str, str | None]) -> str | None:
     """The one-line refusal of a resume whose stored MuJoCo versions (meta keys, as
     ``stored_run`` reads them) differ from this process's; None when they agree, or when the
     database stores none (written before they were stored: `unknown_versions`)."""
+    if unknown_versions(stored):
+        return None
     running = library_versions()
     keys = [version_key(lib) for lib in CHECKED_LIBRARIES]
-    if all(stored.get(k) is None for k in keys):
-        return None
     changed = [(lib, stored.get(k), running.get(k)) for lib, k in zip(CHECKED_LIBRARIES, keys) if stored.get(k) != running.get(k)]
     if not changed:
         return None
@@ -153,16 +153,14 @@ def check_versions(states: list["StoredRun"], quiet: bool = False) -> None:
     """Before a resume opens anything: the first run whose stored MuJoCo versions differ from
     this process's is a UsageError (`version_change`); a run that stores none resumes, with a
     one-line note (unless ``quiet``).  Runs that completed no generation start again anyway."""
-    for st in states:
-        if st.config is None or st.generations == 0:
-            continue
+    resumed = [st for st in states if st.config is not None and st.generations > 0]
+    for st in resumed:
         refused = version_change(st.folder, st.versions)
         if refused is not None:
             raise UsageError(refused)
     if quiet:
         return
     running = library_versions()
-    resumed = [st for st in states if st.config is not None and st.generations > 0]
     changes: dict[tuple, list[StoredRun]] = {}  # one line per change, however many runs share it
     for st in resumed:
         changed = [(lib, st.versions.get(version_key(lib)), running.get(version_key(lib))) for lib in WARNED_LIBRARIES]
@@ -234,7 +232,7 @@ class StoredRun:
     folder: Path
     config: dict | None  # meta 'config' (None: never written)
     generations: int  # completed generations
-    versions: dict[str, str | None] = field(default_factory=dict)  # meta's mujoco_version, mujoco_mjx_version (None: not stored)
+    versions: dict[str, str | None] = field(default_factory=dict)  # meta's versions of CHECKED_ and WARNED_LIBRARIES (None: not stored)
 
 
 def stored_run(folder: Path) -> StoredRun:

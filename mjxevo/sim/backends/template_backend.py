@@ -136,7 +136,10 @@ class TemplateBackend(Backend):
         """The template rows of all requests in rollouts of the largest bucket (padded up to
         the smallest bucket that holds the last one), started on the device; fallback bodies
         in one background map over the CPU pool while the device runs."""
-        groups = self._groups(requests)
+        return self._launch(requests, self._groups(requests))
+
+    def _launch(self, requests, groups: list[list[int]]) -> Submitted:
+        """`submit` of requests already packed into ``groups`` (`_groups`): one rollout after another."""
         before = self._before()
         launched, results = [], []
         for group in groups:
@@ -229,7 +232,7 @@ def submit_together(pairs: list[tuple[TemplateBackend, list]]) -> list[Submitted
         return [b.submit(r) for b, r in pairs]
     groups = [b._groups(r) for b, r in pairs]
     if any(len(g) > 1 for g in groups):
-        return [b.submit(r) for b, r in pairs]
+        return [b._launch(r, g) for (b, r), g in zip(pairs, groups)]
     before = [b._before() for b, _ in pairs]
     jobs = [(k, g[0], *b._rollout_rows(r, g[0])) for k, ((b, r), g) in enumerate(zip(pairs, groups)) if g]
     launched = dict(zip([k for k, *_ in jobs], launch_many.pop()([(pairs[k][0].sim, batch, x) for k, _, batch, x in jobs])))
